@@ -1,0 +1,36 @@
+"""One exception family for the whole project.
+
+Every error names what it is about (a shape id, a file, a catalog entry) so that a failures
+record or a terminal message tells the user where to look without a traceback.
+"""
+
+from __future__ import annotations
+
+
+class ShapeFlowError(Exception):
+    """Base class of every error this project raises on purpose."""
+
+
+class CatalogError(ShapeFlowError):
+    """A malformed data_catalog.yaml, or an entry that points at something missing or unsafe."""
+
+
+class InvalidMeshError(ShapeFlowError):
+    """A mesh file that cannot be read, is empty, non-finite, or cannot be made watertight."""
+
+    def __init__(self, source: str, reason: str):
+        self.source = str(source)
+        self.reason = reason
+        super().__init__(f"{self.source}: {reason}")
+
+
+class StoreError(ShapeFlowError):
+    """A Zarr store that is missing, locked by another run, or holds inconsistent data."""
+
+
+class CheckpointError(ShapeFlowError):
+    """A checkpoint that is corrupt, incomplete or does not match the requested configuration."""
+
+
+class TrainingError(ShapeFlowError):
+    """Training cannot go on (for example a non-finite loss)."""
