@@ -1,0 +1,31 @@
+# Shape catalogs of the ShapeFlow pipeline, and where every artifact goes.
+# Read by pipeline/catalog.py only. Paths are relative to data_root, which is relative to this file;
+# no source or artifact may lie outside data_root.
+data_root: data
+
+# Stage folders; {catalog} is replaced by the catalog's name.
+layout:
+  raw: 01_raw/{catalog}              # put the mesh files of a `directory` catalog here
+  store: 02_store/{catalog}.zarr     # preprocessed shapes, canonical coordinates, correspondence maps
+  models: 03_models/{catalog}        # checkpoints and latent tables
+  assets: 04_assets/{catalog}        # deformed asset library (PLY/GLB + index)
+  reports: 05_reports/{catalog}      # per-run reports and metric tables
+
+catalogs:
+  demo:
+    description: Built-in procedural chairs (four-legged and pedestal, solid and slatted backs, with or without arms).
+    source: {kind: procedural, family: chair, count: 40, seed: 0}
+    preprocess:
+      simplify_ratio: 0.1
+      n_surface: 16384
+      n_occupancy: 100000
+
+  demo_tables:
+    description: Built-in procedural tables.
+    source: {kind: procedural, family: table, count: 24, seed: 0}
+
+  # A folder of your own meshes (OBJ, OFF, PLY, STL, GLB). Labels, when present, sit beside each mesh as
+  # NAME.seg (one integer label per face) or NAME.json ({label_name: [vertex ids]}).
+  # my_chairs:
+  #   source: {kind: directory, path: 01_raw/my_chairs, glob: "**/*", labels: auto}
+  #   label_names: [seat, back, leg, arm]

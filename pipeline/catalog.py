@@ -1,0 +1,276 @@
+"""The one module that reads data_catalog.yaml.
+
+A catalog file names shape catalogs (where the shapes come from, their label names, stage options) and
+says where every artifact goes. Everything else in the project asks this module for paths; nothing else
+builds them. Malformed input raises CatalogError naming the entry and the key.
+
+File format (see data_catalog.yaml at the project root for the documented default)::
+
+    data_root: data                  # relative to this file; every artifact lives under it
+    layout:                          # optional; {catalog} is replaced by the catalog's name
+      raw: 01_raw/{catalog}
+      store: 02_store/{catalog}.zarr
+      ...
+    catalogs:
+      NAME:
+        source: {kind: procedural, family: chair, count: 40, seed: 0}
+        # or   {kind: directory, path: 01_raw/my_chairs, glob: "**/*.obj", labels: auto}
+        label_names: [seat, back, leg, arm]   # optional for procedural (the family's names)
+        preprocess: {simplify_ratio: 0.1}     # optional PreprocessConfig overrides
+        train: {...}                          # optional, read by the train stage
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from pipeline.errors import CatalogError
+
+MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
+LABEL_MODES = ("auto", "none")
+SOURCE_KINDS = ("directory", "procedural")
+
+DEFAULT_LAYOUT = {
+    "raw": "01_raw/{catalog}",
+    "store": "02_store/{catalog}.zarr",
+    "models": "03_models/{catalog}",
+    "assets": "04_assets/{catalog}",
+    "reports": "05_reports/{catalog}",
+}
+# Sections a catalog entry may hold for later stages; each stage validates its own section.
+STAGE_SECTIONS = ("preprocess", "train", "canonicalize", "correspond", "assets", "reconstruct")
+_TOP_KEYS = {"data_root", "layout", "catalogs"}
+_ENTRY_KEYS = {"source", "label_names", "description", *STAGE_SECTIONS}
+_SOURCE_KEYS = {
+    "directory": {"kind", "path", "glob", "labels"},
+    "procedural": {"kind", "family", "count", "seed"},
+}
+_SAFE_ID = re.compile(r"[^A-Za-z0-9_.-]+")
+
+
+@dataclass(frozen=True)
+class ShapeEntry:
+    """One shape of a catalog, before any processing.
+
+    Exactly one of `mesh_path` (directory sources) and `procedural` (family, index, seed) is set.
+    """
+
+    shape_id: str
+    mesh_path: Path | None = None
+    label_path: Path | None = None
+    procedural: tuple[str, int, int] | None = None
+
+    @property
+    def source(self) -> str:
+        """Human-readable origin, used in every error and failure record."""
+        if self.mesh_path is not None:
+            return str(self.mesh_path)
+        family, index, seed = self.procedural
+        return f"procedural:{family}/{index}?seed={seed}"
+
+    def content_hash(self, salt: str = "") -> str:
+        """sha256 of what defines the shape's raw data (file bytes, or generator parameters) plus `salt`.
+
+        A copy of a file at another path hashes the same; any change of its bytes (or its label file's)
+        changes the hash.
+        """
+        digest = hashlib.sha256()
+        if self.mesh_path is not None:
+            for path in (self.mesh_path, self.label_path):
+                if path is None:
+                    digest.update(b"<no file>")
+                    continue
+                try:
+                    with open(path, "rb") as handle:
+                        for block in iter(lambda: handle.read(1 << 20), b""):
+                            digest.update(block)
+                except OSError as exc:
+                    # An unreadable file still gets a key (of its error), so it is recorded as a failure
+                    # by the stage rather than crashing the listing.
+                    digest.update(f"<unreadable: {exc}>".encode())
+        else:
+            digest.update(repr(self.procedural).encode())
+        digest.update(salt.encode())
+        return digest.hexdigest()
+
+
+@dataclass(frozen=True)
+class Catalog:
+    """A named shape catalog and the paths of all its artifacts."""
+
+    name: str
+    source: dict[str, Any]
+    label_names: tuple[str, ...]
+    paths: dict[str, Path]
+    stage_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    description: str = ""
+
+    @property
+    def store_path(self) -> Path:
+        return self.paths["store"]
+
+    def options(self, stage: str) -> dict[str, Any]:
+        """The catalog's raw option dict for `stage` (validated by that stage's config class)."""
+        return dict(self.stage_options.get(stage, {}))
+
+    def list_shapes(self) -> list[ShapeEntry]:
+        """Every shape of the catalog, sorted by id. Raises CatalogError for a missing folder or id clash."""
+        if self.source["kind"] == "procedural":
+            family, count, seed = self.source["family"], self.source["count"], self.source["seed"]
+            return [
+                ShapeEntry(shape_id=f"{family}_{index:04d}", procedural=(family, index, seed))
+                for index in range(count)
+            ]
+        folder: Path = self.source["path"]
+        if not folder.is_dir():
+            raise CatalogError(f"catalog {self.name!r}: source folder {folder} does not exist")
+        entries: dict[str, ShapeEntry] = {}
+        for mesh_path in sorted(folder.glob(self.source["glob"])):
+            if not mesh_path.is_file() or mesh_path.suffix.lower() not in MESH_SUFFIXES:
+                continue
+            relative = mesh_path.relative_to(folder).with_suffix("")
+            shape_id = _SAFE_ID.sub("_", "__".join(relative.parts))
+            if shape_id in entries:
+                raise CatalogError(
+                    f"catalog {self.name!r}: {mesh_path} and {entries[shape_id].mesh_path} "
+                    f"map to the same shape id {shape_id!r}; rename one of them"
+                )
+            label_path = _find_label_file(mesh_path) if self.source["labels"] == "auto" else None
+            entries[shape_id] = ShapeEntry(shape_id=shape_id, mesh_path=mesh_path, label_path=label_path)
+        return [entries[key] for key in sorted(entries)]
+
+
+def _find_label_file(mesh_path: Path) -> Path | None:
+    for suffix in (".seg", ".json"):
+        candidate = mesh_path.with_suffix(suffix)
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _require_mapping(value: Any, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise CatalogError(f"{where}: expected a mapping, got {type(value).__name__}")
+    return value
+
+
+def _check_keys(mapping: dict, allowed: set[str], where: str) -> None:
+    unknown = sorted(set(map(str, mapping)) - allowed)
+    if unknown:
+        raise CatalogError(f"{where}: unknown key(s) {unknown}; valid keys are {sorted(allowed)}")
+
+
+def _inside(path: Path, root: Path, where: str) -> Path:
+    resolved = path.resolve()
+    if not resolved.is_relative_to(root):
+        raise CatalogError(f"{where}: path {path} escapes the data root {root}")
+    return resolved
+
+
+def _procedural_label_names(family: str) -> tuple[str, ...]:
+    # Imported lazily: the generator pulls in the geometry stack, which reading a catalog does not need.
+    from pipeline.shapes.procedural import LABEL_NAMES
+
+    if family not in LABEL_NAMES:
+        raise CatalogError(f"unknown procedural family {family!r}; valid families are {sorted(LABEL_NAMES)}")
+    return tuple(LABEL_NAMES[family])
+
+
+def _parse_source(raw: Any, where: str, data_root: Path) -> dict[str, Any]:
+    source = dict(_require_mapping(raw, f"{where}.source"))
+    kind = source.get("kind")
+    if kind not in SOURCE_KINDS:
+        raise CatalogError(f"{where}.source.kind: {kind!r} is not one of {list(SOURCE_KINDS)}")
+    _check_keys(source, _SOURCE_KEYS[kind], f"{where}.source")
+    if kind == "procedural":
+        family = source.get("family")
+        if not isinstance(family, str):
+            raise CatalogError(f"{where}.source.family: a family name is required")
+        for key, default, minimum in (("count", None, 1), ("seed", 0, 0)):
+            value = source.get(key, default)
+            if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+                raise CatalogError(f"{where}.source.{key}: expected an integer >= {minimum}, got {value!r}")
+            source[key] = value
+        return source
+    if not isinstance(source.get("path"), str):
+        raise CatalogError(f"{where}.source.path: a folder path (relative to the data root) is required")
+    source["path"] = _inside(data_root / source["path"], data_root, f"{where}.source.path")
+    source.setdefault("glob", "**/*")
+    if not isinstance(source["glob"], str) or ".." in Path(source["glob"]).parts:
+        raise CatalogError(f"{where}.source.glob: expected a glob inside the folder, got {source['glob']!r}")
+    source.setdefault("labels", "auto")
+    if source["labels"] not in LABEL_MODES:
+        raise CatalogError(f"{where}.source.labels: {source['labels']!r} is not one of {list(LABEL_MODES)}")
+    return source
+
+
+def load_catalog_file(catalog_file: str | Path) -> dict[str, Catalog]:
+    """Parse and validate a whole catalog file. Returns {name: Catalog}."""
+    catalog_file = Path(catalog_file)
+    try:
+        document = yaml.safe_load(catalog_file.read_text())
+    except FileNotFoundError as exc:
+        raise CatalogError(f"catalog file {catalog_file} does not exist") from exc
+    except (OSError, yaml.YAMLError) as exc:
+        raise CatalogError(f"catalog file {catalog_file} cannot be read: {exc}") from exc
+    document = _require_mapping(document, str(catalog_file))
+    _check_keys(document, _TOP_KEYS, str(catalog_file))
+
+    data_root = (catalog_file.parent / str(document.get("data_root", "data"))).resolve()
+    layout = dict(DEFAULT_LAYOUT)
+    custom_layout = _require_mapping(document.get("layout", {}), f"{catalog_file}: layout")
+    _check_keys(custom_layout, set(DEFAULT_LAYOUT), f"{catalog_file}: layout")
+    layout.update({key: str(value) for key, value in custom_layout.items()})
+
+    entries = _require_mapping(document.get("catalogs"), f"{catalog_file}: catalogs")
+    if not entries:
+        raise CatalogError(f"{catalog_file}: no catalogs defined")
+    catalogs = {}
+    for name, raw_entry in entries.items():
+        where = f"{catalog_file}: catalog {name!r}"
+        if not isinstance(name, str) or _SAFE_ID.search(name):
+            raise CatalogError(f"{where}: a name may hold only letters, digits, '_', '.' and '-'")
+        entry = _require_mapping(raw_entry, where)
+        _check_keys(entry, _ENTRY_KEYS, where)
+        if "source" not in entry:
+            raise CatalogError(f"{where}: a 'source' is required")
+        source = _parse_source(entry["source"], where, data_root)
+        if source["kind"] == "procedural":
+            default_names = _procedural_label_names(source["family"])
+        else:
+            default_names = ()
+        label_names = entry.get("label_names", list(default_names))
+        if not isinstance(label_names, list) or not all(isinstance(n, str) for n in label_names):
+            raise CatalogError(f"{where}.label_names: expected a list of names")
+        if len(set(label_names)) != len(label_names):
+            raise CatalogError(f"{where}.label_names: names repeat: {label_names}")
+        stage_options = {}
+        for stage in STAGE_SECTIONS:
+            stage_options[stage] = dict(_require_mapping(entry.get(stage, {}) or {}, f"{where}.{stage}"))
+        paths = {
+            key: _inside(data_root / pattern.format(catalog=name), data_root, f"{where} (layout {key})")
+            for key, pattern in layout.items()
+        }
+        catalogs[name] = Catalog(
+            name=name,
+            source=source,
+            label_names=tuple(label_names),
+            paths=paths,
+            stage_options=stage_options,
+            description=str(entry.get("description", "")),
+        )
+    return catalogs
+
+
+def load_catalog(catalog_file: str | Path, name: str) -> Catalog:
+    """The catalog called `name`; CatalogError listing the defined names if there is none."""
+    catalogs = load_catalog_file(catalog_file)
+    if name not in catalogs:
+        raise CatalogError(f"{catalog_file}: no catalog named {name!r}; defined: {sorted(catalogs)}")
+    return catalogs[name]

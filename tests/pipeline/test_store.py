@@ -1,0 +1,91 @@
+"""The Zarr store: records land whole, keys survive, failures are kept, one run at a time."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pipeline import store
+from pipeline.errors import StoreError
+
+
+@pytest.fixture
+def store_path(tmp_path):
+    path = tmp_path / "s.zarr"
+    store.init_store(path)
+    return path
+
+
+def test_record_round_trip_and_overwrite(store_path):
+    points = np.random.default_rng(0).normal(size=(100, 3)).astype(np.float32)
+    store.write_record(store_path, "shapes", "a", {"points": points, "empty": np.zeros((0, 3))},
+                       {"key": "k1", "nested": {"x": [1, 2]}})
+    arrays, attrs = store.read_record(store_path, "shapes", "a")
+    np.testing.assert_array_equal(arrays["points"], points)
+    assert arrays["empty"].shape == (0, 3)
+    assert attrs == {"key": "k1", "nested": {"x": [1, 2]}}
+    store.write_record(store_path, "shapes", "a", {"points": points[:10]}, {"key": "k2"})
+    arrays, attrs = store.read_record(store_path, "shapes", "a")
+    assert arrays["points"].shape == (10, 3) and list(arrays) == ["points"] and attrs["key"] == "k2"
+    assert store.list_records(store_path, "shapes") == {"a": {"key": "k2"}}
+
+
+def test_half_written_records_are_invisible_and_cleaned(store_path):
+    store.write_record(store_path, "shapes", "a", {"x": np.ones(3)}, {"key": "k"})
+    # What a task killed mid-write leaves: a temporary group, and a folder without metadata.
+    (store_path / "shapes" / ".tmp-b-1234").mkdir()
+    (store_path / "shapes" / "c").mkdir()
+    assert set(store.list_records(store_path, "shapes")) == {"a"}
+    assert store.clean_temporaries(store_path) == 1
+    with pytest.raises(StoreError, match="no record shapes/zz"):
+        store.read_record(store_path, "shapes", "zz")
+
+
+def test_attrs_must_be_json(store_path):
+    with pytest.raises(TypeError):
+        store.write_record(store_path, "shapes", "a", {}, {"bad": object()})
+    assert store.list_records(store_path, "shapes") == {}
+
+
+def test_failures_are_recorded_per_stage(store_path):
+    store.write_failure(store_path, "preprocess", "a", "/x/a.obj", "empty mesh", "k")
+    store.write_failure(store_path, "train", "b", "b", "diverged", "k")
+    (failure,) = store.list_failures(store_path, "preprocess")
+    assert failure["source"] == "/x/a.obj" and failure["reason"] == "empty mesh"
+    assert len(store.list_failures(store_path)) == 2
+
+
+def test_manifest_in_root_attrs(store_path):
+    store.write_manifest(store_path, "preprocess", {"ready": ["a"]})
+    store.write_manifest(store_path, "train", {"checkpoint": "c"})
+    assert store.read_manifest(store_path, "preprocess") == {"ready": ["a"]}
+    assert store.read_manifest(store_path, "absent") == {}
+
+
+def test_missing_store_is_a_clear_error(tmp_path):
+    with pytest.raises(StoreError, match="run the preprocess stage first"):
+        store.read_root_attrs(tmp_path / "nothing.zarr")
+
+
+def test_lock_refuses_a_second_live_run_and_takes_over_a_dead_one(store_path):
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        lock_file = store_path.with_name(store_path.name + ".lock")
+        import socket
+
+        lock_file.write_text(json.dumps({"pid": holder.pid, "host": socket.gethostname(), "owner": "other"}))
+        with pytest.raises(StoreError, match=f"another run holds this store .*pid {holder.pid}"):
+            with store.StoreLock(store_path):
+                pass
+    finally:
+        holder.kill()
+        holder.wait()
+    with store.StoreLock(store_path) as lock:  # the holder is dead: its lock is stale
+        assert json.loads(lock.path.read_text())["pid"] == os.getpid()
+        with store.StoreLock(store_path):  # nested use inside the same run is allowed
+            pass
+        assert lock.path.exists()
+    assert not lock.path.exists()
