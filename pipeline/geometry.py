@@ -1,0 +1,727 @@
+"""Pure mesh geometry: validation, repair to watertight, normalisation, simplification, sampling.
+
+Every function takes plain arrays (vertices (V, 3) float64, faces (F, 3) int64, optional per-face
+labels (F,) int32 with -1 = unlabelled) and returns the same kind of arrays; nothing here reads
+files or knows about stores, Prefect or Dask. Functions that can fail on bad input take a
+``source`` string (the file or shape id) and raise ``InvalidMeshError(source, reason)``.
+
+Conventions: the inside test is the generalised winding number (libigl's fast approximation,
+robust on meshes that are only nearly closed), inside = winding number > 0.5; the unit cube is
+the Occupancy Networks one (bounding box centred at the origin, longest side 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import igl
+import manifold3d
+import numpy as np
+from scipy import sparse
+from scipy.sparse import csgraph
+
+from pipeline.errors import InvalidMeshError
+
+__all__ = [
+    "MeshTopology",
+    "WatertightResult",
+    "SimplifyResult",
+    "SurfaceSamples",
+    "OccupancySamples",
+    "mesh_topology",
+    "is_watertight_manifold",
+    "face_areas",
+    "face_normals",
+    "mesh_volume",
+    "clean_mesh",
+    "orient_outward",
+    "make_watertight",
+    "normalise_to_unit_cube",
+    "simplify_mesh",
+    "winding_number",
+    "inside_mesh",
+    "closest_faces",
+    "transfer_face_labels",
+    "sample_surface",
+    "sample_occupancy",
+]
+
+# Relative to the bounding-box diagonal: vertices closer than this are one vertex, faces with
+# an area below (this * diagonal)^2 are degenerate.
+MERGE_TOLERANCE = 1e-7
+
+
+# --------------------------------------------------------------------------------------------
+# Basic measures
+# --------------------------------------------------------------------------------------------
+
+
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area of each triangle, (F,), in squared input units."""
+    tri = vertices[faces]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit normal of each triangle (right-hand rule on the vertex order), (F, 3).
+
+    Zero-area triangles get a zero vector rather than NaN.
+    """
+    tri = vertices[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+
+def mesh_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Signed enclosed volume (divergence theorem); positive for a closed, outward-facing mesh."""
+    tri = vertices[faces]
+    # Centre first so that the result does not lose precision far from the origin.
+    tri = tri - vertices.mean(axis=0)
+    return float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Topology
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MeshTopology:
+    """Combinatorial facts about a triangle mesh."""
+
+    n_vertices: int  # referenced vertices
+    n_edges: int  # distinct undirected edges
+    n_faces: int
+    watertight: bool  # every undirected edge has exactly two faces
+    winding_consistent: bool  # watertight and the two faces of every edge traverse it oppositely
+    manifold_vertices: bool  # watertight and every vertex has a single fan of faces (no bow ties)
+    n_components: int  # connected through shared edges
+    euler: int  # V - E + F
+    genus: int | None  # total genus sum over components, for closed manifold meshes only
+
+    @property
+    def closed_manifold(self) -> bool:
+        """Watertight, consistently wound, manifold at every vertex."""
+        return self.watertight and self.winding_consistent and self.manifold_vertices
+
+
+def mesh_topology(faces: np.ndarray) -> MeshTopology:
+    """Topology of a triangle mesh given its faces (F, 3); unreferenced vertices are ignored."""
+    faces = np.asarray(faces, dtype=np.int64)
+    n_faces = len(faces)
+    if n_faces == 0:
+        return MeshTopology(0, 0, 0, False, False, False, 0, 0, None)
+    used = np.unique(faces)
+    # Half-edge h = 3 f + k goes from faces[f, k] to faces[f, (k + 1) % 3].
+    start = faces.reshape(-1)
+    end = faces[:, [1, 2, 0]].reshape(-1)
+    lo, hi = np.minimum(start, end), np.maximum(start, end)
+    key = lo * (int(used.max()) + 1) + hi
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    uniq, first, counts = np.unique(skey, return_index=True, return_counts=True)
+    n_edges = len(uniq)
+    watertight = bool(np.all(counts == 2))
+    euler = len(used) - n_edges + n_faces
+
+    winding_consistent = False
+    manifold_vertices = False
+    if watertight:
+        h1, h2 = order[first], order[first + 1]
+        # Opposite traversal of a shared edge = consistent orientation.
+        winding_consistent = bool(np.all(start[h1] == end[h2]))
+        face_graph = sparse.coo_matrix(
+            (np.ones(len(h1)), (h1 // 3, h2 // 3)), shape=(n_faces, n_faces)
+        )
+        n_components = csgraph.connected_components(face_graph, directed=False)[0]
+        # Corners c = 3 f + k (face f at vertex faces[f, k]). Across each edge, join the corners of
+        # the two faces that sit at the same vertex: a vertex is manifold iff its corners form one
+        # connected fan.
+        s1, e1 = h1, (h1 // 3) * 3 + (h1 % 3 + 1) % 3
+        s2, e2 = h2, (h2 // 3) * 3 + (h2 % 3 + 1) % 3
+        same = start[s1] == start[s2]
+        a = np.concatenate([s1, e1])
+        b = np.concatenate([np.where(same, s2, e2), np.where(same, e2, s2)])
+        corner_graph = sparse.coo_matrix((np.ones(len(a)), (a, b)), shape=(3 * n_faces, 3 * n_faces))
+        _, comp = csgraph.connected_components(corner_graph, directed=False)
+        fans = np.unique(np.stack([start, comp], axis=1), axis=0)
+        manifold_vertices = len(fans) == len(used)
+    else:
+        # Components through shared edges, counting every pair of faces on an edge.
+        sfaces = order // 3
+        same_edge = skey[1:] == skey[:-1]
+        rows, cols = sfaces[1:][same_edge], sfaces[:-1][same_edge]
+        face_graph = sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_faces, n_faces))
+        n_components = csgraph.connected_components(face_graph, directed=False)[0]
+
+    genus = None
+    if watertight and manifold_vertices:
+        genus = int((2 * n_components - euler) // 2)
+    return MeshTopology(
+        n_vertices=len(used),
+        n_edges=n_edges,
+        n_faces=n_faces,
+        watertight=watertight,
+        winding_consistent=winding_consistent,
+        manifold_vertices=manifold_vertices,
+        n_components=int(n_components),
+        euler=int(euler),
+        genus=genus,
+    )
+
+
+def is_watertight_manifold(faces: np.ndarray) -> bool:
+    """True for a closed, consistently wound, vertex-manifold triangle mesh."""
+    return mesh_topology(faces).closed_manifold
+
+
+def _face_components(faces: np.ndarray) -> np.ndarray:
+    """Component id per face, faces joined through shared vertices, (F,)."""
+    n_faces = len(faces)
+    n_vertices = int(faces.max()) + 1
+    rows = np.repeat(np.arange(n_faces), 3)
+    incidence = sparse.coo_matrix(
+        (np.ones(3 * n_faces), (rows, faces.reshape(-1))), shape=(n_faces, n_vertices)
+    ).tocsr()
+    return csgraph.connected_components(incidence @ incidence.T, directed=False)[1]
+
+
+# --------------------------------------------------------------------------------------------
+# Validation and cleaning
+# --------------------------------------------------------------------------------------------
+
+
+def _as_arrays(vertices, faces, face_labels, source):
+    v = np.asarray(vertices)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        raise InvalidMeshError(source, f"no usable vertices (vertex array of shape {v.shape})")
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise InvalidMeshError(source, f"no triangles (face array of shape {f.shape})")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise InvalidMeshError(source, f"face indices are not integers (dtype {f.dtype})")
+    v = v.astype(np.float64, copy=False)
+    f = f.astype(np.int64, copy=False)
+    if face_labels is None:
+        labels = np.full(len(f), -1, dtype=np.int32)
+    else:
+        labels = np.asarray(face_labels)
+        if labels.shape != (len(f),):
+            raise InvalidMeshError(source, f"{labels.shape} face labels for {len(f)} faces")
+        labels = labels.astype(np.int32, copy=False)
+    return v, f, labels
+
+
+def clean_mesh(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    face_labels: np.ndarray | None = None,
+    source: str = "mesh",
+    merge_tolerance: float = MERGE_TOLERANCE,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """Validate a triangle mesh and remove what no later step can use.
+
+    Checks: non-empty, finite coordinates, face indices in range (each failure raises
+    InvalidMeshError naming ``source``). Then merges vertices closer than ``merge_tolerance`` times
+    the bounding-box diagonal, drops faces that are degenerate (repeated vertex, zero area) or
+    duplicate (same vertex set; the first is kept), and drops unreferenced vertices. Labels follow
+    every face filter.
+
+    Returns (vertices (V', 3) float64, faces (F', 3) int64, labels (F',) int32, stats dict).
+    """
+    v, f, labels = _as_arrays(vertices, faces, face_labels, source)
+    bad = ~np.isfinite(v).all(axis=1)
+    if bad.any():
+        raise InvalidMeshError(
+            source, f"{int(bad.sum())} vertices have non-finite coordinates (first: vertex {int(np.argmax(bad))})"
+        )
+    if f.min() < 0 or f.max() >= len(v):
+        worst = int(f.min()) if f.min() < 0 else int(f.max())
+        raise InvalidMeshError(source, f"face index {worst} out of range for {len(v)} vertices")
+    stats = {"input_vertices": len(v), "input_faces": len(f)}
+
+    lo, hi = v[f.reshape(-1)].min(axis=0), v[f.reshape(-1)].max(axis=0)
+    diag = float(np.linalg.norm(hi - lo))
+    if diag == 0.0:
+        raise InvalidMeshError(source, "all vertices coincide (zero-size mesh)")
+
+    # Merge close vertices on a grid of the tolerance's size.
+    q = np.round((v - lo) / (merge_tolerance * diag)).astype(np.int64)
+    _, first, inverse = np.unique(q, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    v = v[first]
+    f = inverse[f]
+    stats["merged_vertices"] = stats["input_vertices"] - len(v)
+
+    keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
+    keep &= face_areas(v, f) > (merge_tolerance * diag) ** 2
+    stats["degenerate_faces"] = int((~keep).sum())
+    f, labels = f[keep], labels[keep]
+
+    _, first_face = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    first_face = np.sort(first_face)
+    stats["duplicate_faces"] = len(f) - len(first_face)
+    f, labels = f[first_face], labels[first_face]
+    if len(f) == 0:
+        raise InvalidMeshError(source, "no non-degenerate triangles")
+
+    used = np.unique(f)
+    remap = np.full(len(v), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    stats["unreferenced_vertices"] = len(v) - len(used)
+    v, f = v[used], remap[f]
+    stats["vertices"] = len(v)
+    stats["faces"] = len(f)
+    return v, f, labels, stats
+
+
+# --------------------------------------------------------------------------------------------
+# Inside test, closest faces, label transfer
+# --------------------------------------------------------------------------------------------
+
+
+def winding_number(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Generalised winding number of the mesh at each point, (P,) float64.
+
+    ~1 inside a closed outward-facing mesh, ~0 outside, ~0.5 on the surface and across holes.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(points) == 0:
+        return np.zeros(0)
+    return igl.fast_winding_number(
+        np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64), points
+    )
+
+
+def inside_mesh(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Inside test (winding number > 0.5) for each point, (P,) bool."""
+    return winding_number(vertices, faces, points) > 0.5
+
+
+def closest_faces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact distance from each point to the mesh and the index of the closest face.
+
+    Returns (distances (P,) float64, face indices (P,) int64).
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(points) == 0:
+        return np.zeros(0), np.zeros(0, dtype=np.int64)
+    sq, idx, _ = igl.point_mesh_squared_distance(
+        points, np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64)
+    )
+    return np.sqrt(np.maximum(sq, 0.0)), np.asarray(idx, dtype=np.int64)
+
+
+# Barycentric points inside a face that vote for its label: the centroid (counted twice, so it
+# breaks ties) and one point towards each corner.
+_VOTE_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
+_VOTE_WEIGHT = np.array([2.0, 1.0, 1.0, 1.0])
+
+
+def transfer_face_labels(
+    src_vertices: np.ndarray,
+    src_faces: np.ndarray,
+    src_labels: np.ndarray,
+    dst_vertices: np.ndarray,
+    dst_faces: np.ndarray,
+) -> np.ndarray:
+    """Label each face of a new mesh by the labels of the nearest faces of an old one.
+
+    Four points of each new face (centroid and three towards its corners) look up the exact
+    closest old face; the label with most votes wins (the centroid breaks ties). Works for any
+    pair of meshes describing the same surface: repaired, remeshed or simplified. Returns (F_dst,) int32.
+    """
+    src_labels = np.asarray(src_labels, dtype=np.int32)
+    if len(dst_faces) == 0:
+        return np.zeros(0, dtype=np.int32)
+    uniq = np.unique(src_labels)
+    if len(uniq) == 1:
+        return np.full(len(dst_faces), uniq[0], dtype=np.int32)
+    tri = np.asarray(dst_vertices, dtype=np.float64)[dst_faces]
+    pts = np.einsum("kj,fjd->fkd", _VOTE_BARY, tri).reshape(-1, 3)
+    _, idx = closest_faces(src_vertices, src_faces, pts)
+    votes_label = np.searchsorted(uniq, src_labels[idx]).reshape(len(dst_faces), len(_VOTE_BARY))
+    tally = np.zeros((len(dst_faces), len(uniq)))
+    np.add.at(tally, (np.arange(len(dst_faces))[:, None], votes_label), _VOTE_WEIGHT[None, :])
+    return uniq[np.argmax(tally, axis=1)].astype(np.int32)
+
+
+# --------------------------------------------------------------------------------------------
+# Watertight repair
+# --------------------------------------------------------------------------------------------
+
+
+def orient_outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """Flip inward-facing closed components of a consistently wound closed mesh.
+
+    A component with negative volume is flipped unless it lies inside another component (a
+    cavity, which must face inwards). Returns (faces (F, 3), number of components flipped).
+    """
+    comp = _face_components(faces)
+    n_comp = comp.max() + 1
+    faces = faces.copy()
+    if n_comp == 1:
+        if mesh_volume(vertices, faces) < 0:
+            return faces[:, ::-1].copy(), 1
+        return faces, 0
+    vols = np.array([mesh_volume(vertices, faces[comp == c]) for c in range(n_comp)])
+    flipped = 0
+    for c in np.flatnonzero(vols < 0):
+        others = faces[comp != c]
+        probe = vertices[faces[comp == c][0, 0]][None]
+        # |w| rather than w: the other components may themselves still face inwards.
+        if abs(winding_number(vertices, others, probe)[0]) > 0.5:
+            continue
+        faces[comp == c] = faces[comp == c][:, ::-1]
+        flipped += 1
+    return faces, flipped
+
+
+@dataclass
+class WatertightResult:
+    """A closed, consistently wound, vertex-manifold mesh and how it was obtained."""
+
+    vertices: np.ndarray  # (V, 3) float64
+    faces: np.ndarray  # (F, 3) int64
+    face_labels: np.ndarray  # (F,) int32
+    method: str  # "none" | "union" | "pymeshlab" | "winding_remesh"
+    stats: dict = field(default_factory=dict)
+
+
+def _pymeshlab_repair(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces.astype(np.int32)))
+    ms.meshing_remove_duplicate_vertices()
+    ms.meshing_remove_duplicate_faces()
+    ms.meshing_remove_null_faces()
+    ms.meshing_repair_non_manifold_edges(method="Remove Faces")
+    ms.meshing_repair_non_manifold_vertices()
+    ms.meshing_remove_unreferenced_vertices()
+    # Every hole, whatever its size: large holes are closed by a flat-ish fill, which beats a remesh.
+    ms.meshing_close_holes(maxholesize=max(30, 3 * len(faces)), selfintersection=False)
+    ms.meshing_repair_non_manifold_edges(method="Remove Faces")
+    ms.meshing_repair_non_manifold_vertices()
+    ms.meshing_re_orient_faces_coherently()
+    m = ms.current_mesh()
+    return np.asarray(m.vertex_matrix(), dtype=np.float64), np.asarray(m.face_matrix(), dtype=np.int64)
+
+
+def _winding_remesh(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Iso-surface w = 0.5 of the generalised winding number, extracted by manifold3d's level set.
+
+    The winding number fills holes and ignores flipped or duplicated faces, and manifold3d's
+    marching tetrahedra always return a closed 2-manifold. Detail below one grid cell is lost.
+    """
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    h = float((hi - lo).max()) / resolution
+    lo_g = lo - 2 * h
+    n = np.ceil((hi + 2 * h - lo_g) / h).astype(np.int64) + 1
+    axes = [lo_g[i] + h * np.arange(n[i]) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    w = (winding_number(vertices, faces, grid) - 0.5).reshape(tuple(n))
+    # manifold3d calls back once per lattice point: trilinear interpolation of the grid in plain
+    # Python on nested lists is the fastest callback (~2 us per call).
+    wl = w.tolist()
+    lx, ly, lz = lo_g.tolist()
+    inv = 1.0 / h
+    nx, ny, nz = (n - 1).tolist()
+
+    def field_at(x: float, y: float, z: float) -> float:
+        fx, fy, fz = (x - lx) * inv, (y - ly) * inv, (z - lz) * inv
+        i, j, k = int(fx), int(fy), int(fz)
+        if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
+            return -0.5
+        dx, dy, dz = fx - i, fy - j, fz - k
+        a, b = wl[i], wl[i + 1]
+        a0, a1, b0, b1 = a[j], a[j + 1], b[j], b[j + 1]
+        c00 = a0[k] + (a0[k + 1] - a0[k]) * dz
+        c01 = a1[k] + (a1[k + 1] - a1[k]) * dz
+        c10 = b0[k] + (b0[k + 1] - b0[k]) * dz
+        c11 = b1[k] + (b1[k + 1] - b1[k]) * dz
+        c0 = c00 + (c01 - c00) * dy
+        c1 = c10 + (c11 - c10) * dy
+        return c0 + (c1 - c0) * dx
+
+    bounds = list(lo_g + h) + list(lo_g + h * (n - 2))
+    solid = manifold3d.Manifold.level_set(field_at, bounds, h)
+    mesh = solid.to_mesh()
+    return np.asarray(mesh.vert_properties[:, :3], dtype=np.float64), np.asarray(mesh.tri_verts, dtype=np.int64)
+
+
+def _union_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Boolean union of overlapping closed components (ShapeNet-style models built from
+    interpenetrating parts), removing the internal surfaces. None when there is nothing to union
+    or manifold3d refuses the input."""
+    comp = _face_components(faces)
+    n_comp = int(comp.max()) + 1
+    if n_comp < 2 or n_comp > 5000:
+        return None
+    solids, total = [], 0.0
+    for c in range(n_comp):
+        fc = faces[comp == c]
+        used = np.unique(fc)
+        remap = np.zeros(len(vertices), dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        vol = mesh_volume(vertices, fc)
+        if vol <= 0:  # a cavity: a union would fill it
+            return None
+        total += vol
+        mesh = manifold3d.Mesh(
+            vert_properties=np.ascontiguousarray(vertices[used], dtype=np.float32),
+            tri_verts=np.ascontiguousarray(remap[fc], dtype=np.uint32),
+        )
+        solid = manifold3d.Manifold(mesh)
+        if solid.status() != manifold3d.Error.NoError:
+            return None
+        solids.append(solid)
+    union = manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add)
+    if union.status() != manifold3d.Error.NoError or union.is_empty():
+        return None
+    # Disjoint parts: keep the input exactly (manifold3d works in float32).
+    if union.volume() > total * (1 - 1e-4):
+        return None
+    out = union.to_mesh()
+    return np.asarray(out.vert_properties[:, :3], dtype=np.float64), np.asarray(out.tri_verts, dtype=np.int64)
+
+
+def _finish(v, f, source, what):
+    """Clean, check closed-manifold and orient; None when the candidate is not usable."""
+    try:
+        v, f, _, _ = clean_mesh(v, f, None, source)
+    except InvalidMeshError:
+        return None
+    if not mesh_topology(f).closed_manifold:
+        return None
+    f, _ = orient_outward(v, f)
+    if mesh_volume(v, f) <= 0:
+        return None
+    return v, f
+
+
+def make_watertight(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    face_labels: np.ndarray | None = None,
+    source: str = "mesh",
+    remesh_resolution: int = 96,
+    union_overlaps: bool = True,
+) -> WatertightResult:
+    """Turn a cleaned mesh into a closed, consistently wound, outward-facing 2-manifold.
+
+    Ladder: (1) already closed and manifold: kept (inward components flipped; overlapping closed
+    parts unioned with manifold3d when ``union_overlaps``); (2) pymeshlab repair (non-manifold
+    edges/vertices, every hole closed, coherent orientation); (3) winding-number remesh at
+    ``remesh_resolution`` cells along the longest side. Labels go to new faces from the nearest
+    old faces. Raises InvalidMeshError when no step gives a closed mesh with positive volume.
+    """
+    v, f, labels = _as_arrays(vertices, faces, face_labels, source)
+    topo = mesh_topology(f)
+    stats = {"input_topology": _topo_dict(topo)}
+    candidate, method = None, None
+    if topo.closed_manifold:
+        f2, flipped = orient_outward(v, f)
+        stats["flipped_components"] = flipped
+        if mesh_volume(v, f2) > 0:
+            candidate, method = (v, f2), "none"
+            if union_overlaps and topo.n_components > 1:
+                unioned = _union_components(v, f2)
+                if unioned is not None:
+                    done = _finish(*unioned, source, "union")
+                    if done is not None:
+                        candidate, method = done, "union"
+    if candidate is None:
+        try:
+            candidate = _finish(*_pymeshlab_repair(v, f), source, "pymeshlab")
+        except Exception as exc:  # pymeshlab raises its own untyped errors on odd input
+            stats["pymeshlab_error"] = f"{type(exc).__name__}: {exc}"
+            candidate = None
+        method = "pymeshlab"
+    if candidate is None:
+        method = "winding_remesh"
+        remeshed = _winding_remesh(v, f, remesh_resolution)
+        if len(remeshed[1]) == 0:
+            raise InvalidMeshError(
+                source,
+                "cannot be made watertight: repair failed and the winding-number remesh is empty "
+                "(an open surface that encloses no volume?)",
+            )
+        candidate = _finish(*remeshed, source, method)
+        if candidate is None:
+            raise InvalidMeshError(source, "cannot be made watertight: repair and winding-number remesh both failed")
+    nv, nf = candidate
+    if method == "none":
+        new_labels = labels
+    else:
+        new_labels = transfer_face_labels(v, f, labels, nv, nf)
+    stats["method"] = method
+    stats["faces"] = len(nf)
+    return WatertightResult(nv, nf, new_labels, method, stats)
+
+
+def _topo_dict(t: MeshTopology) -> dict:
+    return {
+        "watertight": t.watertight,
+        "winding_consistent": t.winding_consistent,
+        "manifold_vertices": t.manifold_vertices,
+        "components": t.n_components,
+        "genus": t.genus,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Normalisation
+# --------------------------------------------------------------------------------------------
+
+
+def normalise_to_unit_cube(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Centre the bounding box at the origin and scale its longest side to 1 (OccNet convention).
+
+    Returns (normalised vertices (V, 3) float64, center (3,) float64, scale) with
+    ``normalised = (vertices - center) * scale``; invert with ``vertices = normalised / scale + center``.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    extent = float((hi - lo).max())
+    if not extent > 0:
+        raise ValueError("cannot normalise a mesh of zero extent")
+    center = (lo + hi) / 2.0
+    scale = 1.0 / extent
+    return (v - center) * scale, center, scale
+
+
+# --------------------------------------------------------------------------------------------
+# Simplification
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class SimplifyResult:
+    """A simplified closed mesh (or the input, when simplifying would break it)."""
+
+    vertices: np.ndarray  # (V, 3) float64
+    faces: np.ndarray  # (F, 3) int64
+    face_labels: np.ndarray  # (F,) int32
+    stats: dict = field(default_factory=dict)
+
+
+def simplify_mesh(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    face_labels: np.ndarray | None,
+    target_faces: int,
+    source: str = "mesh",
+    max_volume_change: float = 0.1,
+) -> SimplifyResult:
+    """Quadric decimation (fast-simplification) of a closed mesh to about ``target_faces`` faces.
+
+    The result must stay closed, consistently wound and manifold with a volume within
+    ``max_volume_change`` (relative) of the input; otherwise milder targets (2x, 4x) are tried,
+    and in the end the input is kept unsimplified (``stats["simplified"]`` is False and
+    ``stats["reason"]`` says why). Labels go to the new faces from the nearest input faces.
+    """
+    import fast_simplification
+
+    v, f, labels = _as_arrays(vertices, faces, face_labels, source)
+    stats: dict = {"input_faces": len(f), "target_faces": int(target_faces), "attempts": []}
+    if len(f) <= target_faces:
+        stats.update(simplified=False, reason="already within the face budget", faces=len(f))
+        return SimplifyResult(v, f, labels, stats)
+    vol0 = mesh_volume(v, f)
+    genus0 = mesh_topology(f).genus
+    target = int(target_faces)
+    while target < len(f):
+        pv, pf = fast_simplification.simplify(v, f.astype(np.int32), target_count=target)
+        attempt = {"target": target, "faces": len(pf)}
+        stats["attempts"].append(attempt)
+        done = _finish(np.asarray(pv, dtype=np.float64), np.asarray(pf, dtype=np.int64), source, "simplify")
+        if done is None:
+            attempt["rejected"] = "not closed and manifold"
+        else:
+            nv, nf = done
+            change = abs(mesh_volume(nv, nf) - vol0) / vol0
+            attempt["volume_change"] = round(float(change), 5)
+            if change > max_volume_change:
+                attempt["rejected"] = "volume changed too much"
+            else:
+                t = mesh_topology(nf)
+                stats.update(simplified=True, faces=len(nf), genus_before=genus0, genus_after=t.genus)
+                return SimplifyResult(nv, nf, transfer_face_labels(v, f, labels, nv, nf), stats)
+        target *= 2
+    stats.update(simplified=False, reason="every attempt broke the mesh; kept unsimplified", faces=len(f))
+    return SimplifyResult(v, f, labels, stats)
+
+
+# --------------------------------------------------------------------------------------------
+# Sampling
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class SurfaceSamples:
+    points: np.ndarray  # (N, 3) float64, on the surface
+    normals: np.ndarray  # (N, 3) float64, unit normal of the face each point lies on
+    labels: np.ndarray  # (N,) int32, label of that face (-1 when the mesh has none)
+    face_index: np.ndarray  # (N,) int64
+
+
+def sample_surface(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    n: int,
+    rng: np.random.Generator,
+    face_labels: np.ndarray | None = None,
+) -> SurfaceSamples:
+    """Area-weighted uniform points on the surface with their face normals and labels."""
+    v = np.asarray(vertices, dtype=np.float64)
+    areas = face_areas(v, faces)
+    total = areas.sum()
+    if not total > 0:
+        raise ValueError("cannot sample a surface of zero area")
+    cdf = np.cumsum(areas) / total
+    idx = np.minimum(np.searchsorted(cdf, rng.random(n), side="right"), len(faces) - 1)
+    # Uniform barycentric coordinates by reflecting the unit square onto the triangle.
+    u, w = rng.random(n), rng.random(n)
+    flip = u + w > 1
+    u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
+    tri = v[faces[idx]]
+    points = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + w[:, None] * (tri[:, 2] - tri[:, 0])
+    normals = face_normals(v, faces)[idx]
+    if face_labels is None:
+        labels = np.full(n, -1, dtype=np.int32)
+    else:
+        labels = np.asarray(face_labels, dtype=np.int32)[idx]
+    return SurfaceSamples(points, normals, labels, idx.astype(np.int64))
+
+
+@dataclass
+class OccupancySamples:
+    points: np.ndarray  # (N, 3) float64: first n_uniform uniform in the padded cube, then near-surface
+    occupancy: np.ndarray  # (N,) bool, True inside
+    n_uniform: int
+
+
+def sample_occupancy(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    n: int,
+    rng: np.random.Generator,
+    near_surface_fraction: float = 0.5,
+    near_surface_sigma: float = 0.01,
+    padding: float = 0.1,
+) -> OccupancySamples:
+    """Occupancy samples of a closed mesh in normalised coordinates.
+
+    ``n - round(n * near_surface_fraction)`` points uniform in the cube
+    [-0.5 - padding/2, 0.5 + padding/2]^3 come first (use them alone for IoU), then surface points
+    displaced by isotropic Gaussian noise of std ``near_surface_sigma``. Inside = winding number > 0.5.
+    """
+    n_near = int(round(n * near_surface_fraction))
+    n_uniform = n - n_near
+    half = 0.5 + padding / 2.0
+    uniform = rng.uniform(-half, half, size=(n_uniform, 3))
+    near = sample_surface(vertices, faces, n_near, rng).points + rng.normal(0.0, near_surface_sigma, (n_near, 3))
+    points = np.concatenate([uniform, near])
+    return OccupancySamples(points, inside_mesh(vertices, faces, points), n_uniform)
