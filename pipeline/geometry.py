@@ -36,6 +36,7 @@ __all__ = [
     "clean_mesh",
     "orient_outward",
     "make_watertight",
+    "WATERTIGHT_METHODS",
     "normalise_to_unit_cube",
     "simplify_mesh",
     "winding_number",
@@ -131,9 +132,7 @@ def mesh_topology(faces: np.ndarray) -> MeshTopology:
         h1, h2 = order[first], order[first + 1]
         # Opposite traversal of a shared edge = consistent orientation.
         winding_consistent = bool(np.all(start[h1] == end[h2]))
-        face_graph = sparse.coo_matrix(
-            (np.ones(len(h1)), (h1 // 3, h2 // 3)), shape=(n_faces, n_faces)
-        )
+        face_graph = sparse.coo_matrix((np.ones(len(h1)), (h1 // 3, h2 // 3)), shape=(n_faces, n_faces))
         n_components = csgraph.connected_components(face_graph, directed=False)[0]
         # Corners c = 3 f + k (face f at vertex faces[f, k]). Across each edge, join the corners of
         # the two faces that sit at the same vertex: a vertex is manifold iff its corners form one
@@ -234,7 +233,8 @@ def clean_mesh(
     bad = ~np.isfinite(v).all(axis=1)
     if bad.any():
         raise InvalidMeshError(
-            source, f"{int(bad.sum())} vertices have non-finite coordinates (first: vertex {int(np.argmax(bad))})"
+            source,
+            f"{int(bad.sum())} vertices have non-finite coordinates (first: vertex {int(np.argmax(bad))})",
         )
     if f.min() < 0 or f.max() >= len(v):
         worst = int(f.min()) if f.min() < 0 else int(f.max())
@@ -299,7 +299,9 @@ def inside_mesh(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> 
     return winding_number(vertices, faces, points) > 0.5
 
 
-def closest_faces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def closest_faces(
+    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Exact distance from each point to the mesh and the index of the closest face.
 
     Returns (distances (P,) float64, face indices (P,) int64).
@@ -315,7 +317,9 @@ def closest_faces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -
 
 # Barycentric points inside a face that vote for its label: the centroid (counted twice, so it
 # breaks ties) and one point towards each corner.
-_VOTE_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
+_VOTE_BARY = np.array(
+    [[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]]
+)
 _VOTE_WEIGHT = np.array([2.0, 1.0, 1.0, 1.0])
 
 
@@ -385,7 +389,7 @@ class WatertightResult:
     vertices: np.ndarray  # (V, 3) float64
     faces: np.ndarray  # (F, 3) int64
     face_labels: np.ndarray  # (F,) int32
-    method: str  # "none" | "union" | "pymeshlab" | "winding_remesh"
+    method: str  # the rung that succeeded: "keep" | "pymeshlab" | "winding_remesh"
     stats: dict = field(default_factory=dict)
 
 
@@ -409,7 +413,9 @@ def _pymeshlab_repair(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     return np.asarray(m.vertex_matrix(), dtype=np.float64), np.asarray(m.face_matrix(), dtype=np.int64)
 
 
-def _winding_remesh(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+def _winding_remesh(
+    vertices: np.ndarray, faces: np.ndarray, resolution: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Iso-surface w = 0.5 of the generalised winding number, extracted by manifold3d's level set.
 
     The winding number fills holes and ignores flipped or duplicated faces, and manifold3d's
@@ -448,7 +454,9 @@ def _winding_remesh(vertices: np.ndarray, faces: np.ndarray, resolution: int) ->
     bounds = list(lo_g + h) + list(lo_g + h * (n - 2))
     solid = manifold3d.Manifold.level_set(field_at, bounds, h)
     mesh = solid.to_mesh()
-    return np.asarray(mesh.vert_properties[:, :3], dtype=np.float64), np.asarray(mesh.tri_verts, dtype=np.int64)
+    return np.asarray(mesh.vert_properties[:, :3], dtype=np.float64), np.asarray(
+        mesh.tri_verts, dtype=np.int64
+    )
 
 
 def _union_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -487,7 +495,7 @@ def _union_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     return np.asarray(out.vert_properties[:, :3], dtype=np.float64), np.asarray(out.tri_verts, dtype=np.int64)
 
 
-def _finish(v, f, source, what):
+def _finish(v, f, source):
     """Clean, check closed-manifold and orient; None when the candidate is not usable."""
     try:
         v, f, _, _ = clean_mesh(v, f, None, source)
@@ -501,6 +509,9 @@ def _finish(v, f, source, what):
     return v, f
 
 
+WATERTIGHT_METHODS = ("keep", "pymeshlab", "winding_remesh")
+
+
 def make_watertight(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -508,55 +519,66 @@ def make_watertight(
     source: str = "mesh",
     remesh_resolution: int = 96,
     union_overlaps: bool = True,
+    methods: tuple[str, ...] = WATERTIGHT_METHODS,
 ) -> WatertightResult:
     """Turn a cleaned mesh into a closed, consistently wound, outward-facing 2-manifold.
 
-    Ladder: (1) already closed and manifold: kept (inward components flipped; overlapping closed
-    parts unioned with manifold3d when ``union_overlaps``); (2) pymeshlab repair (non-manifold
-    edges/vertices, every hole closed, coherent orientation); (3) winding-number remesh at
-    ``remesh_resolution`` cells along the longest side. Labels go to new faces from the nearest
-    old faces. Raises InvalidMeshError when no step gives a closed mesh with positive volume.
+    Ladder (``methods`` selects and orders the rungs): "keep" a mesh that is already closed and
+    manifold (inward components flipped); "pymeshlab" repair (non-manifold edges/vertices, every
+    hole closed, coherent orientation); "winding_remesh": the 0.5 level set of the generalised
+    winding number at ``remesh_resolution`` cells along the longest side. A result with several
+    closed components that overlap is unioned with manifold3d when ``union_overlaps`` (removing the
+    internal faces of interpenetrating parts). Labels go to new faces from the nearest old faces.
+    Raises InvalidMeshError when no rung gives a closed mesh with positive volume.
     """
+    unknown = set(methods) - set(WATERTIGHT_METHODS)
+    if unknown:
+        raise ValueError(f"unknown watertight methods {sorted(unknown)}; valid: {WATERTIGHT_METHODS}")
     v, f, labels = _as_arrays(vertices, faces, face_labels, source)
     topo = mesh_topology(f)
-    stats = {"input_topology": _topo_dict(topo)}
+    stats: dict = {"input_topology": _topo_dict(topo), "tried": []}
     candidate, method = None, None
-    if topo.closed_manifold:
-        f2, flipped = orient_outward(v, f)
-        stats["flipped_components"] = flipped
-        if mesh_volume(v, f2) > 0:
-            candidate, method = (v, f2), "none"
-            if union_overlaps and topo.n_components > 1:
-                unioned = _union_components(v, f2)
-                if unioned is not None:
-                    done = _finish(*unioned, source, "union")
-                    if done is not None:
-                        candidate, method = done, "union"
+    for name in methods:
+        stats["tried"].append(name)
+        if name == "keep":
+            if topo.closed_manifold:
+                f2, flipped = orient_outward(v, f)
+                stats["flipped_components"] = flipped
+                if mesh_volume(v, f2) > 0:
+                    candidate = (v, f2)
+        elif name == "pymeshlab":
+            try:
+                candidate = _finish(*_pymeshlab_repair(v, f), source)
+            except Exception as exc:  # pymeshlab raises its own untyped errors on odd input
+                stats["pymeshlab_error"] = f"{type(exc).__name__}: {exc}"
+        else:
+            remeshed = _winding_remesh(v, f, remesh_resolution)
+            if len(remeshed[1]) == 0:
+                stats["winding_remesh_error"] = "empty level set (an open surface that encloses no volume?)"
+            else:
+                candidate = _finish(*remeshed, source)
+        if candidate is not None:
+            method = name
+            break
     if candidate is None:
-        try:
-            candidate = _finish(*_pymeshlab_repair(v, f), source, "pymeshlab")
-        except Exception as exc:  # pymeshlab raises its own untyped errors on odd input
-            stats["pymeshlab_error"] = f"{type(exc).__name__}: {exc}"
-            candidate = None
-        method = "pymeshlab"
-    if candidate is None:
-        method = "winding_remesh"
-        remeshed = _winding_remesh(v, f, remesh_resolution)
-        if len(remeshed[1]) == 0:
-            raise InvalidMeshError(
-                source,
-                "cannot be made watertight: repair failed and the winding-number remesh is empty "
-                "(an open surface that encloses no volume?)",
-            )
-        candidate = _finish(*remeshed, source, method)
-        if candidate is None:
-            raise InvalidMeshError(source, "cannot be made watertight: repair and winding-number remesh both failed")
-    nv, nf = candidate
-    if method == "none":
-        new_labels = labels
-    else:
-        new_labels = transfer_face_labels(v, f, labels, nv, nf)
+        detail = "; ".join(
+            f"{k}: {stats[k]}" for k in ("pymeshlab_error", "winding_remesh_error") if k in stats
+        )
+        raise InvalidMeshError(
+            source,
+            f"cannot be made watertight (tried {', '.join(methods)})" + (f": {detail}" if detail else ""),
+        )
     stats["method"] = method
+    nv, nf = candidate
+    if union_overlaps and mesh_topology(nf).n_components > 1:
+        unioned = _union_components(nv, nf)
+        if unioned is not None:
+            done = _finish(*unioned, source)
+            if done is not None:
+                nv, nf = done
+                stats["unioned_overlaps"] = True
+    changed = method != "keep" or stats.get("unioned_overlaps", False)
+    new_labels = transfer_face_labels(v, f, labels, nv, nf) if changed else labels
     stats["faces"] = len(nf)
     return WatertightResult(nv, nf, new_labels, method, stats)
 
@@ -636,7 +658,7 @@ def simplify_mesh(
         pv, pf = fast_simplification.simplify(v, f.astype(np.int32), target_count=target)
         attempt = {"target": target, "faces": len(pf)}
         stats["attempts"].append(attempt)
-        done = _finish(np.asarray(pv, dtype=np.float64), np.asarray(pf, dtype=np.int64), source, "simplify")
+        done = _finish(np.asarray(pv, dtype=np.float64), np.asarray(pf, dtype=np.int64), source)
         if done is None:
             attempt["rejected"] = "not closed and manifold"
         else:
@@ -722,6 +744,8 @@ def sample_occupancy(
     n_uniform = n - n_near
     half = 0.5 + padding / 2.0
     uniform = rng.uniform(-half, half, size=(n_uniform, 3))
-    near = sample_surface(vertices, faces, n_near, rng).points + rng.normal(0.0, near_surface_sigma, (n_near, 3))
+    near = sample_surface(vertices, faces, n_near, rng).points + rng.normal(
+        0.0, near_surface_sigma, (n_near, 3)
+    )
     points = np.concatenate([uniform, near])
     return OccupancySamples(points, inside_mesh(vertices, faces, points), n_uniform)

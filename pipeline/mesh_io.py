@@ -73,7 +73,9 @@ def _read_obj(path: Path, text: str) -> tuple[np.ndarray, np.ndarray, np.ndarray
             try:
                 verts.append([float(parts[1]), float(parts[2]), float(parts[3])])
             except ValueError:
-                raise InvalidMeshError(str(path), f"line {lineno}: vertex coordinates are not numbers") from None
+                raise InvalidMeshError(
+                    str(path), f"line {lineno}: vertex coordinates are not numbers"
+                ) from None
         elif line.startswith("f "):
             parts = line.split()[1:]
             try:
@@ -111,7 +113,9 @@ def _read_with_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     try:
         loaded = trimesh.load(src, file_type=path.suffix.lower().lstrip("."), process=False)
     except Exception as exc:  # trimesh raises anything from ValueError to struct.error on bad bytes
-        raise InvalidMeshError(src, f"cannot be read as {path.suffix.lower()}: {type(exc).__name__}: {exc}") from exc
+        raise InvalidMeshError(
+            src, f"cannot be read as {path.suffix.lower()}: {type(exc).__name__}: {exc}"
+        ) from exc
     if isinstance(loaded, trimesh.Trimesh):
         return np.asarray(loaded.vertices, dtype=np.float64), np.asarray(loaded.faces, dtype=np.int64)
     if isinstance(loaded, trimesh.Scene):
@@ -171,24 +175,33 @@ def read_face_labels(
             values = np.asarray([int(ln) for ln in lines], dtype=np.int64)
         except ValueError:
             raise InvalidMeshError(src, "label file has a line that is not an integer") from None
-        n_poly = int(polygon_of_face.max()) + 1 if polygon_of_face is not None and len(polygon_of_face) else None
+        n_poly = (
+            int(polygon_of_face.max()) + 1 if polygon_of_face is not None and len(polygon_of_face) else None
+        )
         if len(values) == n_faces:
             labels = values
         elif n_poly is not None and len(values) == n_poly:
             labels = values[polygon_of_face]
         else:
-            expect = f"{n_faces} triangles" + (f" or {n_poly} polygons" if n_poly not in (None, n_faces) else "")
+            expect = f"{n_faces} triangles" + (
+                f" or {n_poly} polygons" if n_poly not in (None, n_faces) else ""
+            )
             raise InvalidMeshError(src, f"label file has {len(values)} lines but the mesh has {expect}")
         if len(labels) and labels.min() < -1:
-            raise InvalidMeshError(src, f"label id {int(labels.min())} is negative (only -1 = unlabelled allowed)")
+            raise InvalidMeshError(
+                src, f"label id {int(labels.min())} is negative (only -1 = unlabelled allowed)"
+            )
         if label_names is not None and len(labels) and labels.max() >= len(label_names):
             raise InvalidMeshError(
-                src, f"label id {int(labels.max())} has no name ({len(label_names)} label names: {label_names})"
+                src,
+                f"label id {int(labels.max())} has no name ({len(label_names)} label names: {label_names})",
             )
         return labels.astype(np.int32)
     if suffix == ".json":
         if label_names is None:
-            raise InvalidMeshError(src, "a JSON label file needs the catalog's label names to map names to ids")
+            raise InvalidMeshError(
+                src, "a JSON label file needs the catalog's label names to map names to ids"
+            )
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
@@ -199,12 +212,16 @@ def read_face_labels(
         for name, ids in data.items():
             if name not in label_names:
                 raise InvalidMeshError(src, f"unknown label {name!r}; label names: {label_names}")
-            if not isinstance(ids, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
+            if not isinstance(ids, list) or not all(
+                isinstance(i, int) and not isinstance(i, bool) for i in ids
+            ):
                 raise InvalidMeshError(src, f"label {name!r} must map to a list of integer vertex ids")
             arr = np.asarray(ids, dtype=np.int64)
             if len(arr) and (arr.min() < 0 or arr.max() >= n_vertices):
                 bad = int(arr.min()) if arr.min() < 0 else int(arr.max())
-                raise InvalidMeshError(src, f"label {name!r}: vertex id {bad} out of range for {n_vertices} vertices")
+                raise InvalidMeshError(
+                    src, f"label {name!r}: vertex id {bad} out of range for {n_vertices} vertices"
+                )
             lid = label_names.index(name)
             clash = arr[(vertex_labels[arr] != -1) & (vertex_labels[arr] != lid)]
             if len(clash):
@@ -277,7 +294,9 @@ def load_mesh_file(
         raise InvalidMeshError(src, f"mesh is too large ({len(faces)} faces > limit {max_faces})")
     bad = ~np.isfinite(vertices).all(axis=1)
     if bad.any():
-        raise InvalidMeshError(src, f"{int(bad.sum())} vertices have non-finite coordinates (first: {int(np.argmax(bad))})")
+        raise InvalidMeshError(
+            src, f"{int(bad.sum())} vertices have non-finite coordinates (first: {int(np.argmax(bad))})"
+        )
     if faces.min() < 0 or faces.max() >= len(vertices):
         worst = int(faces.min()) if faces.min() < 0 else int(faces.max())
         raise InvalidMeshError(src, f"face index {worst} out of range for {len(vertices)} vertices")
