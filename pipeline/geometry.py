@@ -495,14 +495,33 @@ def _union_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     return np.asarray(out.vert_properties[:, :3], dtype=np.float64), np.asarray(out.tri_verts, dtype=np.int64)
 
 
-def _finish(v, f, source):
-    """Clean, check closed-manifold and orient; None when the candidate is not usable."""
-    try:
-        v, f, _, _ = clean_mesh(v, f, None, source)
-    except InvalidMeshError:
+def _finish(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Tidy a repaired, remeshed or simplified candidate; None unless it is a closed, consistently
+    wound manifold with positive volume.
+
+    Vertices are NOT merged by position here: a repair may legitimately split a bow-tie vertex
+    into two coincident ones, and merging them back would undo it. Flat closed components (zero
+    volume, e.g. a fin closed onto itself by hole filling) are dropped.
+    """
+    v = np.asarray(v, dtype=np.float64)
+    f = np.asarray(f, dtype=np.int64).reshape(-1, 3)
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
+    if len(f) == 0 or not np.isfinite(v).all():
         return None
     if not mesh_topology(f).closed_manifold:
         return None
+    comp = _face_components(f)
+    if comp.max() > 0:
+        extent = float(np.ptp(v[f.reshape(-1)], axis=0).max())
+        vols = np.array([mesh_volume(v, f[comp == c]) for c in range(comp.max() + 1)])
+        flat = np.abs(vols) <= 1e-9 * extent**3
+        if flat.all():
+            return None
+        f = f[~flat[comp]]
+    used = np.unique(f)
+    remap = np.full(len(v), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    v, f = v[used], remap[f]
     f, _ = orient_outward(v, f)
     if mesh_volume(v, f) <= 0:
         return None
@@ -548,7 +567,7 @@ def make_watertight(
                     candidate = (v, f2)
         elif name == "pymeshlab":
             try:
-                candidate = _finish(*_pymeshlab_repair(v, f), source)
+                candidate = _finish(*_pymeshlab_repair(v, f))
             except Exception as exc:  # pymeshlab raises its own untyped errors on odd input
                 stats["pymeshlab_error"] = f"{type(exc).__name__}: {exc}"
         else:
@@ -556,7 +575,7 @@ def make_watertight(
             if len(remeshed[1]) == 0:
                 stats["winding_remesh_error"] = "empty level set (an open surface that encloses no volume?)"
             else:
-                candidate = _finish(*remeshed, source)
+                candidate = _finish(*remeshed)
         if candidate is not None:
             method = name
             break
@@ -573,7 +592,7 @@ def make_watertight(
     if union_overlaps and mesh_topology(nf).n_components > 1:
         unioned = _union_components(nv, nf)
         if unioned is not None:
-            done = _finish(*unioned, source)
+            done = _finish(*unioned)
             if done is not None:
                 nv, nf = done
                 stats["unioned_overlaps"] = True
@@ -658,7 +677,7 @@ def simplify_mesh(
         pv, pf = fast_simplification.simplify(v, f.astype(np.int32), target_count=target)
         attempt = {"target": target, "faces": len(pf)}
         stats["attempts"].append(attempt)
-        done = _finish(np.asarray(pv, dtype=np.float64), np.asarray(pf, dtype=np.int64), source)
+        done = _finish(pv, pf)
         if done is None:
             attempt["rejected"] = "not closed and manifold"
         else:
