@@ -156,6 +156,7 @@ def preprocess_flow(
         "catalog": catalog.name,
         "store": str(store_path),
         "listed": len(listed),
+        "attempted": len(results),
         "processed": sum(r["status"] == "ok" for r in results),
         "skipped": len(listed) - len(todo),
         "failed": [f for f in failures if f["shape_id"] in set(listed)],
