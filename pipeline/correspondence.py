@@ -239,6 +239,7 @@ def sms_table(
     n_pairs: int,
     seed: int = 0,
     workers: int = DEFAULT_WORKERS,
+    n_points: int | None = None,
 ) -> dict[str, Any]:
     """SMS of ShapeFlow (matching in canonical space) against the baseline (matching in the original
     normalised space) on random distinct pairs of labelled shapes.
@@ -249,13 +250,23 @@ def sms_table(
     does not depend on dict order. Returns {"canonical": {mean, std, n}, "baseline": {mean, std, n},
     "pairs": [{"i", "j", "canonical", "baseline"}, ...], "n_pairs_requested", "seed", "skipped"}, all
     plain JSON types (ids as given). std is the population standard deviation over pairs.
+
+    ``n_points`` scores each shape on a fixed random subset of that many points (the same subset in
+    both spaces, drawn from ``seed``): the cost is ~4 KD-tree queries of the shape size per pair
+    (100k points: ~0.9 s per pair on 2 cores), so thousands of pairs want a few thousand points.
     """
     labelled, skipped = [], []
+    points: dict[Hashable, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    rng = np.random.default_rng(seed)
     for sid in sorted(shape_points, key=str):
         orig, canon, labels = shape_points[sid]
         lab = _labels(labels, len(orig), str(sid))
         if len(canon) != len(orig):
             raise ValueError(f"{sid}: {len(orig)} original points but {len(canon)} canonical ones")
+        if n_points is not None and len(orig) > n_points:
+            keep = np.sort(rng.choice(len(orig), size=n_points, replace=False))
+            orig, canon, lab = np.asarray(orig)[keep], np.asarray(canon)[keep], lab[keep]
+        points[sid] = (orig, canon, lab)
         (labelled if np.any(lab != UNLABELLED) else skipped).append(sid)
     pairs = random_pairs(len(labelled), n_pairs, seed)
     trees: dict[tuple[Hashable, str], cKDTree] = {}
@@ -263,15 +274,15 @@ def sms_table(
     def tree(sid: Hashable, space: str) -> cKDTree:
         # Each shape's trees are built once however many pairs it is in.
         if (sid, space) not in trees:
-            pts = shape_points[sid][0 if space == "original" else 1]
+            pts = points[sid][0 if space == "original" else 1]
             trees[sid, space] = build_tree(pts, f"{sid} ({space})")
         return trees[sid, space]
 
     rows = []
     for a, b in pairs:
         si, sj = labelled[a], labelled[b]
-        oi, ci, li = shape_points[si]
-        oj, cj, lj = shape_points[sj]
+        oi, ci, li = points[si]
+        oj, cj, lj = points[sj]
         name = f"{si}<->{sj}"
         canon = semantic_matching_score(
             li,

@@ -153,6 +153,10 @@ def test_sms_table_on_copies():
     assert len(set(pairs)) == 6 and all(i < j for i, j in pairs)
     assert C.sms_table(shapes, n_pairs=6, seed=0) == table  # deterministic
     assert C.sms_table(shapes, n_pairs=100, seed=0)["canonical"]["n"] == 10  # all pairs of 5 shapes
+    # On subsets (one per shape, the same in both spaces) copies no longer share points: nearly 1.
+    sub = C.sms_table(shapes, n_pairs=6, seed=0, n_points=400)
+    assert 0.9 < sub["canonical"]["mean"] < 1.0 and sub["baseline"]["mean"] < sub["canonical"]["mean"]
+    assert sub == C.sms_table(shapes, n_pairs=6, seed=0, n_points=400)
     md = C.sms_markdown(table)
     assert "| ShapeFlow, canonical space | 1.000 | 0.000 | 6 | 0.816 |" in md
     assert md.count("\n") == 4
