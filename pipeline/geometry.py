@@ -47,8 +47,8 @@ __all__ = [
     "sample_occupancy",
 ]
 
-# Relative to the bounding-box diagonal: vertices closer than this are one vertex, faces with
-# an area below (this * diagonal)^2 are degenerate.
+# Relative to the bounding-box diagonal: vertices on open edges closer than this are one vertex,
+# faces with an area below (this * diagonal)^2 are degenerate.
 MERGE_TOLERANCE = 1e-7
 
 
@@ -212,6 +212,17 @@ def _as_arrays(vertices, faces, face_labels, source):
     return v, f, labels
 
 
+def _open_edge_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Mask (V,) of vertices on an edge that only one face uses."""
+    e = np.sort(np.stack([faces, np.roll(faces, -1, axis=1)], axis=2).reshape(-1, 2), axis=1)
+    uniq, counts = np.unique(e[:, 0] * n_vertices + e[:, 1], return_counts=True)
+    open_edges = uniq[counts == 1]
+    mask = np.zeros(n_vertices, dtype=bool)
+    mask[open_edges // n_vertices] = True
+    mask[open_edges % n_vertices] = True
+    return mask
+
+
 def clean_mesh(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -222,10 +233,11 @@ def clean_mesh(
     """Validate a triangle mesh and remove what no later step can use.
 
     Checks: non-empty, finite coordinates, face indices in range (each failure raises
-    InvalidMeshError naming ``source``). Then merges vertices closer than ``merge_tolerance`` times
-    the bounding-box diagonal, drops faces that are degenerate (repeated vertex, zero area) or
-    duplicate (same vertex set; the first is kept), and drops unreferenced vertices. Labels follow
-    every face filter.
+    InvalidMeshError naming ``source``). Then merges vertices on open edges that are closer than
+    ``merge_tolerance`` times the bounding-box diagonal (welding soups, stitching cracks; vertices
+    of closed regions are never merged), drops faces that are degenerate (repeated vertex, zero
+    area) or duplicate (same vertex set; the first is kept), and drops unreferenced vertices.
+    Labels follow every face filter.
 
     Returns (vertices (V', 3) float64, faces (F', 3) int64, labels (F',) int32, stats dict).
     """
@@ -246,30 +258,45 @@ def clean_mesh(
     if diag == 0.0:
         raise InvalidMeshError(source, "all vertices coincide (zero-size mesh)")
 
-    # Merge close vertices on a grid of the tolerance's size.
-    q = np.round((v - lo) / (merge_tolerance * diag)).astype(np.int64)
-    _, first, inverse = np.unique(q, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    v = v[first]
-    f = inverse[f]
-    stats["merged_vertices"] = stats["input_vertices"] - len(v)
+    def drop_degenerate_and_duplicates(f, labels, min_area):
+        keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
+        if min_area is not None:
+            keep &= face_areas(v, f) > min_area
+        f, labels = f[keep], labels[keep]
+        _, first_face = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+        first_face = np.sort(first_face)
+        return (
+            f[first_face],
+            labels[first_face],
+            int((~keep).sum()),
+            len(keep) - int((~keep).sum()) - len(first_face),
+        )
 
-    keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
-    keep &= face_areas(v, f) > (merge_tolerance * diag) ** 2
-    stats["degenerate_faces"] = int((~keep).sum())
-    f, labels = f[keep], labels[keep]
-
-    _, first_face = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
-    first_face = np.sort(first_face)
-    stats["duplicate_faces"] = len(f) - len(first_face)
-    f, labels = f[first_face], labels[first_face]
+    # Duplicates first: a face listed twice would hide the open edges that the merge looks for.
+    f, labels, n_degenerate, n_duplicate = drop_degenerate_and_duplicates(f, labels, None)
+    # Weld and stitch cracks: vertices closer than the tolerance are merged only where they sit on
+    # open edges (all of them in an STL-like soup), so that two distinct vertices of an already
+    # closed surface, even at the same position, are never fused into a non-manifold pinch.
+    stats["unreferenced_vertices"] = int(len(v) - len(np.unique(f)))
+    stats["merged_vertices"] = 0
+    on_open = _open_edge_vertices(f, len(v))
+    if on_open.any():
+        bidx = np.flatnonzero(on_open)
+        q = np.round((v[bidx] - lo) / (merge_tolerance * diag)).astype(np.int64)
+        _, first_b, inv_b = np.unique(q, axis=0, return_index=True, return_inverse=True)
+        target = np.arange(len(v))
+        target[bidx] = bidx[first_b][inv_b.reshape(-1)]
+        f = target[f]
+        stats["merged_vertices"] = int(len(bidx) - len(first_b))
+    f, labels, n_deg2, n_dup2 = drop_degenerate_and_duplicates(f, labels, (merge_tolerance * diag) ** 2)
+    stats["degenerate_faces"] = n_degenerate + n_deg2
+    stats["duplicate_faces"] = n_duplicate + n_dup2
     if len(f) == 0:
         raise InvalidMeshError(source, "no non-degenerate triangles")
 
     used = np.unique(f)
     remap = np.full(len(v), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
-    stats["unreferenced_vertices"] = len(v) - len(used)
     v, f = v[used], remap[f]
     stats["vertices"] = len(v)
     stats["faces"] = len(f)
@@ -528,6 +555,30 @@ def _finish(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray] | Non
     return v, f
 
 
+def _drop_specks(v: np.ndarray, f: np.ndarray, rel_volume: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Remove closed components whose volume is below ``rel_volume`` of the whole (level-set
+    specks around noisy or open parts)."""
+    comp = _face_components(f)
+    if comp.max() == 0:
+        return v, f
+    vols = np.array([mesh_volume(v, f[comp == c]) for c in range(comp.max() + 1)])
+    keep = np.abs(vols) >= rel_volume * np.abs(vols).sum()
+    f = f[keep[comp]]
+    used = np.unique(f)
+    remap = np.full(len(v), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[f]
+
+
+def _surface_coverage(
+    v: np.ndarray, f: np.ndarray, v2: np.ndarray, f2: np.ndarray, tolerance: float, n: int = 4000
+) -> float:
+    """Fraction of the area of mesh (v, f) lying within ``tolerance`` of mesh (v2, f2)."""
+    pts = sample_surface(v, f, n, np.random.default_rng(0)).points
+    dist, _ = closest_faces(v2, f2, pts)
+    return float(np.mean(dist <= tolerance))
+
+
 WATERTIGHT_METHODS = ("keep", "pymeshlab", "winding_remesh")
 
 
@@ -539,6 +590,7 @@ def make_watertight(
     remesh_resolution: int = 96,
     union_overlaps: bool = True,
     methods: tuple[str, ...] = WATERTIGHT_METHODS,
+    min_remesh_coverage: float = 0.5,
 ) -> WatertightResult:
     """Turn a cleaned mesh into a closed, consistently wound, outward-facing 2-manifold.
 
@@ -548,7 +600,9 @@ def make_watertight(
     winding number at ``remesh_resolution`` cells along the longest side. A result with several
     closed components that overlap is unioned with manifold3d when ``union_overlaps`` (removing the
     internal faces of interpenetrating parts). Labels go to new faces from the nearest old faces.
-    Raises InvalidMeshError when no rung gives a closed mesh with positive volume.
+    A remesh must come within 1.5 grid cells of at least ``min_remesh_coverage`` of the input's
+    surface area (an open sheet fails this). Raises InvalidMeshError when no rung gives a closed
+    mesh with positive volume.
     """
     unknown = set(methods) - set(WATERTIGHT_METHODS)
     if unknown:
@@ -576,6 +630,19 @@ def make_watertight(
                 stats["winding_remesh_error"] = "empty level set (an open surface that encloses no volume?)"
             else:
                 candidate = _finish(*remeshed)
+            if candidate is not None:
+                candidate = _drop_specks(*candidate)
+                # An open surface (a range scan, a single sheet) gives a spotty level set that
+                # misses most of the input: refuse it rather than store a wrong shape.
+                cell = float(np.ptp(v, axis=0).max()) / remesh_resolution
+                coverage = _surface_coverage(v, f, *candidate, tolerance=1.5 * cell)
+                stats["remesh_coverage"] = round(coverage, 4)
+                if coverage < min_remesh_coverage:
+                    stats["winding_remesh_error"] = (
+                        f"the remeshed surface covers only {coverage:.0%} of the input surface "
+                        "(an open surface such as a range scan or a single sheet?)"
+                    )
+                    candidate = None
         if candidate is not None:
             method = name
             break
@@ -658,8 +725,10 @@ def simplify_mesh(
 ) -> SimplifyResult:
     """Quadric decimation (fast-simplification) of a closed mesh to about ``target_faces`` faces.
 
-    The result must stay closed, consistently wound and manifold with a volume within
-    ``max_volume_change`` (relative) of the input; otherwise milder targets (2x, 4x) are tried,
+    The result must stay closed, consistently wound and manifold (after a pymeshlab repair if
+    needed), in no more pieces than the input, with a volume within ``max_volume_change``
+    (relative) of the input; otherwise milder
+    targets (2x, 4x, ...) are tried,
     and in the end the input is kept unsimplified (``stats["simplified"]`` is False and
     ``stats["reason"]`` says why). Labels go to the new faces from the nearest input faces.
     """
@@ -671,7 +740,8 @@ def simplify_mesh(
         stats.update(simplified=False, reason="already within the face budget", faces=len(f))
         return SimplifyResult(v, f, labels, stats)
     vol0 = mesh_volume(v, f)
-    genus0 = mesh_topology(f).genus
+    topo0 = mesh_topology(f)
+    genus0, n_components0 = topo0.genus, topo0.n_components
     target = int(target_faces)
     while target < len(f):
         pv, pf = fast_simplification.simplify(v, f.astype(np.int32), target_count=target)
@@ -679,15 +749,24 @@ def simplify_mesh(
         stats["attempts"].append(attempt)
         done = _finish(pv, pf)
         if done is None:
+            # Quadric collapses can fold faces onto each other; a light repair often fixes it.
+            try:
+                done = _finish(*_pymeshlab_repair(np.asarray(pv, dtype=np.float64), np.asarray(pf)))
+            except Exception:  # pymeshlab's own errors: treat as a failed attempt
+                done = None
+            attempt["repaired"] = done is not None
+        if done is None:
             attempt["rejected"] = "not closed and manifold"
         else:
             nv, nf = done
             change = abs(mesh_volume(nv, nf) - vol0) / vol0
             attempt["volume_change"] = round(float(change), 5)
+            t = mesh_topology(nf)
             if change > max_volume_change:
                 attempt["rejected"] = "volume changed too much"
+            elif t.n_components > n_components0:
+                attempt["rejected"] = "split into more components"
             else:
-                t = mesh_topology(nf)
                 stats.update(simplified=True, faces=len(nf), genus_before=genus0, genus_after=t.genus)
                 return SimplifyResult(nv, nf, transfer_face_labels(v, f, labels, nv, nf), stats)
         target *= 2

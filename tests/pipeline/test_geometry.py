@@ -74,7 +74,7 @@ def test_clean_merges_soup_and_drops_degenerate_duplicate_unreferenced():
     assert geo.mesh_topology(cf).closed_manifold
     np.testing.assert_array_equal(cl, np.arange(12))  # the first of the duplicates is kept
     assert stats["duplicate_faces"] == 1 and stats["degenerate_faces"] == 2
-    assert stats["unreferenced_vertices"] == 2
+    assert stats["unreferenced_vertices"] == 2  # with the vertex only a degenerate face used
 
 
 @pytest.mark.parametrize(
