@@ -630,6 +630,8 @@ def make_watertight(
                 stats["winding_remesh_error"] = "empty level set (an open surface that encloses no volume?)"
             else:
                 candidate = _finish(*remeshed)
+                if candidate is None:
+                    stats["winding_remesh_error"] = "the winding-number level set encloses no volume"
             if candidate is not None:
                 candidate = _drop_specks(*candidate)
                 # An open surface (a range scan, a single sheet) gives a spotty level set that

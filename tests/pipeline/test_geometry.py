@@ -242,6 +242,26 @@ def test_open_sheet_cannot_be_made_watertight():
     assert info.value.source == "sheet.obj"
 
 
+def test_random_triangle_soup_is_refused():
+    rng = np.random.default_rng(0)
+    centers = rng.uniform(-1, 1, (300, 1, 3))
+    v = (centers + rng.normal(0, 0.05, (300, 3, 3))).reshape(-1, 3)
+    f = np.arange(900).reshape(-1, 3)
+    with pytest.raises(InvalidMeshError, match="cannot be made watertight.*winding") as info:
+        geo.make_watertight(v, f, None, "soup.ply", remesh_resolution=48)
+    assert info.value.source == "soup.ply"
+
+
+def test_clean_never_fuses_coincident_vertices_of_closed_parts():
+    # Two cubes touching at one corner, each with its own copy of the corner vertex.
+    v1, f1 = box(extents=(1, 1, 1), center=(0.5, 0.5, 0.5))
+    v2, f2 = box(extents=(1, 1, 1), center=(-0.5, -0.5, -0.5))
+    v, f = np.concatenate([v1, v2]), np.concatenate([f1, f2 + 8])
+    cv, cf, _, stats = geo.clean_mesh(v, f, None, "corner")
+    assert len(cv) == 16 and stats["merged_vertices"] == 0
+    assert geo.mesh_topology(cf).closed_manifold
+
+
 # ---------------------------------------------------------------------------------------------
 # Simplification and label transfer
 # ---------------------------------------------------------------------------------------------
