@@ -135,7 +135,7 @@ def chamfer_l1(points_pred: np.ndarray, points_gt: np.ndarray) -> dict[str, floa
     return {"accuracy": accuracy, "completeness": completeness, "chamfer_l1": cd, "chamfer_l1_x10": 10 * cd}
 
 
-def _unit(normals: np.ndarray, name: str) -> np.ndarray:
+def _unit(normals: np.ndarray) -> np.ndarray:
     n = np.asarray(normals, dtype=np.float64)
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     # A zero normal carries no direction: it scores 0 instead of dividing by zero.
@@ -151,7 +151,7 @@ def normal_consistency(
     """
     pred = _check_points(points_pred, "points_pred")
     gt = _check_points(points_gt, "points_gt")
-    n_pred, n_gt = _unit(normals_pred, "normals_pred"), _unit(normals_gt, "normals_gt")
+    n_pred, n_gt = _unit(normals_pred), _unit(normals_gt)
     if n_pred.shape != pred.shape or n_gt.shape != gt.shape:
         raise ValueError("normals must have the shape of their points")
     idx_gt = cKDTree(gt).query(pred, workers=KDTREE_WORKERS)[1]

@@ -208,6 +208,22 @@ def test_winding_number_orientation_and_holes(sphere):
     np.testing.assert_array_equal(holed, [True, True, False])
 
 
+def test_inside_test_agrees_with_libigl_on_the_figure():
+    # Preprocessing labels ground-truth occupancy with libigl's fast winding number; evaluation labels
+    # predictions with ours. They must agree away from the surface (and here they agree everywhere).
+    igl = pytest.importorskip("igl")
+    from pipeline.shapes.figure import built_in_pose_pair
+
+    _, vb, f = built_in_pose_pair()
+    rng = np.random.default_rng(4)
+    surf, _ = sample_surface(vb, f, 5000, seed=0)
+    pts = np.concatenate([rng.uniform(-0.55, 0.55, (15_000, 3)), surf + rng.normal(0, 0.01, surf.shape)])
+    ours = winding_number(vb, f, pts)
+    theirs = igl.fast_winding_number(vb, f.astype(np.int64), pts)
+    assert np.abs(ours - theirs).max() < 0.06
+    np.testing.assert_array_equal(ours > 0.5, theirs > 0.5)
+
+
 def test_nested_spheres_have_analytic_iou():
     r1, r2 = 0.25, 0.4
     s1 = trimesh.creation.icosphere(subdivisions=4, radius=r1)
