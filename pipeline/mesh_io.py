@@ -66,8 +66,11 @@ def _read_obj(path: Path, text: str) -> tuple[np.ndarray, np.ndarray, np.ndarray
     poly_of_tri: list[int] = []
     n_poly = 0
     for lineno, line in enumerate(text.splitlines(), start=1):
-        if line.startswith("v "):
-            parts = line.split()
+        parts = line.split()
+        if not parts:
+            continue
+        tag = parts[0]
+        if tag == "v":
             if len(parts) < 4:
                 raise InvalidMeshError(str(path), f"line {lineno}: vertex with fewer than 3 coordinates")
             try:
@@ -76,10 +79,9 @@ def _read_obj(path: Path, text: str) -> tuple[np.ndarray, np.ndarray, np.ndarray
                 raise InvalidMeshError(
                     str(path), f"line {lineno}: vertex coordinates are not numbers"
                 ) from None
-        elif line.startswith("f "):
-            parts = line.split()[1:]
+        elif tag == "f":
             try:
-                idx = [int(tok.split("/", 1)[0]) for tok in parts]
+                idx = [int(tok.split("/", 1)[0]) for tok in parts[1:]]
             except ValueError:
                 raise InvalidMeshError(str(path), f"line {lineno}: face indices are not integers") from None
             nv = len(verts)
