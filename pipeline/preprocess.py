@@ -30,6 +30,24 @@ __all__ = ["PreprocessConfig", "ProcessedShape", "PRESETS", "PREPROCESS_VERSION"
 PREPROCESS_VERSION = "1"
 
 
+# The type of each PreprocessConfig field, checked on construction (values come from YAML).
+_FIELD_KINDS = {
+    "simplify_ratio": "float",
+    "target_faces": "int|None",
+    "min_faces": "int",
+    "n_surface": "int",
+    "n_occupancy": "int",
+    "near_surface_fraction": "float",
+    "near_surface_sigma": "float",
+    "padding": "float",
+    "max_input_faces": "int",
+    "remesh_resolution": "int",
+    "union_overlaps": "bool",
+    "max_volume_change": "float",
+    "seed": "int",
+}
+
+
 @dataclass(frozen=True)
 class PreprocessConfig:
     """Settings of the preprocess stage (one per catalog)."""
@@ -63,6 +81,22 @@ class PreprocessConfig:
 
     def __post_init__(self) -> None:
         problems = []
+        # Types first (YAML gives ints for whole floats; coerce them so that equal configs have
+        # equal fingerprints).
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            kind = _FIELD_KINDS[f.name]
+            if kind == "float" and isinstance(value, int) and not isinstance(value, bool):
+                object.__setattr__(self, f.name, float(value))
+            elif kind == "float" and not isinstance(value, float):
+                problems.append(f"{f.name} must be a number, got {value!r}")
+            elif kind in ("int", "int|None") and (isinstance(value, bool) or not isinstance(value, int)):
+                if not (kind == "int|None" and value is None):
+                    problems.append(f"{f.name} must be an integer, got {value!r}")
+            elif kind == "bool" and not isinstance(value, bool):
+                problems.append(f"{f.name} must be true or false, got {value!r}")
+        if problems:
+            raise CatalogError("invalid preprocess config: " + "; ".join(problems))
         if not 0.0 < self.simplify_ratio <= 1.0:
             problems.append(f"simplify_ratio must be in (0, 1], got {self.simplify_ratio}")
         if self.target_faces is not None and self.target_faces < 4:
