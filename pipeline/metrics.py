@@ -120,19 +120,24 @@ def _check_points(points: np.ndarray, name: str) -> np.ndarray:
     return p
 
 
-def chamfer_l1(points_pred: np.ndarray, points_gt: np.ndarray) -> dict[str, float]:
-    """Chamfer-L1 between two point sets (N, 3) and (M, 3), OccNet convention.
+def _nearest_both_ways(pred: np.ndarray, gt: np.ndarray):
+    """(distance, index) of each pred point's nearest gt point, and of each gt point's nearest pred."""
+    d_pg, i_pg = cKDTree(gt).query(pred, workers=KDTREE_WORKERS)
+    d_gp, i_gp = cKDTree(pred).query(gt, workers=KDTREE_WORKERS)
+    return d_pg, i_pg, d_gp, i_gp
 
-    Returns accuracy (mean distance pred -> nearest gt), completeness (gt -> nearest pred),
-    chamfer_l1 = 0.5 (accuracy + completeness) and chamfer_l1_x10 = 10 x chamfer_l1, the scale the
-    paper's Table 1 prints. Distances are unsquared, in the units of the inputs.
-    """
-    pred = _check_points(points_pred, "points_pred")
-    gt = _check_points(points_gt, "points_gt")
-    accuracy = float(cKDTree(gt).query(pred, workers=KDTREE_WORKERS)[0].mean())
-    completeness = float(cKDTree(pred).query(gt, workers=KDTREE_WORKERS)[0].mean())
+
+def _chamfer_from(d_pg: np.ndarray, d_gp: np.ndarray) -> dict[str, float]:
+    accuracy, completeness = float(d_pg.mean()), float(d_gp.mean())
     cd = 0.5 * (accuracy + completeness)
     return {"accuracy": accuracy, "completeness": completeness, "chamfer_l1": cd, "chamfer_l1_x10": 10 * cd}
+
+
+def _nc_from(n_pred: np.ndarray, n_gt: np.ndarray, i_pg: np.ndarray, i_gp: np.ndarray) -> float:
+    n_pred, n_gt = _unit(n_pred), _unit(n_gt)
+    acc = np.abs(np.einsum("ij,ij->i", n_pred, n_gt[i_pg])).mean()
+    comp = np.abs(np.einsum("ij,ij->i", n_gt, n_pred[i_gp])).mean()
+    return float(0.5 * (acc + comp))
 
 
 def _unit(normals: np.ndarray) -> np.ndarray:
@@ -142,23 +147,52 @@ def _unit(normals: np.ndarray) -> np.ndarray:
     return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
 
 
+def _check_normals(normals: np.ndarray, points: np.ndarray, name: str) -> np.ndarray:
+    n = np.asarray(normals, dtype=np.float64)
+    if n.shape != points.shape:
+        raise ValueError(f"{name}: shape {n.shape} does not match its points {points.shape}")
+    return n
+
+
+def chamfer_l1(points_pred: np.ndarray, points_gt: np.ndarray) -> dict[str, float]:
+    """Chamfer-L1 between two point sets (N, 3) and (M, 3), OccNet convention.
+
+    Returns accuracy (mean distance pred -> nearest gt), completeness (gt -> nearest pred),
+    chamfer_l1 = 0.5 (accuracy + completeness) and chamfer_l1_x10 = 10 x chamfer_l1, the scale the
+    paper's Table 1 prints. Distances are unsquared, in the units of the inputs.
+    """
+    pred = _check_points(points_pred, "points_pred")
+    gt = _check_points(points_gt, "points_gt")
+    d_pg, _, d_gp, _ = _nearest_both_ways(pred, gt)
+    return _chamfer_from(d_pg, d_gp)
+
+
 def normal_consistency(
     points_pred: np.ndarray, normals_pred: np.ndarray, points_gt: np.ndarray, normals_gt: np.ndarray
 ) -> float:
     """Mean |n_pred . n_gt| over nearest neighbours, pred -> gt and gt -> pred, averaged (in [0, 1]).
 
-    The absolute value makes it blind to orientation (OccNet convention): flipped normals score 1.
+    Normals (N, 3)/(M, 3) need not be unit. The absolute value makes it blind to orientation (OccNet
+    convention): flipped normals score 1.
     """
     pred = _check_points(points_pred, "points_pred")
     gt = _check_points(points_gt, "points_gt")
-    n_pred, n_gt = _unit(normals_pred), _unit(normals_gt)
-    if n_pred.shape != pred.shape or n_gt.shape != gt.shape:
-        raise ValueError("normals must have the shape of their points")
-    idx_gt = cKDTree(gt).query(pred, workers=KDTREE_WORKERS)[1]
-    idx_pred = cKDTree(pred).query(gt, workers=KDTREE_WORKERS)[1]
-    acc = np.abs(np.einsum("ij,ij->i", n_pred, n_gt[idx_gt])).mean()
-    comp = np.abs(np.einsum("ij,ij->i", n_gt, n_pred[idx_pred])).mean()
-    return float(0.5 * (acc + comp))
+    n_pred = _check_normals(normals_pred, pred, "normals_pred")
+    n_gt = _check_normals(normals_gt, gt, "normals_gt")
+    _, i_pg, _, i_gp = _nearest_both_ways(pred, gt)
+    return _nc_from(n_pred, n_gt, i_pg, i_gp)
+
+
+def point_metrics(
+    points_pred: np.ndarray, normals_pred: np.ndarray, points_gt: np.ndarray, normals_gt: np.ndarray
+) -> dict[str, float]:
+    """``chamfer_l1``'s dict plus ``normal_consistency``, from one pair of nearest-neighbour queries."""
+    pred = _check_points(points_pred, "points_pred")
+    gt = _check_points(points_gt, "points_gt")
+    n_pred = _check_normals(normals_pred, pred, "normals_pred")
+    n_gt = _check_normals(normals_gt, gt, "normals_gt")
+    d_pg, i_pg, d_gp, i_gp = _nearest_both_ways(pred, gt)
+    return {**_chamfer_from(d_pg, d_gp), "normal_consistency": _nc_from(n_pred, n_gt, i_pg, i_gp)}
 
 
 def volumetric_iou(occ_pred: np.ndarray, occ_gt: np.ndarray) -> float:
@@ -443,9 +477,9 @@ def evaluate_mesh(
         pts, nrm = sample_surface(pred_vertices, pred_faces, n_points, seed, source="prediction")
     except InvalidMeshError as exc:
         return MeshScores.worst(exc.reason, padding)
-    cap = worst_chamfer_l1(padding)
-    cd = min(chamfer_l1(pts, gt_points)["chamfer_l1"], cap)
-    nc = normal_consistency(pts, nrm, gt_points, gt_normals)
+    pm = point_metrics(pts, nrm, gt_points, gt_normals)
+    cd = min(pm["chamfer_l1"], worst_chamfer_l1(padding))
+    nc = pm["normal_consistency"]
     iou = volumetric_iou(inside_mesh(pred_vertices, pred_faces, occ_points), occ_gt)
     return MeshScores(cd, 10 * cd, nc, iou, False)
 

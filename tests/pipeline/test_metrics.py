@@ -18,6 +18,7 @@ from pipeline.metrics import (
     inside_mesh,
     markdown_table,
     normal_consistency,
+    point_metrics,
     sample_surface,
     summarise,
     volumetric_iou,
@@ -151,6 +152,15 @@ def test_normal_consistency_known_answers(sphere):
     # 45 degrees everywhere -> cos 45.
     e45 = np.tile([1.0, 1.0, 0.0], (len(p), 1))
     assert normal_consistency(p, e45, p, ex) == pytest.approx(math.sqrt(0.5), abs=1e-12)
+
+
+def test_point_metrics_is_chamfer_plus_normal_consistency(sphere, cube):
+    p, n = sample_surface(*sphere, 3000, seed=0)
+    q, m = sample_surface(0.9 * sphere[0], sphere[1], 2000, seed=1)
+    both = point_metrics(q, m, p, n)
+    assert both == {**chamfer_l1(q, p), "normal_consistency": normal_consistency(q, m, p, n)}
+    with pytest.raises(ValueError, match="normals_gt: shape"):
+        point_metrics(q, m, p, n[:10])
 
 
 # --- inside test and IoU --------------------------------------------------------------------------------
