@@ -445,8 +445,9 @@ def _winding_remesh(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Iso-surface w = 0.5 of the generalised winding number, extracted by manifold3d's level set.
 
-    The winding number fills holes and ignores flipped or duplicated faces, and manifold3d's
-    marching tetrahedra always return a closed 2-manifold. Detail below one grid cell is lost.
+    The winding number bridges holes (it is ~0.5 across them), its absolute value does not care
+    whether the input faces outwards or inwards, and manifold3d's marching tetrahedra always
+    return a closed 2-manifold. Detail below one grid cell is lost.
     """
     lo, hi = vertices.min(axis=0), vertices.max(axis=0)
     h = float((hi - lo).max()) / resolution
@@ -454,7 +455,7 @@ def _winding_remesh(
     n = np.ceil((hi + 2 * h - lo_g) / h).astype(np.int64) + 1
     axes = [lo_g[i] + h * np.arange(n[i]) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    w = (winding_number(vertices, faces, grid) - 0.5).reshape(tuple(n))
+    w = (np.abs(winding_number(vertices, faces, grid)) - 0.5).reshape(tuple(n))
     # manifold3d calls back once per lattice point: trilinear interpolation of the grid in plain
     # Python on nested lists is the fastest callback (~2 us per call).
     wl = w.tolist()

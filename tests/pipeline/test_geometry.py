@@ -208,6 +208,11 @@ def test_big_hole_made_watertight_by_winding_remesh_keeping_labels():
         v, f[~cut], labels[~cut], "holed", remesh_resolution=48, methods=("winding_remesh",)
     )
     assert res.method == "winding_remesh"
+    # Every face inverted: the same solid (the remesh uses |winding number|).
+    inv = geo.make_watertight(
+        v, f[~cut][:, ::-1], None, "inv", remesh_resolution=48, methods=("winding_remesh",)
+    )
+    assert geo.mesh_volume(inv.vertices, inv.faces) == pytest.approx(6.0, rel=0.03)
     assert geo.mesh_topology(res.faces).closed_manifold
     assert geo.mesh_volume(res.vertices, res.faces) == pytest.approx(6.0, rel=0.03)
     rc = res.vertices[res.faces].mean(axis=1)
