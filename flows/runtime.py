@@ -129,8 +129,19 @@ def prefect_api() -> Iterator[str]:
         with temporary_settings({PREFECT_API_URL: api_url}):
             yield api_url
     finally:
+        _drain_prefect_clients()
         os.environ.pop("PREFECT_API_URL", None)
         stop_process(process)
+
+
+def _drain_prefect_clients(timeout_s: float = 15.0) -> None:
+    """Send queued logs and events before the server goes; else they retry against a dead port at exit."""
+    from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
+
+    for service in (APILogWorker, EventsWorker):
+        with contextlib.suppress(Exception):
+            service.drain_all(timeout=timeout_s)
 
 
 def dask_task_runner(address: str | None = None, n_workers: int = 2):
