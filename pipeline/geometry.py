@@ -308,17 +308,29 @@ def clean_mesh(
 # --------------------------------------------------------------------------------------------
 
 
-def winding_number(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+# Below this many faces the exact winding number (a sum over all faces, in C++) beats the
+# hierarchical approximation on 100k points (measured: 0.18 s vs 0.38 s at 500 faces).
+EXACT_WINDING_MAX_FACES = 1000
+
+
+def winding_number(
+    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, exact: bool | None = None
+) -> np.ndarray:
     """Generalised winding number of the mesh at each point, (P,) float64.
 
-    ~1 inside a closed outward-facing mesh, ~0 outside, ~0.5 on the surface and across holes.
+    ~1 inside a closed outward-facing mesh, ~0 outside, ~0.5 across holes. ``exact=None``: exact
+    for small meshes, libigl's fast (Barnes-Hut) approximation above ``EXACT_WINDING_MAX_FACES``
+    faces (error well below 0.5 away from the surface). Points exactly ON the surface get an
+    arbitrary value from the exact sum; the approximation gives them a smooth ~0.5.
     """
     points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     if len(points) == 0:
         return np.zeros(0)
-    return igl.fast_winding_number(
-        np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64), points
-    )
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    if exact or (exact is None and len(f) <= EXACT_WINDING_MAX_FACES):
+        return np.asarray(igl.winding_number(v, f, points), dtype=np.float64)
+    return igl.fast_winding_number(v, f, points)
 
 
 def inside_mesh(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -402,7 +414,7 @@ def orient_outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
         others = faces[comp != c]
         probe = vertices[faces[comp == c][0, 0]][None]
         # |w| rather than w: the other components may themselves still face inwards.
-        if abs(winding_number(vertices, others, probe)[0]) > 0.5:
+        if abs(winding_number(vertices, others, probe, exact=False)[0]) > 0.5:
             continue
         faces[comp == c] = faces[comp == c][:, ::-1]
         flipped += 1
@@ -455,7 +467,8 @@ def _winding_remesh(
     n = np.ceil((hi + 2 * h - lo_g) / h).astype(np.int64) + 1
     axes = [lo_g[i] + h * np.arange(n[i]) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    w = (np.abs(winding_number(vertices, faces, grid)) - 0.5).reshape(tuple(n))
+    # Approximate on purpose: lattice points can lie exactly on the input's planes.
+    w = (np.abs(winding_number(vertices, faces, grid, exact=False)) - 0.5).reshape(tuple(n))
     # manifold3d calls back once per lattice point: trilinear interpolation of the grid in plain
     # Python on nested lists is the fastest callback (~2 us per call).
     wl = w.tolist()

@@ -113,12 +113,14 @@ def test_normalise_known_box_exactly():
 # ---------------------------------------------------------------------------------------------
 
 
-def test_inside_test_on_sphere_matches_analytic():
+@pytest.mark.parametrize("subdivisions, shell", [(2, 0.02), (4, 0.01)])  # exact and fast paths
+def test_inside_test_on_sphere_matches_analytic(subdivisions, shell):
     r = 0.4
-    v, f = sphere(radius=r)
+    v, f = sphere(radius=r, subdivisions=subdivisions)
+    assert (len(f) <= geo.EXACT_WINDING_MAX_FACES) == (subdivisions == 2)
     pts = np.random.default_rng(0).uniform(-0.55, 0.55, (20000, 3))
     dist = np.linalg.norm(pts, axis=1)
-    away = np.abs(dist - r) > 0.01  # the icosphere's facets deviate < 0.001 from the sphere
+    away = np.abs(dist - r) > shell  # wider than the facets' deviation from the sphere
     inside = geo.inside_mesh(v, f, pts)
     accuracy = np.mean(inside[away] == (dist[away] < r))
     assert accuracy > 0.999
