@@ -187,7 +187,8 @@ def _chair(rng: np.random.Generator) -> tuple[list[_Part], dict]:
         # Where the (tilted) back's mid-plane is at the arm's height.
         z_rear = z_back - ah * math.tan(math.radians(tilt))
         z_front = d / 2 - _u(rng, 0.0, 0.04)
-        x_arm = w / 2 - aw / 2 - 0.006
+        # Over the seat's edge, but reaching at least 12 mm into a (narrower) solid back.
+        x_arm = min(w / 2 - aw / 2 - 0.006, bw / 2 + aw / 2 - 0.012)
         for sx in (-1, 1):
             rest = _box([aw, at, z_front - z_rear], [sx * x_arm, h + ah, (z_front + z_rear) / 2])
             post = _box(

@@ -75,8 +75,11 @@ def test_chair_structure_varies(chairs):
     assert {p["has_arms"] for p in params} == {True, False}
     genera = {s.metadata["genus"] for s in chairs}
     assert 0 in genera and len(genera) >= 3
-    # A slatted back with n slats between posts and rail encloses n + 1 openings.
+    # A slatted back with n slats between posts and rail encloses n + 1 openings; each arm closes
+    # a loop seat - post - rest - back.
     for s, p in zip(chairs, params, strict=True):
+        if p["has_arms"]:
+            assert s.metadata["genus"] >= 2
         if p["back_style"] == "slatted" and not p["has_arms"] and not p.get("stretchers"):
             assert s.metadata["genus"] == p["slat_count"] + 1
         if p["back_style"] == "solid" and not p["has_arms"] and not p.get("stretchers"):
