@@ -24,7 +24,7 @@ from pipeline.mesh_io import RawShape
 __all__ = ["FAMILIES", "LABEL_NAMES", "GENERATOR_VERSION", "generate_shape", "label_id"]
 
 # Bump whenever the output for some (family, index, seed) changes: it is part of cache keys.
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 
 LABEL_NAMES: dict[str, list[str]] = {
     "chair": ["seat", "back", "leg", "arm"],
