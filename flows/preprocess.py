@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 from prefect import flow, task
-from prefect.futures import as_completed
-from tqdm import tqdm
+from prefect.cache_policies import NO_CACHE
 
+from flows.common import chunked, now, run_chunks
 from pipeline import store
 from pipeline.catalog import Catalog, ShapeEntry, load_catalog
 from pipeline.errors import ShapeFlowError
@@ -60,7 +60,7 @@ def read_processed(store_path: Path, shape_id: str, keys: list[str] | None = Non
     return store.read_record(store_path, "shapes", shape_id, keys)
 
 
-@task(name="preprocess-shapes")
+@task(name="preprocess-shapes", cache_policy=NO_CACHE)
 def preprocess_chunk(
     entries: list[ShapeEntry], keys: list[str], cfg: PreprocessConfig, label_names: tuple[str, ...],
     store_path: Path,
@@ -122,30 +122,20 @@ def preprocess_flow(
     plan = plan_preprocess(catalog, cfg)
     todo: list[ShapeEntry] = plan["todo"]
 
-    results: list[dict[str, Any]] = []
-    chunks = [todo[i:i + chunk_size] for i in range(0, len(todo), chunk_size)]
-    futures = {}
-    for chunk in chunks:
-        future = preprocess_chunk.submit(chunk, [plan["keys"][e.shape_id] for e in chunk], cfg,
-                                         catalog.label_names, store_path)
-        futures[future] = chunk
-    bar = tqdm(total=len(todo), desc=f"preprocess {catalog.name}", unit="shape", disable=not show_progress)
-    for future in as_completed(list(futures)):
-        chunk = futures[future]
-        try:
-            chunk_results = future.result()
-        except Exception as exc:  # noqa: BLE001 - a crashed worker (e.g. a native library abort)
-            reason = f"worker crashed while processing this shape's chunk: {type(exc).__name__}: {exc}"
-            chunk_results = []
-            for entry in chunk:
-                key = plan["keys"][entry.shape_id]
-                store.write_failure(store_path, STAGE, entry.shape_id, entry.source, reason, key)
-                chunk_results.append({"shape_id": entry.shape_id, "status": "failed", "reason": reason,
-                                      "source": entry.source})
-        results.extend(chunk_results)
-        bar.update(len(chunk))
-        bar.set_postfix(failed=sum(r["status"] == "failed" for r in results))
-    bar.close()
+    def submit(chunk: list[ShapeEntry]):
+        return preprocess_chunk.submit(chunk, [plan["keys"][e.shape_id] for e in chunk], cfg,
+                                       catalog.label_names, store_path)
+
+    def on_crash(chunk: list[ShapeEntry], exc: BaseException) -> list[dict[str, Any]]:
+        reason = f"worker crashed while processing this shape's chunk: {type(exc).__name__}: {exc}"
+        for entry in chunk:
+            store.write_failure(store_path, STAGE, entry.shape_id, entry.source, reason,
+                                plan["keys"][entry.shape_id])
+        return [{"shape_id": e.shape_id, "status": "failed", "reason": reason, "source": e.source}
+                for e in chunk]
+
+    results = run_chunks(submit, chunked(todo, chunk_size), f"preprocess {catalog.name}", show_progress,
+                         on_crash)
 
     records = store.list_records(store_path, "shapes")
     failures = store.list_failures(store_path, STAGE)
@@ -171,7 +161,7 @@ def preprocess_flow(
         "gone": plan["gone"],
         "label_names": list(catalog.label_names),
         "config": asdict(cfg),
-        "last_run": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "last_run": now(),
         "processed": summary["processed"],
         "seconds": summary["seconds"],
     })
@@ -179,8 +169,3 @@ def preprocess_flow(
         lines = "\n".join(f"  {f['source']}: {f['reason']}" for f in summary["failed"])
         raise ShapeFlowError(f"{len(summary['failed'])} shape(s) failed preprocessing:\n{lines}")
     return summary
-
-
-def ready_shapes(store_path: Path) -> list[str]:
-    """Shape ids the last preprocess run left ready (listed, current key, not failed, not gone)."""
-    return list(store.read_manifest(store_path, STAGE).get("ready", []))
