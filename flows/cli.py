@@ -20,17 +20,22 @@ def _add_common(parser: argparse.ArgumentParser, dask: bool = True) -> None:
     parser.add_argument("catalog", help="catalog name in the catalog file (the built-in one is `demo`)")
     parser.add_argument("--catalog-file", default="data_catalog.yaml", help="path of data_catalog.yaml")
     if dask:
-        parser.add_argument("--dask-address", default=None,
-                            help="address of an existing Dask scheduler (tcp://host:8786); "
-                                 "default: a LocalCluster on this machine")
+        parser.add_argument(
+            "--dask-address",
+            default=None,
+            help="address of an existing Dask scheduler (tcp://host:8786); "
+            "default: a LocalCluster on this machine",
+        )
         parser.add_argument("--workers", type=int, default=2, help="LocalCluster worker processes")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _print_preprocess(summary: dict) -> None:
-    print(f"preprocess {summary['catalog']}: {summary['listed']} shapes listed, "
-          f"{summary['processed']} processed, {summary['skipped']} unchanged, "
-          f"{len(summary['failed'])} failed, {len(summary['gone'])} gone  ({summary['seconds']:.1f} s)")
+    print(
+        f"preprocess {summary['catalog']}: {summary['listed']} shapes listed, "
+        f"{summary['processed']} processed, {summary['skipped']} unchanged, "
+        f"{len(summary['failed'])} failed, {len(summary['gone'])} gone  ({summary['seconds']:.1f} s)"
+    )
     if summary["shape_seconds"]:
         mean = sum(summary["shape_seconds"]) / len(summary["shape_seconds"])
         print(f"  {mean:.2f} s of work per processed shape")
@@ -41,21 +46,116 @@ def _print_preprocess(summary: dict) -> None:
     print(f"  store: {summary['store']}")
 
 
-def cmd_preprocess(args: argparse.Namespace) -> int:
-    from flows.preprocess import preprocess_flow
+def _run_flow(flow_fn, args: argparse.Namespace, dask: bool = True, **params):
+    """Run a stage flow with a Prefect API and (for Dask stages) the Dask task runner of the arguments."""
     from flows.runtime import dask_task_runner, prefect_api
 
     with prefect_api():
-        summary = preprocess_flow.with_options(
-            task_runner=dask_task_runner(args.dask_address, args.workers)
-        )(
-            catalog_name=args.catalog, catalog_file=args.catalog_file, chunk_size=args.chunk_size,
-            fail_on_error=args.fail_on_error, retry_failed=args.retry_failed,
+        if dask:
+            flow_fn = flow_fn.with_options(task_runner=dask_task_runner(args.dask_address, args.workers))
+        return flow_fn(
+            catalog_name=args.catalog,
+            catalog_file=args.catalog_file,
             show_progress=not args.no_progress,
+            **params,
         )
-    _print_preprocess(summary)
-    if args.summary_json:
+
+
+def _write_summary(args: argparse.Namespace, summary: dict) -> None:
+    if getattr(args, "summary_json", None):
         Path(args.summary_json).write_text(json.dumps(summary, indent=2, default=str))
+
+
+def cmd_preprocess(args: argparse.Namespace) -> int:
+    from flows.preprocess import preprocess_flow
+
+    summary = _run_flow(
+        preprocess_flow,
+        args,
+        chunk_size=args.chunk_size,
+        fail_on_error=args.fail_on_error,
+        retry_failed=args.retry_failed,
+    )
+    _print_preprocess(summary)
+    _write_summary(args, summary)
+    return 0
+
+
+def _print_train(summary: dict) -> None:
+    if summary.get("note"):
+        print(f"train {summary['catalog']}: {summary['note']} ({summary['shapes']} shapes)")
+    elif summary["trained"]:
+        best = summary.get("best") or {}
+        print(
+            f"train {summary['catalog']}: trained on {summary['shapes']} shapes ({summary['reason']}), "
+            f"{summary['steps']} steps in {summary['train_seconds']:.0f} s"
+        )
+        if best:
+            print(
+                f"  best held-out Chamfer {best.get('chamfer'):.5f} = {best.get('ratio'):.3f} x the "
+                f"identity map's, at step {best.get('step')}"
+            )
+    else:
+        print(
+            f"train {summary['catalog']}: model reused; {len(summary['embedded'])} new or changed shape(s) "
+            f"embedded, {len(summary['removed'])} removed"
+        )
+    print(f"  checkpoint: {summary['checkpoint']}")
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from flows.train import train_flow
+
+    summary = _run_flow(
+        train_flow, args, dask=False, preset=args.preset, steps=args.steps, retrain=args.retrain
+    )
+    _print_train(summary)
+    _write_summary(args, summary)
+    return 0
+
+
+def _print_counts(stage: str, summary: dict, extra: str = "") -> None:
+    total = summary.get("shapes", summary.get("assets"))
+    print(
+        f"{stage} {summary['catalog']}: {total} items, {summary['processed']} computed, "
+        f"{summary['skipped']} up to date, {len(summary['failed'])} failed "
+        f"({summary['seconds']:.1f} s){extra}"
+    )
+    for failure in summary["failed"]:
+        print(f"  FAILED {failure['shape_id']}: {failure['reason'].splitlines()[0][:300]}")
+
+
+def cmd_canonicalize(args: argparse.Namespace) -> int:
+    from flows.canonicalize import canonicalize_flow
+
+    summary = _run_flow(canonicalize_flow, args)
+    _print_counts("canonicalize", summary)
+    if summary["round_trip_mean"] is not None:
+        print(
+            f"  round trip |Phi_0i(Phi_i0(x)) - x|: mean {summary['round_trip_mean']:.2e}, "
+            f"max {summary['round_trip_max']:.2e}"
+        )
+    _write_summary(args, summary)
+    return 0
+
+
+def cmd_correspond(args: argparse.Namespace) -> int:
+    from flows.correspond import correspond_flow
+
+    summary = _run_flow(correspond_flow, args)
+    _print_counts("correspond", summary, f"; templates {', '.join(summary['templates'])}")
+    print(summary["sms_markdown"])
+    _write_summary(args, summary)
+    return 0
+
+
+def cmd_assets(args: argparse.Namespace) -> int:
+    from flows.assets import assets_flow
+
+    summary = _run_flow(assets_flow, args)
+    _print_counts("assets", summary)
+    print(f"  library: {summary['folder']} (index {', '.join(summary['index'])})")
+    _write_summary(args, summary)
     return 0
 
 
@@ -71,8 +171,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk-size", type=int, default=4, help="shapes per Dask task")
     p.add_argument("--fail-on-error", action="store_true", help="exit non-zero when any shape failed")
     p.add_argument("--retry-failed", action="store_true", help="retry shapes that failed before")
-    p.add_argument("--summary-json", default=None, help="also write the run summary to this JSON file")
     p.set_defaults(func=cmd_preprocess)
+
+    p = sub.add_parser("train", help="train the hub-and-spoke deformation space (or embed new shapes)")
+    _add_common(p, dask=False)
+    p.add_argument("--preset", default=None, help="model preset: light (CPU default) or paper (GPU)")
+    p.add_argument("--steps", type=int, default=None, help="training steps (overrides the catalog's)")
+    p.add_argument("--retrain", action="store_true", help="train anew even if the model could be reused")
+    p.set_defaults(func=cmd_train)
+
+    for name, func, text in (
+        ("canonicalize", cmd_canonicalize, "deform every shape to the hub (canonical coordinates)"),
+        ("correspond", cmd_correspond, "dense correspondence maps, label transfer and the SMS table"),
+        ("assets", cmd_assets, "deform templates into every target: the annotated asset library"),
+    ):
+        p = sub.add_parser(name, help=text)
+        _add_common(p)
+        p.set_defaults(func=func)
+
+    for p in sub.choices.values():
+        p.add_argument("--summary-json", default=None, help="also write the run summary to this JSON file")
     return parser
 
 

@@ -36,7 +36,7 @@ def now() -> str:
 
 def chunked(items: Sequence, size: int) -> list[list]:
     size = max(1, int(size))
-    return [list(items[i:i + size]) for i in range(0, len(items), size)]
+    return [list(items[i : i + size]) for i in range(0, len(items), size)]
 
 
 def run_chunks(
@@ -72,8 +72,10 @@ def ready_shapes(catalog: Catalog) -> list[str]:
     """Shape ids the last preprocess run left ready; StoreError if preprocessing never ran."""
     manifest = store.read_manifest(catalog.store_path, "preprocess")
     if "ready" not in manifest:
-        raise StoreError(f"catalog {catalog.name!r}: no preprocessed shapes in {catalog.store_path}; "
-                         f"run `shapeflow preprocess {catalog.name}` first")
+        raise StoreError(
+            f"catalog {catalog.name!r}: no preprocessed shapes in {catalog.store_path}; "
+            f"run `shapeflow preprocess {catalog.name}` first"
+        )
     return list(manifest["ready"])
 
 

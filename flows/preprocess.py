@@ -62,7 +62,10 @@ def read_processed(store_path: Path, shape_id: str, keys: list[str] | None = Non
 
 @task(name="preprocess-shapes", cache_policy=NO_CACHE)
 def preprocess_chunk(
-    entries: list[ShapeEntry], keys: list[str], cfg: PreprocessConfig, label_names: tuple[str, ...],
+    entries: list[ShapeEntry],
+    keys: list[str],
+    cfg: PreprocessConfig,
+    label_names: tuple[str, ...],
     store_path: Path,
 ) -> list[dict[str, Any]]:
     """Preprocess a few shapes and write each to the store; failures are recorded, never raised."""
@@ -76,13 +79,26 @@ def preprocess_chunk(
             attrs.update(key=key, source=entry.source, label_names=list(label_names), metadata=raw.metadata)
             store.write_record(store_path, "shapes", entry.shape_id, arrays, attrs)
             store.remove_record(store_path, "failures", store.failure_name(STAGE, entry.shape_id))
-            results.append({"shape_id": entry.shape_id, "status": "ok",
-                            "seconds": time.perf_counter() - started, "stats": processed.stats})
+            results.append(
+                {
+                    "shape_id": entry.shape_id,
+                    "status": "ok",
+                    "seconds": time.perf_counter() - started,
+                    "stats": processed.stats,
+                }
+            )
         except Exception as exc:  # noqa: BLE001 - one bad shape must never stop the others
             reason = str(exc) if isinstance(exc, ShapeFlowError) else f"{type(exc).__name__}: {exc}"
             store.write_failure(store_path, STAGE, entry.shape_id, entry.source, reason, key)
-            results.append({"shape_id": entry.shape_id, "status": "failed", "reason": reason,
-                            "source": entry.source, "seconds": time.perf_counter() - started})
+            results.append(
+                {
+                    "shape_id": entry.shape_id,
+                    "status": "failed",
+                    "reason": reason,
+                    "source": entry.source,
+                    "seconds": time.perf_counter() - started,
+                }
+            )
     return results
 
 
@@ -92,9 +108,12 @@ def plan_preprocess(catalog: Catalog, cfg: PreprocessConfig) -> dict[str, Any]:
     done = store.list_records(catalog.store_path, "shapes")
     failed = {f["shape_id"]: f for f in store.list_failures(catalog.store_path, STAGE)}
     keys = {entry.shape_id: shape_key(entry, cfg, catalog.label_names) for entry in entries}
-    todo = [entry for entry in entries
-            if done.get(entry.shape_id, {}).get("key") != keys[entry.shape_id]
-            and failed.get(entry.shape_id, {}).get("key") != keys[entry.shape_id]]
+    todo = [
+        entry
+        for entry in entries
+        if done.get(entry.shape_id, {}).get("key") != keys[entry.shape_id]
+        and failed.get(entry.shape_id, {}).get("key") != keys[entry.shape_id]
+    ]
     listed = set(keys)
     gone = sorted(set(done) - listed)
     return {"entries": entries, "keys": keys, "todo": todo, "gone": gone}
@@ -123,19 +142,23 @@ def preprocess_flow(
     todo: list[ShapeEntry] = plan["todo"]
 
     def submit(chunk: list[ShapeEntry]):
-        return preprocess_chunk.submit(chunk, [plan["keys"][e.shape_id] for e in chunk], cfg,
-                                       catalog.label_names, store_path)
+        return preprocess_chunk.submit(
+            chunk, [plan["keys"][e.shape_id] for e in chunk], cfg, catalog.label_names, store_path
+        )
 
     def on_crash(chunk: list[ShapeEntry], exc: BaseException) -> list[dict[str, Any]]:
         reason = f"worker crashed while processing this shape's chunk: {type(exc).__name__}: {exc}"
         for entry in chunk:
-            store.write_failure(store_path, STAGE, entry.shape_id, entry.source, reason,
-                                plan["keys"][entry.shape_id])
-        return [{"shape_id": e.shape_id, "status": "failed", "reason": reason, "source": e.source}
-                for e in chunk]
+            store.write_failure(
+                store_path, STAGE, entry.shape_id, entry.source, reason, plan["keys"][entry.shape_id]
+            )
+        return [
+            {"shape_id": e.shape_id, "status": "failed", "reason": reason, "source": e.source} for e in chunk
+        ]
 
-    results = run_chunks(submit, chunked(todo, chunk_size), f"preprocess {catalog.name}", show_progress,
-                         on_crash)
+    results = run_chunks(
+        submit, chunked(todo, chunk_size), f"preprocess {catalog.name}", show_progress, on_crash
+    )
 
     records = store.list_records(store_path, "shapes")
     failures = store.list_failures(store_path, STAGE)
@@ -154,17 +177,21 @@ def preprocess_flow(
         "seconds": time.perf_counter() - started,
         "shape_seconds": [r["seconds"] for r in results if r["status"] == "ok"],
     }
-    store.write_manifest(store_path, STAGE, {
-        "ready": ready,
-        "keys": {sid: plan["keys"][sid] for sid in ready},
-        "failed": sorted(failed_ids & set(listed)),
-        "gone": plan["gone"],
-        "label_names": list(catalog.label_names),
-        "config": asdict(cfg),
-        "last_run": now(),
-        "processed": summary["processed"],
-        "seconds": summary["seconds"],
-    })
+    store.write_manifest(
+        store_path,
+        STAGE,
+        {
+            "ready": ready,
+            "keys": {sid: plan["keys"][sid] for sid in ready},
+            "failed": sorted(failed_ids & set(listed)),
+            "gone": plan["gone"],
+            "label_names": list(catalog.label_names),
+            "config": asdict(cfg),
+            "last_run": now(),
+            "processed": summary["processed"],
+            "seconds": summary["seconds"],
+        },
+    )
     if fail_on_error and summary["failed"]:
         lines = "\n".join(f"  {f['source']}: {f['reason']}" for f in summary["failed"])
         raise ShapeFlowError(f"{len(summary['failed'])} shape(s) failed preprocessing:\n{lines}")

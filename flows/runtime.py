@@ -86,8 +86,9 @@ def stop_process(process: subprocess.Popen, timeout_s: float = 20.0) -> None:
         process.wait(timeout=10)
 
 
-def start_prefect_server(port: int | None = None, log_path: Path | None = None,
-                         timeout_s: float = 120.0) -> tuple[subprocess.Popen, str]:
+def start_prefect_server(
+    port: int | None = None, log_path: Path | None = None, timeout_s: float = 120.0
+) -> tuple[subprocess.Popen, str]:
     """Start `prefect server start` on 127.0.0.1 in its own process group; returns (process, api_url)."""
     apply_quiet_env()
     port = port or _free_port()
@@ -96,9 +97,22 @@ def start_prefect_server(port: int | None = None, log_path: Path | None = None,
     log = open(log_path, "ab")  # noqa: SIM115 - handed to the child, closed with it
     env = {**os.environ, "PREFECT_API_URL": api_url}
     process = subprocess.Popen(
-        [_prefect_executable(), "server", "start", "--host", "127.0.0.1", "--port", str(port),
-         "--analytics-off", "--no-ui"],
-        stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True,
+        [
+            _prefect_executable(),
+            "server",
+            "start",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--analytics-off",
+            "--no-ui",
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        env=env,
+        start_new_session=True,
     )
     log.close()
     try:
@@ -120,8 +134,11 @@ def prefect_api() -> Iterator[str]:
         with temporary_settings({PREFECT_API_URL: existing}):
             yield existing
         return
-    print("PREFECT_API_URL is not set: starting a Prefect server on 127.0.0.1 for this run ...",
-          file=sys.stderr, flush=True)
+    print(
+        "PREFECT_API_URL is not set: starting a Prefect server on 127.0.0.1 for this run ...",
+        file=sys.stderr,
+        flush=True,
+    )
     process, api_url = start_prefect_server()
     # Dask workers are separate processes: they learn the URL from the environment they inherit.
     os.environ["PREFECT_API_URL"] = api_url

@@ -37,8 +37,10 @@ def train_settings(catalog: Catalog, preset: str | None = None, steps: int | Non
     options = catalog.options(STAGE)
     unknown = sorted(set(options) - TRAIN_OPTION_KEYS)
     if unknown:
-        raise CatalogError(f"catalog {catalog.name!r}.train: unknown key(s) {unknown}; "
-                           f"valid keys are {sorted(TRAIN_OPTION_KEYS)}")
+        raise CatalogError(
+            f"catalog {catalog.name!r}.train: unknown key(s) {unknown}; "
+            f"valid keys are {sorted(TRAIN_OPTION_KEYS)}"
+        )
     preset = preset or options.get("preset", "light")
     train_cfg = TrainConfig.preset(preset, **dict(options.get("train", {}) or {}))
     if steps is not None:
@@ -47,13 +49,20 @@ def train_settings(catalog: Catalog, preset: str | None = None, steps: int | Non
     retrain_share = float(options.get("retrain_share", 0.25))
     if not 0.0 <= retrain_share <= 1.0:
         raise CatalogError(f"catalog {catalog.name!r}.train.retrain_share must be in [0, 1]")
-    return {"preset": preset, "train_cfg": train_cfg, "flow_cfg": flow_cfg, "retrain_share": retrain_share,
-            "embed_iterations": int(options.get("embed_iterations", 30))}
+    return {
+        "preset": preset,
+        "train_cfg": train_cfg,
+        "flow_cfg": flow_cfg,
+        "retrain_share": retrain_share,
+        "embed_iterations": int(options.get("embed_iterations", 30)),
+    }
 
 
 def load_surface_points(store_path: Path, shape_ids: list[str]) -> dict[str, np.ndarray]:
-    return {sid: store.read_record(store_path, "shapes", sid, ["surface_points"])[0]["surface_points"]
-            for sid in shape_ids}
+    return {
+        sid: store.read_record(store_path, "shapes", sid, ["surface_points"])[0]["surface_points"]
+        for sid in shape_ids
+    }
 
 
 def save_latent_table(path: Path, latents: dict[str, np.ndarray]) -> str:
@@ -78,8 +87,9 @@ def latent_key(vector: np.ndarray) -> str:
 
 
 @task(name="train-deformation-space", cache_policy=NO_CACHE)
-def train_task(catalog: Catalog, settings: dict[str, Any], shape_ids: list[str], run_dir: Path,
-               show_progress: bool) -> dict[str, Any]:
+def train_task(
+    catalog: Catalog, settings: dict[str, Any], shape_ids: list[str], run_dir: Path, show_progress: bool
+) -> dict[str, Any]:
     points = load_surface_points(catalog.store_path, shape_ids)
     train_cfg: TrainConfig = settings["train_cfg"]
     bar = tqdm(total=train_cfg.steps, desc=f"train {catalog.name}", unit="step", disable=not show_progress)
@@ -96,19 +106,34 @@ def train_task(catalog: Catalog, settings: dict[str, Any], shape_ids: list[str],
         bar.refresh()
 
     try:
-        result = train_deformation_space(points, train_cfg, settings["flow_cfg"], run_dir, resume=True,
-                                         progress=progress)
+        result = train_deformation_space(
+            points, train_cfg, settings["flow_cfg"], run_dir, resume=True, progress=progress
+        )
     finally:
         bar.close()
-    return {"checkpoint": str(result.best_checkpoint), "latents": result.latents,
-            "train_ids": result.train_ids, "val_ids": result.val_ids, "best": result.best,
-            "loss_history": result.loss_history, "val_history": result.val_history,
-            "seconds": result.seconds, "steps": result.steps_done, "resumed_from": result.resumed_from}
+    return {
+        "checkpoint": str(result.best_checkpoint),
+        "latents": result.latents,
+        "train_ids": result.train_ids,
+        "val_ids": result.val_ids,
+        "best": result.best,
+        "loss_history": result.loss_history,
+        "val_history": result.val_history,
+        "seconds": result.seconds,
+        "steps": result.steps_done,
+        "resumed_from": result.resumed_from,
+    }
 
 
 @task(name="embed-new-shapes", cache_policy=NO_CACHE)
-def embed_task(catalog: Catalog, checkpoint: str, latents: dict[str, np.ndarray], reference_ids: list[str],
-               new_ids: list[str], iterations: int) -> dict[str, np.ndarray]:
+def embed_task(
+    catalog: Catalog,
+    checkpoint: str,
+    latents: dict[str, np.ndarray],
+    reference_ids: list[str],
+    new_ids: list[str],
+    iterations: int,
+) -> dict[str, np.ndarray]:
     import torch
 
     model, _, _ = load_model(checkpoint)
@@ -134,8 +159,9 @@ def train_flow(
     settings = train_settings(catalog, preset, steps)
     ready = ready_shapes(catalog)
     if len(ready) < 2:
-        raise StoreError(f"catalog {catalog.name!r}: training needs at least 2 preprocessed shapes, "
-                         f"{len(ready)} ready")
+        raise StoreError(
+            f"catalog {catalog.name!r}: training needs at least 2 preprocessed shapes, {len(ready)} ready"
+        )
     pkeys = preprocess_keys(catalog)
     config_key = content_key(settings["train_cfg"].identity_dict(), settings["flow_cfg"].to_dict())
     try:
@@ -145,17 +171,29 @@ def train_flow(
     known = previous.get("shapes", {})
     changed = [sid for sid in ready if known.get(sid, {}).get("preprocess_key") != pkeys[sid]]
     removed = sorted(set(known) - set(ready))
-    reusable = (previous and previous.get("config_key") == config_key
-                and Path(previous["checkpoint"]).is_file()
-                and file_sha256(Path(previous["checkpoint"])) == previous.get("checkpoint_sha"))
+    reusable = (
+        previous
+        and previous.get("config_key") == config_key
+        and Path(previous["checkpoint"]).is_file()
+        and file_sha256(Path(previous["checkpoint"])) == previous.get("checkpoint_sha")
+    )
     share_new = len(changed) / len(ready)
     must_train = retrain or not reusable or share_new > settings["retrain_share"]
 
-    summary: dict[str, Any] = {"catalog": catalog.name, "shapes": len(ready), "changed": changed,
-                               "removed": removed, "trained": False, "embedded": []}
+    summary: dict[str, Any] = {
+        "catalog": catalog.name,
+        "shapes": len(ready),
+        "changed": changed,
+        "removed": removed,
+        "trained": False,
+        "embedded": [],
+    }
     if not must_train and not changed and not removed:
-        summary.update(checkpoint=previous["checkpoint"], seconds=time.perf_counter() - started,
-                       note="up to date: nothing to do")
+        summary.update(
+            checkpoint=previous["checkpoint"],
+            seconds=time.perf_counter() - started,
+            note="up to date: nothing to do",
+        )
         return summary
 
     if must_train:
@@ -165,15 +203,35 @@ def train_flow(
         checkpoint = trained["checkpoint"]
         latents = {sid: np.asarray(v, np.float32) for sid, v in trained["latents"].items()}
         origins = {sid: ("train" if sid in trained["train_ids"] else "validation") for sid in latents}
-        history = {key: trained[key] for key in ("loss_history", "val_history", "best", "train_ids",
-                                                 "val_ids", "seconds", "steps", "resumed_from")}
-        summary.update(trained=True, best=trained["best"], train_seconds=trained["seconds"],
-                       steps=trained["steps"], reason="retrain requested" if retrain else
-                       ("no reusable model" if not reusable else f"{share_new:.0%} of the catalog is new"))
+        history = {
+            key: trained[key]
+            for key in (
+                "loss_history",
+                "val_history",
+                "best",
+                "train_ids",
+                "val_ids",
+                "seconds",
+                "steps",
+                "resumed_from",
+            )
+        }
+        summary.update(
+            trained=True,
+            best=trained["best"],
+            train_seconds=trained["seconds"],
+            steps=trained["steps"],
+            reason="retrain requested"
+            if retrain
+            else ("no reusable model" if not reusable else f"{share_new:.0%} of the catalog is new"),
+        )
     else:
         checkpoint = previous["checkpoint"]
-        latents = {sid: v for sid, v in load_latent_table(Path(previous["latent_table"])).items()
-                   if sid in ready and sid not in changed}
+        latents = {
+            sid: v
+            for sid, v in load_latent_table(Path(previous["latent_table"])).items()
+            if sid in ready and sid not in changed
+        }
         origins = {sid: known[sid]["origin"] for sid in latents}
         history = previous.get("history", {})
         if changed:
@@ -192,12 +250,19 @@ def train_flow(
         "preset": settings["preset"],
         "latent_table": str(table_path),
         "latent_table_sha": table_sha,
-        "shapes": {sid: {"preprocess_key": pkeys[sid], "origin": origins[sid],
-                         "latent_key": latent_key(latents[sid])} for sid in sorted(latents)},
+        "shapes": {
+            sid: {
+                "preprocess_key": pkeys[sid],
+                "origin": origins[sid],
+                "latent_key": latent_key(latents[sid]),
+            }
+            for sid in sorted(latents)
+        },
         "history": history,
         "last_run": now(),
     }
     store.write_manifest(catalog.store_path, STAGE, manifest)
-    summary.update(checkpoint=str(checkpoint), latent_table=str(table_path),
-                   seconds=time.perf_counter() - started)
+    summary.update(
+        checkpoint=str(checkpoint), latent_table=str(table_path), seconds=time.perf_counter() - started
+    )
     return summary

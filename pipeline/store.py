@@ -5,7 +5,8 @@ Layout (Zarr v3, local directory store)::
     STORE/                      root group; its attrs hold one manifest per stage (written by flows only)
       shapes/<shape_id>/        preprocessed shape: vertices, faces, samples, occupancy, labels, transform
       canonical/<shape_id>/     shape deformed to the hub
-      correspondence/<name>/    dense maps
+      correspondence/<shape_id>/ dense maps to the reference templates
+      assets/<asset_id>/        per-vertex maps of a deformed asset
       failures/<stage>__<id>/   a failed shape: attrs {stage, shape_id, source, reason, key}
 
 Why records are written the way they are (see STACK.md): concurrent writers lose attribute updates on a
@@ -31,7 +32,7 @@ import zarr
 
 from pipeline.errors import StoreError
 
-STAGE_GROUPS = ("shapes", "canonical", "correspondence", "failures")
+STAGE_GROUPS = ("shapes", "canonical", "correspondence", "assets", "failures")
 _TMP_PREFIX = ".tmp-"
 
 
