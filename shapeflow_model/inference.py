@@ -18,8 +18,13 @@ DIRECTIONS = ("to_hub", "from_hub")
 
 
 @torch.no_grad()
-def deform_many(model: Deformer, point_sets: Sequence[np.ndarray], latents: Sequence[np.ndarray],
-                direction: str = "to_hub", chunk: int = 8192) -> list[np.ndarray]:
+def deform_many(
+    model: Deformer,
+    point_sets: Sequence[np.ndarray],
+    latents: Sequence[np.ndarray],
+    direction: str = "to_hub",
+    chunk: int = 8192,
+) -> list[np.ndarray]:
     """Deform each point set (N_k, 3) along its own latent's leg: to the hub or from it.
 
     Returns float32 arrays with the shapes of the inputs. With a fixed-step solver each row's result
@@ -39,11 +44,11 @@ def deform_many(model: Deformer, point_sets: Sequence[np.ndarray], latents: Sequ
     for row, points in enumerate(point_sets):
         points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
         padded[row, : len(points)] = points
-        padded[row, len(points):] = points[0] if len(points) else 0.0
+        padded[row, len(points) :] = points[0] if len(points) else 0.0
     z = torch.as_tensor(np.stack([np.asarray(v, np.float32).reshape(-1) for v in latents])).to(dev, dtype)
     leg = model.to_hub if direction == "to_hub" else model.from_hub
     out = np.empty_like(padded)
     for lo in range(0, n_max, max(1, int(chunk))):
-        x = torch.as_tensor(padded[:, lo:lo + chunk]).to(dev, dtype)
-        out[:, lo:lo + chunk] = leg(x, z).cpu().numpy()
+        x = torch.as_tensor(padded[:, lo : lo + chunk]).to(dev, dtype)
+        out[:, lo : lo + chunk] = leg(x, z).cpu().numpy()
     return [out[row, :size] for row, size in enumerate(sizes)]

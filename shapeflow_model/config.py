@@ -1,0 +1,287 @@
+"""Configurations of the flow network and of hub-and-spoke training.
+
+Both are frozen dataclasses with a JSON-able `to_dict` and a strict `from_dict` (unknown keys are
+refused with the list of valid ones), so that a checkpoint can carry its configuration as plain JSON
+and a resumed run can prove it trains the same model.
+
+Presets by name: `FlowConfig.preset("light" | "paper")`, `TrainConfig.preset("light" | "paper")`.
+`light` is the CPU default (MODEL.md's calibration: it beat the identity by 3x in 5 minutes on 2 cores);
+`paper` holds the paper's ShapeNet sizes and is meant for a GPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar
+
+from pipeline.errors import ShapeFlowError
+
+#: activation names accepted by the flow network (case-insensitive).
+ACTIVATIONS: tuple[str, ...] = ("elu", "silu", "softplus", "relu", "leakyrelu")
+#: activations whose second derivative exists: the only ones a curl (divergence-free) flow may use.
+SMOOTH_ACTIVATIONS: tuple[str, ...] = ("elu", "silu", "softplus")
+ADAPTIVE_SOLVERS: tuple[str, ...] = ("dopri5", "bosh3", "adaptive_heun")
+FIXED_SOLVERS: tuple[str, ...] = ("rk4", "midpoint", "euler")
+SYMMETRY_PLANES: dict[str, int] = {"yz": 0, "xz": 1, "xy": 2}  # plane -> index of its normal axis
+PAIR_MODES: tuple[str, ...] = ("hub", "direct")
+CHAMFER_KINDS: tuple[str, ...] = ("squared", "l1")
+
+
+class ConfigError(ShapeFlowError, ValueError):
+    """A configuration value or key that is not valid (the message lists the valid choices)."""
+
+
+def _from_dict(cls: type, data: dict[str, Any]) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{cls.__name__}.from_dict expects a dict, got {type(data).__name__}")
+    valid = [f.name for f in fields(cls)]
+    unknown = sorted(set(data) - set(valid))
+    if unknown:
+        raise ConfigError(f"{cls.__name__}: unknown key(s) {unknown}; valid keys are {valid}")
+    kwargs = dict(data)
+    for f in fields(cls):
+        # JSON has no tuples: lists come back for tuple-typed fields.
+        if f.name in kwargs and isinstance(kwargs[f.name], list):
+            kwargs[f.name] = tuple(kwargs[f.name])
+    return cls(**kwargs)
+
+
+def _to_dict(obj: Any) -> dict[str, Any]:
+    out = {}
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        out[f.name] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def _preset(cls: type, presets: dict[str, dict[str, Any]], name: str, overrides: dict[str, Any]) -> Any:
+    if name not in presets:
+        raise ConfigError(f"{cls.__name__}: unknown preset {name!r}; valid presets are {sorted(presets)}")
+    return _from_dict(cls, {**presets[name], **overrides})
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """The deformation network h(x, z) and how its ODE is integrated."""
+
+    # Size c of each shape's latent code (paper: 128 for reconstruction, 512 for canonicalisation).
+    latent_size: int = 32
+    # Hidden layer widths of the IM-NET-like MLP (paper n_f = 128: 2048, 1024, 512, 256, 128).
+    widths: tuple[int, ...] = (64, 64, 64)
+    # Activation by name: elu, silu, softplus, relu, leakyrelu (divergence-free needs a smooth one).
+    activation: str = "elu"
+    # Concatenate the raw input (x, z) again into every hidden layer, as IM-NET does.
+    skip_input: bool = True
+    # Volume-conserving flow h = curl g (4-5x the cost of the plain flow).
+    divergence_free: bool = False
+    # Mirror symmetry of the field about a coordinate plane through the origin ("yz", "xz", "xy") or None.
+    symmetry_plane: str | None = None
+    # "hub": legs to and from the zero hub latent (sign +1 / -1, no sign network);
+    # "direct": one solve from z_i to z_j with an odd sign network s(u).
+    pair_mode: str = "hub"
+    # Hidden widths of the bias-free tanh sign network (direct mode only).
+    sign_widths: tuple[int, ...] = (32,)
+    # ODE solver: dopri5, bosh3, adaptive_heun (adaptive) or rk4, midpoint, euler (fixed step).
+    solver: str = "rk4"
+    # Relative / absolute tolerance of adaptive solvers.
+    rtol: float = 1e-4
+    atol: float = 1e-4
+    # Steps per leg (t in [0, 1]) of fixed-step solvers.
+    steps: int = 4
+    # Gradients by the adjoint ODE instead of backpropagation through the solver (less memory, slower).
+    adjoint: bool = False
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
+        # MODEL.md calibration: [x, z] -> 3 x 64 ELU -> 3, latent 32, rk4 with 4 steps per leg.
+        "light": {},
+        # Paper, ShapeNet: n_f = 128, ReLU, dopri5 at 1e-4, symmetry about the yz plane.
+        "paper": {
+            "latent_size": 128,
+            "widths": (2048, 1024, 512, 256, 128),
+            "activation": "relu",
+            "symmetry_plane": "yz",
+            "solver": "dopri5",
+            "rtol": 1e-4,
+            "atol": 1e-4,
+        },
+    }
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
+        object.__setattr__(self, "sign_widths", tuple(int(w) for w in self.sign_widths))
+        object.__setattr__(self, "activation", str(self.activation).lower())
+        if self.latent_size < 1:
+            raise ConfigError(f"FlowConfig.latent_size must be >= 1, got {self.latent_size}")
+        if not self.widths or min(self.widths) < 1:
+            raise ConfigError(
+                f"FlowConfig.widths must be a non-empty tuple of positive ints, got {self.widths}"
+            )
+        if self.activation not in ACTIVATIONS:
+            raise ConfigError(
+                f"FlowConfig.activation: unknown activation {self.activation!r}; "
+                f"valid names are {list(ACTIVATIONS)}"
+            )
+        if self.divergence_free and self.activation not in SMOOTH_ACTIVATIONS:
+            raise ConfigError(
+                f"FlowConfig: a divergence-free flow needs a C^2 activation "
+                f"(one of {list(SMOOTH_ACTIVATIONS)}); {self.activation!r} is piecewise linear, "
+                f"so the curl of its potential is zero almost everywhere"
+            )
+        if self.symmetry_plane is not None and self.symmetry_plane not in SYMMETRY_PLANES:
+            raise ConfigError(
+                f"FlowConfig.symmetry_plane: unknown plane {self.symmetry_plane!r}; "
+                f"valid values are {sorted(SYMMETRY_PLANES)} or None"
+            )
+        if self.pair_mode not in PAIR_MODES:
+            raise ConfigError(
+                f"FlowConfig.pair_mode: unknown mode {self.pair_mode!r}; valid are {list(PAIR_MODES)}"
+            )
+        if self.solver not in ADAPTIVE_SOLVERS + FIXED_SOLVERS:
+            raise ConfigError(
+                f"FlowConfig.solver: unknown solver {self.solver!r}; "
+                f"valid are {list(ADAPTIVE_SOLVERS + FIXED_SOLVERS)}"
+            )
+        if self.steps < 1:
+            raise ConfigError(f"FlowConfig.steps must be >= 1, got {self.steps}")
+        if not (self.rtol > 0 and self.atol > 0):
+            raise ConfigError(f"FlowConfig.rtol and atol must be > 0, got {self.rtol}, {self.atol}")
+
+    @property
+    def adaptive(self) -> bool:
+        return self.solver in ADAPTIVE_SOLVERS
+
+    @property
+    def symmetry_axis(self) -> int | None:
+        """Index of the axis the mirror plane is normal to (yz -> 0), or None."""
+        return None if self.symmetry_plane is None else SYMMETRY_PLANES[self.symmetry_plane]
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> FlowConfig:
+        return _from_dict(cls, data)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_dict(self)
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> FlowConfig:
+        return _preset(cls, cls.PRESETS, name, overrides)
+
+    def replace(self, **changes: Any) -> FlowConfig:
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hub-and-spoke training of the flow network and the per-shape latent codes (auto-decoder)."""
+
+    # Total optimisation steps (a resumed run may raise it to train further).
+    steps: int = 2000
+    # Random shape pairs (i, j) per step; each pair is deformed both ways.
+    batch_pairs: int = 8
+    # Surface points sampled per shape and step (with replacement, a fresh subset every step).
+    points_per_shape: int = 512
+    # Adam learning rates of the network and of the latent table.
+    lr_net: float = 1e-3
+    lr_latents: float = 1e-2
+    # Standard deviation of the N(0, std^2) initial latent codes (paper: 0.1).
+    latent_init_std: float = 0.1
+    # Write last.pt every this many steps (and at the end).
+    checkpoint_every: int = 100
+    # Validate on the held-out shapes every this many steps (0: only at the end).
+    val_every: int = 200
+    # Fraction of the shapes held out for validation (at least one when > 0 and there are >= 3 shapes).
+    val_fraction: float = 0.2
+    # Held-out pairs the validation Chamfer is averaged over (each deformed both ways).
+    val_pairs: int = 16
+    # Adam steps that fit the held-out latents with the network frozen, before each validation.
+    val_fit_steps: int = 40
+    # Training shapes each held-out shape is compared with per fitting step.
+    val_refs: int = 2
+    # Points per shape in validation fitting and scoring.
+    val_points: int = 512
+    # Seed of the network initialisation, the latent table, the split and all sampling.
+    seed: int = 0
+    # Mirror each sampled point subset about the flow's symmetry plane (half sampled, half mirrored).
+    symmetric_duplication: bool = False
+    # Weight of the edge-length (isometry) loss; needs meshes passed to training.
+    edge_loss_weight: float = 0.0
+    # Mesh edges sampled per shape and step for the edge-length loss.
+    edges_per_shape: int = 256
+    # Chamfer used for the loss and the validation: "squared" (mean squared NN distance) or "l1" (unsquared).
+    chamfer: str = "squared"
+    # Learning rate and initial std of latent fitting (held-out validation and embedding; paper: 1e-2, 1e-4).
+    embed_lr: float = 1e-2
+    embed_init_std: float = 1e-4
+    # Wall-clock budget in seconds (stops after the step that crosses it; timing-dependent, for benchmarks).
+    max_seconds: float | None = None
+    # "auto" (CUDA when present, else CPU), "cpu", "cuda", "cuda:1", ...
+    device: str = "auto"
+
+    # Fields a resumed run may change without changing what is trained.
+    RUNTIME_FIELDS: ClassVar[frozenset[str]] = frozenset(
+        {"steps", "checkpoint_every", "val_every", "max_seconds", "device"}
+    )
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
+        # MODEL.md calibration: Adam 1e-3 / 1e-2, 8 pairs, 512 points.
+        "light": {},
+        # Paper, ShapeNet: 256 pairs (8 GPUs), 204,800 steps, one learning rate, symmetric data.
+        "paper": {
+            "steps": 204800,
+            "batch_pairs": 256,
+            "points_per_shape": 512,
+            "lr_net": 1e-3,
+            "lr_latents": 1e-3,
+            "checkpoint_every": 1000,
+            "val_every": 2000,
+        },
+    }
+
+    def __post_init__(self) -> None:
+        positive = (
+            "steps",
+            "batch_pairs",
+            "points_per_shape",
+            "checkpoint_every",
+            "val_pairs",
+            "val_points",
+            "edges_per_shape",
+        )
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ConfigError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("val_every", "val_fit_steps", "edge_loss_weight"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.val_refs < 1:
+            raise ConfigError(f"TrainConfig.val_refs must be >= 1, got {self.val_refs}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ConfigError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
+        for name in ("lr_net", "lr_latents", "latent_init_std", "embed_lr", "embed_init_std"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.chamfer not in CHAMFER_KINDS:
+            raise ConfigError(
+                f"TrainConfig.chamfer: unknown kind {self.chamfer!r}; valid are {list(CHAMFER_KINDS)}"
+            )
+        if self.symmetric_duplication and self.points_per_shape < 2:
+            raise ConfigError("TrainConfig.symmetric_duplication needs points_per_shape >= 2")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        return _from_dict(cls, data)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_dict(self)
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> TrainConfig:
+        return _preset(cls, cls.PRESETS, name, overrides)
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+    def identity_dict(self) -> dict[str, Any]:
+        """The fields that define what is trained (a resume must match them exactly)."""
+        return {k: v for k, v in self.to_dict().items() if k not in self.RUNTIME_FIELDS}

@@ -1,0 +1,247 @@
+"""The ShapeFlow deformer: ODE legs to and from the hub, pairs as their composition.
+
+Hub-and-spoke legs (MODEL.md), shape i with latent z_i, t in [0, 1]:
+    to hub:    dx/dt = h(x, (1 - t) z_i) * ||z_i||,   Phi_i0(x) = x(1)
+    from hub:  the same ODE integrated backward from t = 1 to t = 0 (Phi_0i = Phi_i0^-1)
+    pair:      Phi_ij = Phi_0j o Phi_i0, two separate solves (never one solve across the kink at the hub);
+               Phi_ii returns its input exactly.
+Direct mode (no hub), one solve:  dx/dt = h(x, z_i + t (z_j - z_i)) * s(u) * ||z_j - z_i||,
+u = (z_j - z_i) / ||z_j - z_i||, s odd, so that Phi_ji = Phi_ij^-1.
+
+Every call takes the latents as arguments (a batch of B shapes, each its own latent, in one solve of the
+state (B, N, 3)); nothing about a call is kept on the module except the NFE statistics.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torchdiffeq import odeint, odeint_adjoint
+
+from .config import FlowConfig
+from .networks import SignNet, VelocityField
+
+
+def default_device() -> torch.device:
+    """CUDA when present, else CPU."""
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def resolve_device(name: str | torch.device | None) -> torch.device:
+    if name is None or str(name) == "auto":
+        return default_device()
+    return torch.device(name)
+
+
+@dataclass
+class NFECounter:
+    """Function evaluations of the ODE right-hand side (statistics only).
+
+    `forward`: evaluations (in the forward solves, and in the adjoint's backward solves);
+    `backward`: vector-Jacobian products through an evaluation during backpropagation (direct backprop: one
+    per recorded evaluation; adjoint: one per step of the augmented backward ODE).
+    """
+
+    forward: int = 0
+    backward: int = 0
+
+    def reset(self) -> None:
+        self.forward = 0
+        self.backward = 0
+
+
+class _LegFunc(nn.Module):
+    """Right-hand side of one solve: h(x, z(t)) * scale with z(t) = z0 + t dz as precomputed context.
+
+    A module (not a closure) so that odeint_adjoint can take it; it is built per solve and discarded.
+    """
+
+    def __init__(
+        self,
+        field: VelocityField,
+        a: Tensor,
+        d: Tensor | None,
+        scale: Tensor,
+        t_lo: float,
+        t_hi: float,
+        counter: NFECounter,
+    ):
+        super().__init__()
+        self.field = field
+        self.a, self.d, self.scale = a, d, scale
+        self.t_lo, self.t_hi = t_lo, t_hi
+        self.counter = counter
+
+    def _count_vjp(self, grad: Tensor) -> None:
+        self.counter.backward += 1
+
+    def forward(self, t: Tensor, x: Tensor) -> Tensor:
+        self.counter.forward += 1
+        # Adaptive solvers may probe past the end of [0, 1]; the latent path is clamped there.
+        t = torch.clamp(t, self.t_lo, self.t_hi)
+        lat = self.a if self.d is None else self.a + t * self.d
+        out = self.field(x, lat) * self.scale
+        if out.requires_grad:
+            out.register_hook(self._count_vjp)
+        return out
+
+
+class Deformer(nn.Module):
+    """Learnable deformations among shapes: `to_hub`, `from_hub`, `pair` on batched point sets.
+
+    points: (B, N, 3), latents: (B, c) (one per row), float32 (or float64 after `.double()`).
+    """
+
+    def __init__(self, cfg: FlowConfig, generator: torch.Generator | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self.field = VelocityField(cfg, generator)
+        self.sign = (
+            SignNet(cfg.latent_size, cfg.sign_widths, generator) if cfg.pair_mode == "direct" else None
+        )
+        self.nfe = NFECounter()
+
+    # ----------------------------------------------------------------------------------------- checks
+    def _check(self, points: Tensor, *zs: Tensor) -> None:
+        if points.dim() != 3 or points.shape[-1] != 3:
+            raise ValueError(f"points must be (B, N, 3), got {tuple(points.shape)}")
+        for z in zs:
+            if z.dim() != 2 or z.shape[0] != points.shape[0] or z.shape[1] != self.cfg.latent_size:
+                raise ValueError(
+                    f"latents must be (B, c) = ({points.shape[0]}, {self.cfg.latent_size}), "
+                    f"got {tuple(z.shape)}"
+                )
+
+    # ------------------------------------------------------------------------------------------ solve
+    def _solve(self, points: Tensor, z0: Tensor, dz: Tensor, scale: Tensor, t0: float, t1: float) -> Tensor:
+        """Integrate dx/dt = h(x, z0 + t dz) * scale from t0 to t1 (scale (B, 1))."""
+        cfg = self.cfg
+        a, d = self.field.context(z0, dz)
+        func = _LegFunc(self.field, a, d, scale.unsqueeze(-1), min(t0, t1), max(t0, t1), self.nfe)
+        dtype, dev = points.dtype, points.device
+        if cfg.adaptive:
+            t = torch.tensor([t0, t1], dtype=dtype, device=dev)
+            # step_t = [t1]: the last step ends exactly at t1 instead of overshooting and interpolating.
+            options = {"step_t": torch.tensor([t1], dtype=dtype, device=dev)}
+            kw = dict(rtol=cfg.rtol, atol=cfg.atol, method=cfg.solver, options=options)
+        else:
+            t = torch.linspace(t0, t1, cfg.steps + 1, dtype=dtype, device=dev)  # the grid itself
+            kw = dict(method=cfg.solver)
+        if cfg.adjoint and torch.is_grad_enabled():
+            # The latent context (a, d, scale) is handed over as adjoint parameters, and the parameters
+            # that only feed it are left out, so that no gradient is counted twice.
+            ctx_ids = {id(p) for p in self.field.net.context_parameters()}
+            params = [p for p in self.field.parameters() if id(p) not in ctx_ids]
+            params += [x for x in (a, d, func.scale) if x is not None and x.requires_grad]
+            params = [p for p in params if p.requires_grad]
+            ys = odeint_adjoint(func, points, t, adjoint_params=tuple(params), **kw)
+        else:
+            ys = odeint(func, points, t, **kw)
+        return ys[-1]
+
+    def _hub_scale(self, z: Tensor) -> Tensor:
+        norm = torch.linalg.vector_norm(z, dim=-1, keepdim=True)
+        if self.sign is None:
+            return norm
+        # Direct mode's to-hub leg is the direct path from z to 0: s(-z/|z|) |z|.
+        return self.sign(-z / norm.clamp_min(torch.finfo(z.dtype).tiny)) * norm
+
+    def to_hub(self, points: Tensor, z: Tensor, t_end: float = 1.0) -> Tensor:
+        """Phi_i0: deform shape rows to the hub (latent 0). points (B, N, 3), z (B, c) -> (B, N, 3).
+
+        `t_end` < 1 stops part way: by consistency this equals the whole leg of latent (1 - t_end) z
+        followed by nothing, i.e. the point set seen at latent (1 - t_end) z.
+        """
+        self._check(points, z)
+        return self._solve(points, z, -z, self._hub_scale(z), 0.0, float(t_end))
+
+    def from_hub(self, points: Tensor, z: Tensor) -> Tensor:
+        """Phi_0j: deform hub points to shape rows with latents z: (B, N, 3), (B, c) -> (B, N, 3)."""
+        self._check(points, z)
+        return self._solve(points, z, -z, self._hub_scale(z), 1.0, 0.0)
+
+    def pair(self, points: Tensor, z_src: Tensor, z_dst: Tensor) -> Tensor:
+        """Phi_ij: deform rows from latent z_src to z_dst; rows with z_src == z_dst come back exactly."""
+        self._check(points, z_src, z_dst)
+        same = (z_src == z_dst).all(dim=-1)
+        if bool(same.all()):
+            return points.clone()
+        if self.sign is None:
+            out = self.from_hub(self.to_hub(points, z_src), z_dst)
+        else:
+            dz = z_dst - z_src
+            norm = torch.linalg.vector_norm(dz, dim=-1, keepdim=True)
+            u = dz / norm.clamp_min(torch.finfo(dz.dtype).tiny)
+            out = self._solve(points, z_src, dz, self.sign(u) * norm, 0.0, 1.0)
+        if bool(same.any()):
+            out = torch.where(same[:, None, None], points, out)
+        return out
+
+    def velocity(self, points: Tensor, z: Tensor) -> Tensor:
+        """h(x, z) itself (no leg scaling): (B, N, 3), (B, c) -> (B, N, 3)."""
+        self._check(points, z)
+        return self.field.field(points, z)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+
+LatentRef = str | None | Tensor | np.ndarray
+
+
+def _latent(latents: Mapping[str, Tensor], ref: LatentRef, c: int, dev, dtype) -> Tensor:
+    if ref is None:
+        return torch.zeros(c, device=dev, dtype=dtype)
+    if isinstance(ref, str):
+        if ref not in latents:
+            raise KeyError(f"shape {ref!r} has no latent code (known: {len(latents)} shapes)")
+        ref = latents[ref]
+    z = torch.as_tensor(ref, dtype=dtype, device=dev).reshape(-1)
+    if z.numel() != c:
+        raise ValueError(f"latent code has {z.numel()} entries, the model expects {c}")
+    return z
+
+
+@torch.no_grad()
+def deform_points(
+    model: Deformer,
+    latents: Mapping[str, Tensor],
+    points: np.ndarray | Tensor,
+    src: LatentRef,
+    dst: LatentRef,
+    chunk: int = 32768,
+) -> np.ndarray:
+    """Deform a large point set (N, 3) from shape `src` to shape `dst`, chunked over N, without gradients.
+
+    src / dst: a shape id (looked up in `latents`), a latent vector (c,), or None for the hub (canonical
+    space). So canonicalising a shape's mesh is `deform_points(model, latents, verts, sid, None)`.
+    Returns float32 (N, 3). With an adaptive solver each chunk takes its own steps, so results depend
+    slightly on `chunk` (within the solver tolerance); fixed-step solvers do not.
+    """
+    dev = model.device
+    dtype = next(model.parameters()).dtype
+    pts = torch.as_tensor(np.asarray(points) if not isinstance(points, Tensor) else points)
+    if pts.dim() != 2 or pts.shape[-1] != 3:
+        raise ValueError(f"points must be (N, 3), got {tuple(pts.shape)}")
+    c = model.cfg.latent_size
+    zs = _latent(latents, src, c, dev, dtype)
+    zd = _latent(latents, dst, c, dev, dtype)
+    out = np.empty((pts.shape[0], 3), dtype=np.float32)
+    if bool((zs == zd).all()):
+        out[:] = pts.detach().cpu().numpy()
+        return out
+    for lo in range(0, pts.shape[0], max(1, int(chunk))):
+        x = pts[lo : lo + chunk].to(device=dev, dtype=dtype).unsqueeze(0)
+        if src is None:
+            y = model.from_hub(x, zd[None])
+        elif dst is None:
+            y = model.to_hub(x, zs[None])
+        else:
+            y = model.pair(x, zs[None], zd[None])
+        out[lo : lo + chunk] = y[0].cpu().numpy()
+    return out

@@ -1,0 +1,131 @@
+"""Encoder-free embedding of new point clouds into a trained deformation space (MODEL.md "Using the space").
+
+For each new shape n only its latent z_n is optimised (network frozen) to minimise
+    sum_i C(Phi_0i(Phi_n0(X_n)), X_i) + C(X_n, Phi_0n(Phi_i0(X_i)))
+over reference training shapes i. Many new shapes are fitted together: one to-hub solve for all of
+them and one from-hub solve for every (new shape, reference) row, per iteration. The references'
+hub images Phi_i0(X_i) do not depend on z_n and are computed once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from pipeline.errors import TrainingError
+
+from .deformer import Deformer
+from .losses import chamfer
+from .sampling import PointBank
+
+
+@dataclass
+class EmbedResult:
+    """latents: {shape_id: (c,) CPU tensor}; losses: mean objective per iteration (before its update);
+    final: {shape_id: objective of the returned latent against the whole reference pool}."""
+
+    latents: dict[str, Tensor]
+    losses: list[float] = field(default_factory=list)
+    final: dict[str, float] = field(default_factory=dict)
+
+
+def embed_shapes(
+    model: Deformer,
+    train_latents: Mapping[str, Tensor],
+    train_points: Mapping[str, object],
+    new_points: Mapping[str, object],
+    *,
+    iterations: int = 30,
+    lr: float = 1e-2,
+    init_std: float = 1e-4,
+    refs: int = 4,
+    ref_pool: int = 32,
+    points_per_shape: int = 512,
+    chamfer_kind: str = "squared",
+    seed: int = 0,
+    score: bool = True,
+) -> EmbedResult:
+    """Fit latent codes for `new_points` {id: (N, 3)} against the training shapes (network frozen).
+
+    train_latents {id: (c,)} and train_points {id: (N, 3)}: the references (ids present in both);
+    a pool of at most `ref_pool` of them is drawn once, and each iteration compares every new shape with
+    `refs` references from that pool. Adam (lr) from N(0, init_std^2), `iterations` updates.
+    `score`: also evaluate each returned latent against the whole pool (EmbedResult.final; one more solve).
+    The objective is a sum over new shapes, so each shape's fit does not depend on the others in the batch
+    (except through an adaptive solver's shared step sizes).
+    """
+    if not new_points:
+        return EmbedResult({})
+    ref_ids = [sid for sid in train_latents if sid in train_points]
+    if not ref_ids:
+        raise TrainingError("embed_shapes: no reference shape has both a latent code and points")
+    dev = model.device
+    dtype = next(model.parameters()).dtype
+    gen = torch.Generator().manual_seed(int(seed))
+    pool_idx = torch.randperm(len(ref_ids), generator=gen)[: max(1, min(ref_pool, len(ref_ids)))]
+    pool = [ref_ids[int(k)] for k in pool_idx]
+    n_pts = int(points_per_shape)
+    c = model.cfg.latent_size
+
+    ref_bank = PointBank(pool, train_points, dev)
+    z_ref = torch.stack([torch.as_tensor(train_latents[sid]).reshape(-1) for sid in pool]).to(dev, dtype)
+    new_ids = list(new_points)
+    new_bank = PointBank(new_ids, new_points, dev)
+    m, p = len(new_ids), len(pool)
+    k_refs = max(1, min(int(refs), p))
+
+    with torch.no_grad():
+        x_ref = ref_bank.sample(torch.arange(p), n_pts, gen).to(dtype)
+        h_ref = model.to_hub(x_ref, z_ref)  # Phi_i0(X_i): fixed during the fit
+
+    z = (torch.randn(m, c, generator=gen) * init_std).to(dev, dtype).requires_grad_(True)
+    opt = torch.optim.Adam([z], lr=lr)
+
+    def objective(z: Tensor, x_new: Tensor, pick: Tensor) -> Tensor:
+        """Per new shape: mean over its references of both Chamfer terms. pick (m, k) into the pool."""
+        k = pick.shape[1]
+        h_new = model.to_hub(x_new, z)  # (m, n, 3)
+        rows_new = h_new.repeat_interleave(k, dim=0)  # (m k, n, 3): to reference i
+        z_rep = z.repeat_interleave(k, dim=0)
+        flat = pick.reshape(-1).to(dev)
+        states = torch.cat((rows_new, h_ref[flat]))
+        lats = torch.cat((z_ref[flat], z_rep))
+        out = model.from_hub(states, lats)
+        targets = torch.cat((x_ref[flat], x_new.repeat_interleave(k, dim=0)))
+        per_row = chamfer(out, targets, chamfer_kind)
+        return (per_row[: m * k] + per_row[m * k :]).reshape(m, k).mean(1)
+
+    losses: list[float] = []
+    for _ in range(int(iterations)):
+        x_new = new_bank.sample(torch.arange(m), n_pts, gen).to(dtype)
+        pick = torch.argsort(torch.rand(m, p, generator=gen), dim=1)[:, :k_refs]
+        per_shape = objective(z, x_new, pick)
+        loss = per_shape.sum()
+        if not bool(torch.isfinite(loss)):
+            bad = [new_ids[i] for i in torch.nonzero(~torch.isfinite(per_shape)).flatten().tolist()]
+            raise TrainingError(f"embed_shapes: non-finite objective for shape(s) {bad[:5]}")
+        losses.append(float(loss.detach()) / m)
+        # Gradient for z only: the network's .grad buffers are left untouched.
+        (grad,) = torch.autograd.grad(loss, [z])
+        z.grad = grad
+        opt.step()
+
+    z_final = z.detach()
+    final: dict[str, float] = {}
+    if not score:
+        return EmbedResult({sid: z_final[i].cpu().clone() for i, sid in enumerate(new_ids)}, losses, final)
+    with torch.no_grad():
+        x_new = new_bank.sample(torch.arange(m), n_pts, gen).to(dtype)
+        # All pool references, in blocks of rows to bound memory.
+        scores = torch.zeros(m, device=dev, dtype=dtype)
+        block = max(1, 4096 // max(1, m))
+        for lo in range(0, p, block):
+            cols = torch.arange(lo, min(p, lo + block))
+            pick = cols.unsqueeze(0).expand(m, -1)
+            scores += objective(z_final, x_new, pick) * len(cols)
+        scores /= p
+        final = {sid: float(scores[i]) for i, sid in enumerate(new_ids)}
+    return EmbedResult({sid: z_final[i].cpu().clone() for i, sid in enumerate(new_ids)}, losses, final)

@@ -1,0 +1,452 @@
+"""Hub-and-spoke training of a deformation space over a set of point clouds (auto-decoder).
+
+Each step draws `batch_pairs` random training pairs (i, j), a fresh point subset per shape, and
+minimises  C(Phi_ij(X_i), X_j) + C(X_i, Phi_ji(X_j))  (symmetric Chamfer) over the network and the
+latent table, all 2 x batch_pairs trajectories in one batched state per leg.
+
+Held-out shapes (never trained on) decide the best checkpoint: at each validation their latents are
+fitted with the network frozen (`embed_shapes`), then the Chamfer through the hub on fixed held-out
+pairs is compared with the identity map's Chamfer on the same pairs (ratio < 1: the flow helps).
+
+Checkpoints (see checkpoint.py) are `last.pt` every `checkpoint_every` steps and `best.pt` at each new
+best validation; resuming from `last.pt` reproduces the uninterrupted run's losses exactly (same
+network, latents, Adam state, sampling generator and step).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from pipeline.errors import CheckpointError, TrainingError
+
+from .checkpoint import build_deformer, read_checkpoint, save_checkpoint
+from .config import FlowConfig, TrainConfig
+from .deformer import Deformer, resolve_device
+from .embedding import embed_shapes
+from .losses import chamfer, mesh_edges
+from .sampling import PointBank, as_points, mirror_duplicate
+
+#: progress(step, loss, val_ratio or None): called after every step.
+ProgressFn = Callable[[int, float, float | None], None]
+
+LAST = "last.pt"
+BEST = "best.pt"
+
+
+@dataclass
+class TrainResult:
+    """What a training run produced. Latents: {shape_id: (c,) float32} for training AND held-out shapes
+    (held-out ones as fitted at the best checkpoint's validation)."""
+
+    best_checkpoint: Path
+    last_checkpoint: Path
+    latents: dict[str, np.ndarray]
+    train_ids: list[str]
+    val_ids: list[str]
+    loss_history: list[float]
+    val_history: list[dict[str, Any]]
+    best: dict[str, Any] | None
+    steps_done: int
+    seconds: float
+    resumed_from: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def split_shapes(ids: list[str], val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+    """Seeded train / held-out split of the sorted ids (at least 2 training shapes are kept)."""
+    ids = sorted(ids)
+    n = len(ids)
+    n_val = int(round(val_fraction * n))
+    if val_fraction > 0 and n >= 3:
+        n_val = max(1, n_val)
+    n_val = min(n_val, n - 2)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(int(seed) + 7919)).tolist()
+    val = sorted(ids[k] for k in perm[:n_val])
+    val_set = set(val)
+    return [s for s in ids if s not in val_set], val
+
+
+class _EdgeBank:
+    """Per training shape: the endpoints of its mesh edges, padded into (S, E_max, 6)."""
+
+    def __init__(self, ids: list[str], meshes: Mapping[str, tuple[Any, Any]], device: torch.device):
+        rows = []
+        for sid in ids:
+            if sid not in meshes:
+                raise TrainingError(f"shape {sid!r}: edge_loss_weight > 0 but no mesh was given for it")
+            verts, conn = meshes[sid]
+            v = as_points(sid, verts)
+            conn = torch.as_tensor(np.asarray(conn)).long()
+            if conn.dim() != 2 or conn.shape[1] not in (2, 3) or conn.shape[0] == 0:
+                raise TrainingError(
+                    f"shape {sid!r}: mesh needs (F, 3) faces or (E, 2) edges, got {tuple(conn.shape)}"
+                )
+            if int(conn.min()) < 0 or int(conn.max()) >= v.shape[0]:
+                raise TrainingError(f"shape {sid!r}: mesh indices out of range for {v.shape[0]} vertices")
+            e = mesh_edges(conn) if conn.shape[1] == 3 else conn
+            rows.append(torch.cat((v[e[:, 0]], v[e[:, 1]]), dim=1))
+        e_max = max(r.shape[0] for r in rows)
+        bank = torch.zeros(len(rows), e_max, 6)
+        for k, r in enumerate(rows):
+            bank[k, : r.shape[0]] = r
+        self.bank = bank.to(device)
+        self.counts = torch.tensor([r.shape[0] for r in rows])
+        self.device = device
+
+    def sample(self, rows: Tensor, n: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
+        u = torch.rand(len(rows), n, generator=gen)
+        cnt = self.counts[rows].unsqueeze(1)
+        idx = (u * cnt).long().clamp_max(cnt - 1)
+        flat = (rows.unsqueeze(1) * self.bank.shape[1] + idx).reshape(-1).to(self.device)
+        e = self.bank.reshape(-1, 6)[flat].reshape(len(rows), n, 6)
+        return e[..., :3], e[..., 3:]
+
+
+class _Run:
+    """Everything a run needs between steps (built fresh, or from a checkpoint)."""
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        flow_cfg: FlowConfig,
+        train_ids: list[str],
+        val_ids: list[str],
+        device: torch.device,
+    ):
+        self.cfg, self.flow_cfg = cfg, flow_cfg
+        self.train_ids, self.val_ids = train_ids, val_ids
+        self.device = device
+        init = torch.Generator().manual_seed(int(cfg.seed))
+        self.model = Deformer(flow_cfg, generator=init).to(device)
+        z = torch.randn(len(train_ids), flow_cfg.latent_size, generator=init) * cfg.latent_init_std
+        self.latents = torch.nn.Parameter(z.to(device))
+        self.optimizer = self._make_optimizer()
+        self.gen = torch.Generator().manual_seed(int(cfg.seed) + 104729)
+        self.step = 0
+        self.loss_history: list[float] = []
+        self.val_history: list[dict[str, Any]] = []
+        self.best: dict[str, Any] | None = None
+        self.val_latents: Tensor | None = None
+        self.best_val_latents: Tensor | None = None
+
+    def _make_optimizer(self) -> torch.optim.Adam:
+        return torch.optim.Adam(
+            [
+                {"params": list(self.model.parameters()), "lr": self.cfg.lr_net},
+                {"params": [self.latents], "lr": self.cfg.lr_latents},
+            ]
+        )
+
+    def payload(self, val_latents: Tensor | None) -> dict[str, Any]:
+        return {
+            "step": self.step,
+            "flow_config": json.dumps(self.flow_cfg.to_dict()),
+            "train_config": json.dumps(self.cfg.to_dict()),
+            "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+            "train_ids": list(self.train_ids),
+            "latents": self.latents.detach().cpu().clone(),
+            "val_ids": list(self.val_ids),
+            "val_latents": None if val_latents is None else val_latents.detach().cpu().clone(),
+            "optimizer": self.optimizer.state_dict(),
+            "rng": self.gen.get_state(),
+            "loss_history": torch.tensor(self.loss_history, dtype=torch.float64),
+            "val_history": [dict(v) for v in self.val_history],
+            "best": None if self.best is None else dict(self.best),
+        }
+
+    def restore(self, data: dict[str, Any], path: Path) -> None:
+        """Replace the whole state by the checkpoint's (built aside first: nothing partial on failure)."""
+        model = build_deformer(self.flow_cfg, data["model"], path, self.device)
+        latents = torch.nn.Parameter(data["latents"].to(self.device, torch.float32))
+        old_model, old_lat = self.model, self.latents
+        self.model, self.latents = model, latents
+        opt = self._make_optimizer()
+        try:
+            opt.load_state_dict(data["optimizer"])
+            gen = torch.Generator()
+            gen.set_state(data["rng"])
+        except (ValueError, KeyError, RuntimeError, TypeError) as exc:
+            self.model, self.latents = old_model, old_lat
+            raise CheckpointError(f"{path}: optimizer or RNG state does not match the model ({exc})") from exc
+        self.optimizer, self.gen = opt, gen
+        self.step = int(data["step"])
+        hist = data["loss_history"]
+        self.loss_history = [float(v) for v in (hist.tolist() if isinstance(hist, Tensor) else hist)]
+        self.val_history = [dict(v) for v in data["val_history"]]
+        self.best = None if data["best"] is None else dict(data["best"])
+        self.val_latents = data["val_latents"]
+        if self.best is not None and (path.parent / BEST).is_file():
+            try:
+                self.best_val_latents = read_checkpoint(path.parent / BEST)["val_latents"]
+            except CheckpointError:
+                self.best_val_latents = None
+
+
+def _check_resume(
+    data: dict[str, Any],
+    path: Path,
+    cfg: TrainConfig,
+    flow_cfg: FlowConfig,
+    train_ids: list[str],
+    val_ids: list[str],
+) -> None:
+    def diff(a: dict, b: dict) -> list[str]:
+        return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+
+    d_flow = diff(data["flow_cfg"].to_dict(), flow_cfg.to_dict())
+    d_train = diff(data["train_cfg"].identity_dict(), cfg.identity_dict())
+    if d_flow or d_train:
+        raise CheckpointError(
+            f"{path}: checkpoint was trained with another configuration (flow fields {d_flow}, "
+            f"train fields {d_train}); use another out_dir or resume=False"
+        )
+    if list(data["train_ids"]) != train_ids or list(data["val_ids"]) != val_ids:
+        new = sorted(set(train_ids + val_ids) - set(data["train_ids"]) - set(data["val_ids"]))
+        gone = sorted((set(data["train_ids"]) | set(data["val_ids"])) - set(train_ids + val_ids))
+        raise CheckpointError(
+            f"{path}: checkpoint was trained on other shapes (new {new[:5]}, missing {gone[:5]}); "
+            f"use another out_dir or resume=False"
+        )
+
+
+def _val_pairs(train_ids: list[str], val_ids: list[str], n_pairs: int, seed: int) -> list[tuple[str, str]]:
+    """Fixed held-out pairs: among held-out shapes when there are >= 2, else held-out x training."""
+    gen = torch.Generator().manual_seed(int(seed) + 15485863)
+    if len(val_ids) >= 2:
+        cand = [(a, b) for i, a in enumerate(val_ids) for b in val_ids[i + 1 :]]
+    else:
+        cand = [(a, b) for a in val_ids for b in train_ids]
+    order = torch.randperm(len(cand), generator=gen).tolist()
+    return [cand[k] for k in order[:n_pairs]]
+
+
+def _sample_pairs(n: int, count: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
+    i = torch.randint(n, (count,), generator=gen)
+    j = (i + 1 + torch.randint(n - 1, (count,), generator=gen)) % n  # j != i
+    return i, j
+
+
+def _step_loss(run: _Run, bank: PointBank, edges: _EdgeBank | None) -> Tensor:
+    cfg, gen = run.cfg, run.gen
+    i, j = _sample_pairs(len(run.train_ids), cfg.batch_pairs, gen)
+    rows = torch.cat((i, j))
+    axis = run.flow_cfg.symmetry_axis
+    if cfg.symmetric_duplication:
+        half = cfg.points_per_shape // 2
+        xs = mirror_duplicate(bank.sample(rows, half, gen), axis)
+    else:
+        xs = bank.sample(rows, cfg.points_per_shape, gen)
+    b = cfg.batch_pairs
+    targets = torch.cat((xs[b:], xs[:b]))  # row i -> X_j, row j -> X_i
+    z_src = run.latents[rows.to(run.device)]
+    z_dst = torch.cat((z_src[b:], z_src[:b]))
+    n = xs.shape[1]
+    state = xs
+    if edges is not None:
+        ea, eb = edges.sample(rows, cfg.edges_per_shape, gen)
+        state = torch.cat((xs, ea, eb), dim=1)  # edge endpoints ride along in the same solve
+    out = run.model.pair(state, z_src, z_dst)
+    # Mean over pairs of C(Phi_ij X_i, X_j) + C(X_i, Phi_ji X_j) (Chamfer is symmetric in its arguments).
+    loss = 2.0 * chamfer(out[:, :n], targets, cfg.chamfer).mean()
+    if edges is not None:
+        e = cfg.edges_per_shape
+        da = out[:, n : n + e] - out[:, n + e :]
+        before = torch.linalg.vector_norm(ea - eb, dim=-1)
+        loss = loss + cfg.edge_loss_weight * (torch.linalg.vector_norm(da, dim=-1) - before).abs().mean()
+    return loss
+
+
+class _Validator:
+    """Held-out scoring with fixed pairs and fixed point subsets (comparable across validations)."""
+
+    def __init__(self, run: _Run, points: Mapping[str, Tensor]):
+        cfg = run.cfg
+        self.run = run
+        self.points = points
+        self.pairs = _val_pairs(run.train_ids, run.val_ids, cfg.val_pairs, cfg.seed)
+        ids = sorted({s for p in self.pairs for s in p})
+        gen = torch.Generator().manual_seed(int(cfg.seed) + 32452843)
+        self.subsets = {}
+        for sid in ids:
+            p = points[sid]
+            idx = torch.randint(p.shape[0], (cfg.val_points,), generator=gen)
+            self.subsets[sid] = p[idx].to(run.device)
+
+    def __call__(self) -> tuple[dict[str, Any], Tensor]:
+        run, cfg = self.run, self.run.cfg
+        t0 = time.perf_counter()
+        train_lat = {sid: run.latents[k].detach() for k, sid in enumerate(run.train_ids)}
+        emb = embed_shapes(
+            run.model,
+            train_lat,
+            {s: self.points[s] for s in run.train_ids},
+            {s: self.points[s] for s in run.val_ids},
+            iterations=cfg.val_fit_steps,
+            lr=cfg.embed_lr,
+            init_std=cfg.embed_init_std,
+            refs=cfg.val_refs,
+            points_per_shape=cfg.val_points,
+            chamfer_kind=cfg.chamfer,
+            seed=int(cfg.seed) * 1000003 + run.step,
+            score=False,
+        )
+        lat = {**train_lat, **{s: v.to(run.device) for s, v in emb.latents.items()}}
+        a = [p[0] for p in self.pairs]
+        b = [p[1] for p in self.pairs]
+        xa = torch.stack([self.subsets[s] for s in a])
+        xb = torch.stack([self.subsets[s] for s in b])
+        za = torch.stack([lat[s] for s in a])
+        zb = torch.stack([lat[s] for s in b])
+        with torch.no_grad():
+            out = run.model.pair(torch.cat((xa, xb)), torch.cat((za, zb)), torch.cat((zb, za)))
+            tgt = torch.cat((xb, xa))
+            c_flow = float(chamfer(out, tgt, cfg.chamfer).mean()) * 2.0
+            c_id = float(chamfer(torch.cat((xa, xb)), tgt, cfg.chamfer).mean()) * 2.0
+        val_lat = torch.stack([emb.latents[s] for s in run.val_ids])
+        rec = {
+            "step": run.step,
+            "chamfer": c_flow,
+            "identity": c_id,
+            "ratio": c_flow / c_id if c_id > 0 else float("nan"),
+            "fit_loss": emb.losses[-1] if emb.losses else float("nan"),
+            "seconds": time.perf_counter() - t0,
+        }
+        return rec, val_lat
+
+
+def train_deformation_space(
+    shapes: Mapping[str, np.ndarray],
+    cfg: TrainConfig,
+    flow_cfg: FlowConfig,
+    out_dir: str | Path,
+    resume: bool = True,
+    progress: ProgressFn | None = None,
+    meshes: Mapping[str, tuple[Any, Any]] | None = None,
+) -> TrainResult:
+    """Train a deformation space over `shapes` {shape_id: (N_i, 3) float32 surface points}.
+
+    out_dir receives last.pt (every cfg.checkpoint_every steps and at the end) and best.pt (best held-out
+    Chamfer; the final state when nothing is held out). resume: continue from out_dir/last.pt when present
+    (its configuration and shapes must match; `steps` may be raised). meshes {shape_id: (vertices (V, 3),
+    faces (F, 3) or edges (E, 2))}: needed for the edge-length loss (cfg.edge_loss_weight > 0).
+    Raises TrainingError on bad input or a non-finite loss (last.pt then holds the last good state),
+    CheckpointError on a corrupt or mismatched checkpoint.
+    """
+    t_start = time.perf_counter()
+    out_dir = Path(out_dir)
+    if len(shapes) < 2:
+        raise TrainingError(f"training needs at least 2 shapes, got {len(shapes)}")
+    points = {str(sid): as_points(str(sid), p) for sid, p in shapes.items()}
+    if cfg.symmetric_duplication and flow_cfg.symmetry_plane is None:
+        raise TrainingError("symmetric_duplication needs a FlowConfig.symmetry_plane to mirror about")
+    train_ids, val_ids = split_shapes(list(points), cfg.val_fraction, cfg.seed)
+    device = resolve_device(cfg.device)
+    run = _Run(cfg, flow_cfg, train_ids, val_ids, device)
+    last_path, best_path = out_dir / LAST, out_dir / BEST
+    resumed_from = None
+    if resume and last_path.exists():
+        data = read_checkpoint(last_path)
+        _check_resume(data, last_path, cfg, flow_cfg, train_ids, val_ids)
+        run.restore(data, last_path)
+        resumed_from = run.step
+
+    bank = PointBank(train_ids, points, device)
+    edges = None
+    if cfg.edge_loss_weight > 0:
+        if meshes is None:
+            raise TrainingError("edge_loss_weight > 0 needs meshes (vertices and faces or edges per shape)")
+        edges = _EdgeBank(train_ids, meshes, device)
+    validator = _Validator(run, points) if val_ids else None
+    params = list(run.model.parameters()) + [run.latents]
+
+    saved_step = resumed_from
+
+    def checkpoint() -> None:
+        nonlocal saved_step
+        save_checkpoint(last_path, run.payload(run.val_latents))
+        saved_step = run.step
+
+    def validate() -> None:
+        rec, val_lat = validator()
+        run.val_history.append(rec)
+        run.val_latents = val_lat
+        if run.best is None or rec["chamfer"] < run.best["chamfer"]:
+            run.best = dict(rec)
+            run.best_val_latents = val_lat
+            save_checkpoint(best_path, run.payload(val_lat))
+
+    stopped_early = False
+    while run.step < cfg.steps:
+        loss = _step_loss(run, bank, edges)
+        step = run.step + 1
+        if not bool(torch.isfinite(loss)):
+            raise TrainingError(
+                f"non-finite loss {float(loss)} at step {step}; {last_path} keeps the last good state "
+                f"(step {saved_step})"
+            )
+        run.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(params, float("inf"))
+        if not bool(torch.isfinite(gnorm)):
+            raise TrainingError(
+                f"non-finite gradient at step {step}; {last_path} keeps the last good state "
+                f"(step {saved_step})"
+            )
+        run.optimizer.step()
+        run.step = step
+        run.loss_history.append(float(loss.detach()))
+        over_time = cfg.max_seconds is not None and time.perf_counter() - t_start >= cfg.max_seconds
+        final = step == cfg.steps or over_time
+        val_ratio = None
+        if validator is not None and ((cfg.val_every and step % cfg.val_every == 0) or final):
+            validate()
+            val_ratio = run.val_history[-1]["ratio"]
+        if step % cfg.checkpoint_every == 0 or final:
+            checkpoint()
+        if progress is not None:
+            progress(step, run.loss_history[-1], val_ratio)
+        if over_time:
+            stopped_early = True
+            break
+
+    if not last_path.exists() or resumed_from == run.step:
+        checkpoint()  # nothing to do (already trained that far): make sure last.pt is there
+    if validator is None:
+        # Nothing held out: the final state stands in as "best" (never chosen on training pairs).
+        save_checkpoint(best_path, run.payload(None))
+    elif run.best is None:
+        validate()
+    latents = {
+        sid: run.latents[k].detach().cpu().numpy().astype(np.float32) for k, sid in enumerate(train_ids)
+    }
+    best_val = run.best_val_latents if run.best_val_latents is not None else run.val_latents
+    if best_val is not None:
+        latents.update({sid: best_val[k].cpu().numpy().astype(np.float32) for k, sid in enumerate(val_ids)})
+    return TrainResult(
+        best_checkpoint=best_path,
+        last_checkpoint=last_path,
+        latents=latents,
+        train_ids=train_ids,
+        val_ids=val_ids,
+        loss_history=list(run.loss_history),
+        val_history=list(run.val_history),
+        best=run.best,
+        steps_done=run.step,
+        seconds=time.perf_counter() - t_start,
+        resumed_from=resumed_from,
+        extra={"stopped_early": stopped_early},
+    )
+
+
+def identity_chamfer(a: Tensor, b: Tensor, kind: str = "squared") -> float:
+    """Chamfer of the identity map between two point sets (N, 3), (M, 3): the floor a flow must beat."""
+    return float(chamfer(a.unsqueeze(0), b.unsqueeze(0), kind)[0])

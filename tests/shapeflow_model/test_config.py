@@ -1,0 +1,80 @@
+"""Configs: strict from_dict, JSON round trip, presets, activation / solver validation."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pipeline.errors import ShapeFlowError
+from shapeflow_model.config import ACTIVATIONS, ConfigError, FlowConfig, TrainConfig
+from shapeflow_model.networks import activation
+
+
+@pytest.mark.parametrize("cls", [FlowConfig, TrainConfig])
+def test_json_round_trip_and_presets(cls):
+    for name in ("light", "paper"):
+        cfg = cls.preset(name)
+        again = cls.from_dict(json.loads(json.dumps(cfg.to_dict())))
+        assert again == cfg
+    with pytest.raises(ConfigError, match="valid presets are"):
+        cls.preset("huge")
+
+
+@pytest.mark.parametrize("cls", [FlowConfig, TrainConfig])
+def test_unknown_key_lists_valid_keys(cls):
+    with pytest.raises(ConfigError) as err:
+        cls.from_dict({"no_such_field": 1})
+    assert "no_such_field" in str(err.value) and "valid keys" in str(err.value)
+    assert isinstance(err.value, ShapeFlowError) and isinstance(err.value, ValueError)
+
+
+def test_paper_and_light_sizes():
+    paper = FlowConfig.preset("paper")
+    assert paper.widths == (2048, 1024, 512, 256, 128) and paper.latent_size == 128
+    assert paper.solver == "dopri5" and paper.rtol == paper.atol == 1e-4 and paper.symmetry_plane == "yz"
+    light = FlowConfig.preset("light")
+    assert (
+        light.widths == (64, 64, 64)
+        and light.latent_size == 32
+        and light.solver == "rk4"
+        and light.steps == 4
+    )
+    t = TrainConfig.preset("light")
+    assert (t.lr_net, t.lr_latents, t.batch_pairs, t.points_per_shape) == (1e-3, 1e-2, 8, 512)
+
+
+def test_unknown_activation_lists_valid_names():
+    with pytest.raises(ConfigError) as err:
+        FlowConfig(activation="gelu")
+    for name in ACTIVATIONS:
+        assert name in str(err.value)
+    with pytest.raises(ConfigError, match="valid names"):
+        activation("swish")
+    assert FlowConfig(activation="SiLU").activation == "silu"
+
+
+@pytest.mark.parametrize("act", ["relu", "leakyrelu", "ReLU"])
+def test_divergence_free_refuses_piecewise_linear(act):
+    with pytest.raises(ConfigError, match="C\\^2"):
+        FlowConfig(divergence_free=True, activation=act)
+
+
+def test_other_values_are_checked():
+    with pytest.raises(ConfigError, match="valid are"):
+        FlowConfig(solver="rk45")
+    with pytest.raises(ConfigError, match="symmetry_plane"):
+        FlowConfig(symmetry_plane="x")
+    with pytest.raises(ConfigError, match="pair_mode"):
+        FlowConfig(pair_mode="spokes")
+    with pytest.raises(ConfigError, match="chamfer"):
+        TrainConfig(chamfer="l3")
+    with pytest.raises(ConfigError, match="val_fraction"):
+        TrainConfig(val_fraction=1.0)
+
+
+def test_identity_dict_ignores_runtime_fields():
+    a = TrainConfig(steps=10, device="cpu", checkpoint_every=5)
+    b = TrainConfig(steps=99, device="auto", checkpoint_every=7, max_seconds=3.0)
+    assert a.identity_dict() == b.identity_dict()
+    assert a.identity_dict() != TrainConfig(lr_net=2e-3).identity_dict()
