@@ -92,6 +92,10 @@ def canonicalize_flow(
     done = store.list_records(store_path, "canonical")
     todo = [sid for sid in sorted(keys) if done.get(sid, {}).get("key") != keys[sid]]
     latents = load_latent_table(Path(model["latent_table"])) if todo else {}
+    if todo:
+        from shapeflow_model.checkpoint import load_model
+
+        load_model(model["checkpoint"], device="cpu")  # an unreadable model fails the stage, not each shape
 
     def submit(chunk: list[str]):
         return canonicalize_chunk.submit(

@@ -159,6 +159,64 @@ def cmd_assets(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from flows.report import report_flow
+
+    summary = _run_flow(report_flow, args, dask=False)
+    print(
+        f"report {summary['catalog']}: {summary['report']}" + ("" if summary["written"] else " (unchanged)")
+    )
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from flows.pipeline import pipeline_flow
+    from flows.runtime import prefect_api
+
+    with prefect_api():
+        run = pipeline_flow(
+            catalog_name=args.catalog,
+            catalog_file=args.catalog_file,
+            stages=args.stages,
+            preset=args.preset,
+            steps=args.steps,
+            retrain=args.retrain,
+            dask_address=args.dask_address,
+            workers=args.workers,
+            fail_on_error=args.fail_on_error,
+            show_progress=not args.no_progress,
+        )
+    printers = {
+        "preprocess": _print_preprocess,
+        "train": _print_train,
+        "canonicalize": lambda s: _print_counts("canonicalize", s),
+        "correspond": lambda s: (_print_counts("correspond", s), print(s["sms_markdown"])),
+        "assets": lambda s: _print_counts("assets", s),
+    }
+    print()
+    for stage, summary in run["summaries"].items():
+        if stage in printers:
+            printers[stage](summary)
+    summaries = run["summaries"]
+    print(
+        f"\npipeline {args.catalog}: {len(run['stages'])} stage(s) in {run['seconds']:.0f} s; "
+        f"stages that did work: {[s for s, w in run['did_work'].items() if w] or 'none'}"
+    )
+    if "assets" in summaries:
+        print(f"  asset library: {summaries['assets']['folder']}")
+    if "report" in summaries:
+        print(f"  report: {summaries['report']['report']}")
+    _write_summary(args, run)
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from flows.status import catalog_status, format_status
+
+    print(format_status(catalog_status(args.catalog_file, args.catalog)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="shapeflow",
@@ -188,6 +246,26 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=text)
         _add_common(p)
         p.set_defaults(func=func)
+
+    p = sub.add_parser("report", help="write the HTML report of a catalog's outputs")
+    _add_common(p, dask=False)
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser(
+        "run", help="the whole pipeline: preprocess, train, canonicalize, correspond, assets, report"
+    )
+    _add_common(p)
+    p.add_argument("--stages", default="all", help="comma-separated subset of the stages (default: all)")
+    p.add_argument("--preset", default=None, help="model preset: light (CPU default) or paper (GPU)")
+    p.add_argument("--steps", type=int, default=None, help="training steps (overrides the catalog's)")
+    p.add_argument("--retrain", action="store_true", help="train anew even if the model could be reused")
+    p.add_argument("--fail-on-error", action="store_true", help="exit non-zero when any item failed")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("status", help="per catalog: each stage's state, counts, failures and last run")
+    p.add_argument("catalog", nargs="?", default=None, help="one catalog (default: every catalog)")
+    p.add_argument("--catalog-file", default="data_catalog.yaml", help="path of data_catalog.yaml")
+    p.set_defaults(func=cmd_status)
 
     for p in sub.choices.values():
         p.add_argument("--summary-json", default=None, help="also write the run summary to this JSON file")

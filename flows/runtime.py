@@ -34,6 +34,12 @@ QUIET_ENV = {
 }
 # Work inside a Dask worker uses one thread: parallelism comes from the workers, not from BLAS/torch.
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+LOCAL_CLUSTER_KWARGS = {
+    "threads_per_worker": 1,
+    "processes": True,
+    "dashboard_address": None,
+    "env": WORKER_ENV,
+}
 
 
 def apply_quiet_env() -> None:
@@ -169,12 +175,23 @@ def dask_task_runner(address: str | None = None, n_workers: int = 2):
     if address:
         return DaskTaskRunner(address=address, client_kwargs=client_kwargs)
     return DaskTaskRunner(
-        cluster_kwargs={
-            "n_workers": n_workers,
-            "threads_per_worker": 1,
-            "processes": True,
-            "dashboard_address": None,
-            "env": WORKER_ENV,
-        },
-        client_kwargs=client_kwargs,
+        cluster_kwargs={"n_workers": n_workers, **LOCAL_CLUSTER_KWARGS}, client_kwargs=client_kwargs
     )
+
+
+@contextlib.contextmanager
+def dask_cluster(address: str | None = None, n_workers: int = 2) -> Iterator[str]:
+    """Yield a scheduler address: `address` itself, or a LocalCluster's that lives for this block.
+
+    Start it inside `prefect_api()`: the workers inherit PREFECT_API_URL from this process's environment.
+    """
+    if address:
+        yield address
+        return
+    from distributed import LocalCluster
+
+    cluster = LocalCluster(n_workers=n_workers, **LOCAL_CLUSTER_KWARGS)
+    try:
+        yield cluster.scheduler_address
+    finally:
+        cluster.close()

@@ -32,13 +32,7 @@ def prefect_server(tmp_path_factory):
 @pytest.fixture(scope="session")
 def dask_cluster(prefect_server):
     """A LocalCluster of two single-threaded worker processes; yields its scheduler address."""
-    from distributed import LocalCluster
+    from flows.runtime import dask_cluster as local_cluster
 
-    from flows.runtime import WORKER_ENV
-
-    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                           env=WORKER_ENV)
-    try:
-        yield cluster.scheduler_address
-    finally:
-        cluster.close()
+    with local_cluster(n_workers=2) as address:
+        yield address
