@@ -12,6 +12,8 @@ the Occupancy Networks one (bounding box centred at the origin, longest side 1).
 
 from __future__ import annotations
 
+import sys
+import threading
 from dataclasses import dataclass, field
 
 import igl
@@ -432,9 +434,50 @@ class WatertightResult:
     stats: dict = field(default_factory=dict)
 
 
-def _pymeshlab_repair(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    import pymeshlab
+_PYMESHLAB_LOCK = threading.Lock()
 
+
+def _pymeshlab():
+    """The pymeshlab module, imported on a thread that lives as long as the process.
+
+    Importing pymeshlab loads MeshLab's plugins as Qt5 QObjects that belong to the importing
+    thread and hold references to Qt's per-thread data of it (QThreadData). If that thread ends
+    before the process (a thread pool's worker, e.g. in Dask), Qt drops the thread's own reference
+    at thread exit; then at process exit MeshLab's static PluginManager unloads the plugins, the
+    count reaches zero in one plugin's destructor (the block is freed) and the next QObject
+    destructors decrement it again: writes into freed memory that corrupt the C heap (glibc then
+    aborts, e.g. "malloc_consolidate(): unaligned fastbin chunk detected"; found with valgrind).
+    The main thread never ends before the process, so it imports directly; any other thread hands
+    the import to a daemon thread that then parks for good. Filters may run on any thread after.
+    """
+    with _PYMESHLAB_LOCK:
+        if "pymeshlab" in sys.modules or threading.current_thread() is threading.main_thread():
+            import pymeshlab
+
+            return pymeshlab
+        done = threading.Event()
+        outcome: dict = {}
+
+        def import_and_park() -> None:
+            try:
+                import pymeshlab
+
+                outcome["module"] = pymeshlab
+            except BaseException as exc:  # re-raised in the calling thread
+                outcome["error"] = exc
+            done.set()
+            if "module" in outcome:
+                threading.Event().wait()  # keep Qt's data for this thread alive until the process ends
+
+        threading.Thread(target=import_and_park, name="pymeshlab-owner", daemon=True).start()
+        done.wait()
+        if "error" in outcome:
+            raise outcome["error"]
+        return outcome["module"]
+
+
+def _pymeshlab_repair(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    pymeshlab = _pymeshlab()
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces.astype(np.int32)))
     ms.meshing_remove_duplicate_vertices()

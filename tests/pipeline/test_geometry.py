@@ -2,6 +2,14 @@
 
 from __future__ import annotations
 
+import ast
+import glob
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -301,3 +309,81 @@ def test_transfer_face_labels_identity():
     v, f = sphere(subdivisions=2)
     labels = np.random.default_rng(0).integers(0, 4, len(f)).astype(np.int32)
     np.testing.assert_array_equal(geo.transfer_face_labels(v, f, labels, v, f), labels)
+
+
+# ---------------------------------------------------------------------------------------------
+# Native libraries called from a worker thread (Dask runs tasks in a thread pool)
+# ---------------------------------------------------------------------------------------------
+
+# Runs in a fresh interpreter, so that pymeshlab is first imported on the worker thread. Every rung
+# of the watertight ladder, the union, simplification, both winding numbers and closest faces run
+# on a thread that ends before the process does.
+_WORKER_THREAD_SCRIPT = textwrap.dedent(
+    """
+    import sys, threading
+    import numpy as np, trimesh
+    from pipeline import geometry as geo
+
+    def box(extents, center=(0.0, 0.0, 0.0), subdivisions=0):
+        m = trimesh.creation.box(extents=extents)
+        for _ in range(subdivisions):
+            m = m.subdivide()
+        return np.asarray(m.vertices) + np.asarray(center), np.asarray(m.faces, dtype=np.int64)
+
+    def work(out):
+        v, f = box((1.0, 2.0, 3.0), subdivisions=2)
+        out.append(geo.make_watertight(v, np.delete(f, [3, 4, 5, 40], axis=0), None, "holed").method)
+        v, f = box((1.0, 1.0, 1.0), subdivisions=2)
+        out.append(geo.make_watertight(v, f[8:], None, "open", 16, methods=("winding_remesh",)).method)
+        v1, f1 = box((2, 2, 2), (1, 1, 1))
+        v2, f2 = box((2, 2, 2), (2, 2, 2))
+        two = geo.make_watertight(np.concatenate([v1, v2]), np.concatenate([f1, f2 + 8]), None, "two")
+        out.append(bool(two.stats.get("unioned_overlaps")))
+        s = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
+        sv, sf = np.asarray(s.vertices), np.asarray(s.faces, dtype=np.int64)
+        labels = (sv[sf].mean(axis=1)[:, 0] > 0).astype(np.int32)
+        out.append(bool(geo.simplify_mesh(sv, sf, labels, 300, "sphere").stats["simplified"]))
+        pts = np.random.default_rng(0).uniform(-0.6, 0.6, (20000, 3))
+        for exact in (True, False):
+            out.append(round(float(geo.inside_mesh(sv, sf, pts).mean() if exact else
+                                   (geo.winding_number(sv, sf, pts, exact=False) > 0.5).mean()), 2))
+        out.append(round(float(geo.closest_faces(sv, sf, pts)[0].max()), 1))
+
+    out = []
+    t = threading.Thread(target=work, args=(out,))
+    t.start()
+    t.join()
+    print(out, "pymeshlab" in sys.modules)
+    """
+)
+
+
+def _debug_malloc_env() -> dict:
+    """Environment that makes glibc check its heap on every call, so that a corruption aborts the
+    process instead of passing unnoticed (glibc >= 2.34 needs its debug allocator preloaded)."""
+    env = dict(os.environ, MALLOC_CHECK_="3", PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+    debug = sorted(glob.glob("/usr/lib/*/libc_malloc_debug.so.0") + glob.glob("/lib*/libc_malloc_debug.so.0"))
+    if debug:
+        env["LD_PRELOAD"] = debug[0]
+    return env
+
+
+def test_native_calls_on_a_worker_thread_leave_the_heap_intact():
+    # Regression: pymeshlab first imported on a thread that ended before the process wrote into
+    # freed Qt thread data at exit ("malloc_consolidate(): unaligned fastbin chunk detected").
+    proc = subprocess.run(
+        [sys.executable, "-c", _WORKER_THREAD_SCRIPT],
+        env=_debug_malloc_env(),
+        cwd=Path(__file__).resolve().parents[2],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, f"exit code {proc.returncode}, stderr:\n{proc.stderr[-2000:]}"
+    assert "malloc" not in proc.stderr and "corrupted" not in proc.stderr, proc.stderr[-2000:]
+    # The work really ran on the thread and gave the known answers: pymeshlab repair, winding
+    # remesh, union, simplification; the sphere of radius 0.5 fills 4/3 pi 0.5^3 / 1.2^3 = 30% of the
+    # cube [-0.6, 0.6]^3 by both winding numbers; the farthest corner is sqrt(3) 0.6 - 0.5 = 0.54 away.
+    results, imported = proc.stdout.rsplit(" ", 1)
+    assert ast.literal_eval(results) == ["pymeshlab", "winding_remesh", True, True, 0.3, 0.3, 0.5]
+    assert imported.strip() == "True"
