@@ -390,8 +390,8 @@ def train_deformation_space(
         step = run.step + 1
         if not bool(torch.isfinite(loss)):
             raise TrainingError(
-                f"non-finite loss {float(loss)} at step {step}; {last_path} keeps the last good state "
-                f"(step {saved_step})"
+                f"non-finite loss {float(loss.detach())} at step {step}; "
+                f"{last_path} keeps the last good state (step {saved_step})"
             )
         run.optimizer.zero_grad(set_to_none=True)
         loss.backward()
