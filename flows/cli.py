@@ -8,12 +8,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
 from flows.runtime import apply_quiet_env
 
-apply_quiet_env()  # before Prefect is imported anywhere below
+# The command prints its own summaries and clean errors; Prefect's console tracebacks would bury them
+# (the Prefect API still stores every log). Set before Prefect is imported anywhere below.
+os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "CRITICAL")
+apply_quiet_env()
 
 
 def _add_common(parser: argparse.ArgumentParser, dask: bool = True) -> None:

@@ -22,8 +22,8 @@ from tqdm import tqdm
 from flows.common import content_key, current_model, file_sha256, now, preprocess_keys, ready_shapes
 from pipeline import store
 from pipeline.catalog import Catalog, load_catalog
-from pipeline.errors import CatalogError, StoreError
-from shapeflow_model.checkpoint import load_model
+from pipeline.errors import CatalogError, CheckpointError, StoreError
+from shapeflow_model.checkpoint import load_model, read_checkpoint
 from shapeflow_model.config import FlowConfig, TrainConfig
 from shapeflow_model.embedding import embed_shapes
 from shapeflow_model.training import train_deformation_space
@@ -86,9 +86,28 @@ def latent_key(vector: np.ndarray) -> str:
     return content_key(np.asarray(vector, np.float32).tobytes().hex())
 
 
+def checkpoint_usable(previous: dict[str, Any], config_key: str, steps: int) -> bool:
+    """Whether the current model was trained with this config for this many steps and still loads."""
+    checkpoint = Path(previous.get("checkpoint", ""))
+    if previous.get("config_key") != config_key or previous.get("history", {}).get("steps") != steps:
+        return False
+    if not checkpoint.is_file() or file_sha256(checkpoint) != previous.get("checkpoint_sha"):
+        return False
+    try:
+        read_checkpoint(checkpoint)
+    except CheckpointError:
+        return False
+    return True
+
+
 @task(name="train-deformation-space", cache_policy=NO_CACHE)
 def train_task(
-    catalog: Catalog, settings: dict[str, Any], shape_ids: list[str], run_dir: Path, show_progress: bool
+    catalog: Catalog,
+    settings: dict[str, Any],
+    shape_ids: list[str],
+    run_dir: Path,
+    show_progress: bool,
+    resume: bool = True,
 ) -> dict[str, Any]:
     points = load_surface_points(catalog.store_path, shape_ids)
     train_cfg: TrainConfig = settings["train_cfg"]
@@ -107,8 +126,12 @@ def train_task(
 
     try:
         result = train_deformation_space(
-            points, train_cfg, settings["flow_cfg"], run_dir, resume=True, progress=progress
+            points, train_cfg, settings["flow_cfg"], run_dir, resume=resume, progress=progress
         )
+    except CheckpointError as exc:
+        raise CheckpointError(
+            f"{exc}\n(cannot resume training: pass --retrain to start this run afresh)"
+        ) from exc
     finally:
         bar.close()
     return {
@@ -199,7 +222,7 @@ def train_flow(
     if must_train:
         data_key = content_key(config_key, sorted((sid, pkeys[sid]) for sid in ready))
         run_dir = catalog.paths["models"] / f"run-{data_key[:16]}"
-        trained = train_task(catalog, settings, ready, run_dir, show_progress)
+        trained = train_task(catalog, settings, ready, run_dir, show_progress, resume=not retrain)
         checkpoint = trained["checkpoint"]
         latents = {sid: np.asarray(v, np.float32) for sid, v in trained["latents"].items()}
         origins = {sid: ("train" if sid in trained["train_ids"] else "validation") for sid in latents}
@@ -223,7 +246,11 @@ def train_flow(
             steps=trained["steps"],
             reason="retrain requested"
             if retrain
-            else ("no reusable model" if not reusable else f"{share_new:.0%} of the catalog is new"),
+            else (
+                "no reusable model for this config and step count"
+                if not reusable
+                else f"{share_new:.0%} of the catalog is new"
+            ),
         )
     else:
         checkpoint = previous["checkpoint"]
