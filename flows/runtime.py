@@ -31,6 +31,9 @@ QUIET_ENV = {
     "DASK_LOGGING__DISTRIBUTED": "warning",
     "PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL": "WARNING",
     "PREFECT_UI_ENABLED": "false",
+    # torch's OpenMP threads sleep instead of spinning when they wait: with spinning, a busy machine (other
+    # processes on the same cores) made training and embedding 6-10x slower (measured, see bench/).
+    "OMP_WAIT_POLICY": "PASSIVE",
 }
 # Work inside a Dask worker uses one thread: parallelism comes from the workers, not from BLAS/torch.
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}

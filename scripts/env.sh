@@ -20,4 +20,5 @@ if [ ! -f "$STAMP" ]; then
   touch "$STAMP"
 fi
 export PATH="$VENV/bin:$PATH"
+export OMP_WAIT_POLICY="${OMP_WAIT_POLICY:-PASSIVE}"  # see flows/runtime.py QUIET_ENV
 export DO_NOT_TRACK=1 PREFECT_SERVER_ANALYTICS_ENABLED=false DASK_LOGGING__DISTRIBUTED=warning
