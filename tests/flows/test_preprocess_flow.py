@@ -11,30 +11,11 @@ from flows.preprocess import preprocess_flow
 from flows.runtime import dask_task_runner
 from pipeline import store
 from pipeline.catalog import load_catalog
-from pipeline.shapes.procedural import LABEL_NAMES, generate_shape
+from pipeline.shapes.procedural import LABEL_NAMES
+from tests.flows.catalogs import SMALL_PREPROCESS as SMALL
+from tests.flows.catalogs import write_folder_catalog as write_chairs
 
 pytestmark = [pytest.mark.server, pytest.mark.slow]
-
-SMALL = {"n_surface": 1024, "n_occupancy": 4096}
-
-
-def write_folder_catalog(tmp_path, n_chairs=3):
-    folder = tmp_path / "data" / "01_raw" / "chairs"
-    folder.mkdir(parents=True)
-    for index in range(n_chairs):
-        raw = generate_shape("chair", index, seed=5)
-        trimesh.Trimesh(raw.vertices, raw.faces, process=False).export(folder / f"chair{index}.ply")
-        (folder / f"chair{index}.seg").write_text("\n".join(map(str, raw.face_labels)) + "\n")
-    (folder / "corrupt.obj").write_bytes(b"\x00\xff garbage \x13" * 50)
-    (folder / "nan.obj").write_text("v 0 0 0\nv 1 0 0\nv nan 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n")
-    path = tmp_path / "data_catalog.yaml"
-    path.write_text(yaml.safe_dump({"data_root": "data", "catalogs": {"chairs": {
-        "source": {"kind": "directory", "path": "01_raw/chairs"},
-        "label_names": LABEL_NAMES["chair"],
-        "preprocess": SMALL,
-    }}}))
-    return path, folder
-
 
 def run(catalog_file, name, address, **kwargs):
     runner = dask_task_runner(address=address)
@@ -43,7 +24,9 @@ def run(catalog_file, name, address, **kwargs):
 
 
 def test_cached_incremental_and_failures_recorded(tmp_path, dask_cluster):
-    catalog_file, folder = write_folder_catalog(tmp_path)
+    catalog_file, folder = write_chairs(tmp_path, 3)
+    (folder / "corrupt.obj").write_bytes(b"\x00\xff garbage \x13" * 50)
+    (folder / "nan.obj").write_text("v 0 0 0\nv 1 0 0\nv nan 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n")
     catalog = load_catalog(catalog_file, "chairs")
 
     first = run(catalog_file, "chairs", dask_cluster)

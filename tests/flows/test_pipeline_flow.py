@@ -1,0 +1,128 @@
+"""The whole pipeline on a tiny catalog, on a real Prefect server and Dask cluster.
+
+One module-scoped run is inspected by several tests (canonical round trip, maps, assets, index), then the
+same catalog is rerun unchanged (no stage works), grown (the new shape is embedded, not retrained) and
+shrunk (the removed shape leaves the outputs).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flows.pipeline import pipeline_flow
+from pipeline import store
+from pipeline.assets import read_asset_glb, read_asset_ply, read_library_index
+from pipeline.catalog import load_catalog
+from tests.flows.catalogs import TINY_TRAIN, write_chair, write_folder_catalog
+
+pytestmark = [pytest.mark.server, pytest.mark.slow]
+N_CHAIRS = 6
+TOP_K = 2
+
+
+def run(catalog_file, address):
+    return pipeline_flow(catalog_name="chairs", catalog_file=str(catalog_file), dask_address=address,
+                         show_progress=False)
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory, dask_cluster):
+    tmp_path = tmp_path_factory.mktemp("pipeline")
+    catalog_file, folder = write_folder_catalog(
+        tmp_path, N_CHAIRS, train=TINY_TRAIN, correspond={"n_templates": 2, "sms_pairs": 10},
+        assets={"top_k": TOP_K, "quality_samples": 2000})
+    result = run(catalog_file, dask_cluster)
+    return {"run": result, "catalog": load_catalog(catalog_file, "chairs"), "file": catalog_file,
+            "folder": folder}
+
+
+def test_every_stage_ran_and_reported(first_run):
+    run_ = first_run["run"]
+    assert run_["stages"] == ["preprocess", "train", "canonicalize", "correspond", "assets", "report"]
+    assert all(run_["did_work"].values())
+    summaries = run_["summaries"]
+    assert summaries["train"]["trained"] and summaries["canonicalize"]["processed"] == N_CHAIRS
+    assert summaries["report"]["written"]
+    assert (first_run["catalog"].paths["reports"] / "report.html").is_file()
+
+
+def test_canonical_coordinates_come_back_to_the_original(first_run):
+    from shapeflow_model.checkpoint import load_model
+    from shapeflow_model.inference import deform_many
+
+    catalog = first_run["catalog"]
+    model, latents, _ = load_model(store.read_manifest(catalog.store_path, "train")["checkpoint"])
+    for sid in ("chair0", "chair3"):
+        shape, _ = store.read_record(catalog.store_path, "shapes", sid, ["vertices"])
+        canonical, attrs = store.read_record(catalog.store_path, "canonical", sid, ["vertices_canonical"])
+        (back,) = deform_many(model, [canonical["vertices_canonical"]], [latents[sid].numpy()], "from_hub")
+        np.testing.assert_allclose(back, shape["vertices"], atol=1e-4)
+        assert attrs["round_trip_max"] < 1e-4
+        # the flow really moved the shape: canonical coordinates differ from the original ones
+        assert np.abs(canonical["vertices_canonical"] - shape["vertices"]).max() > 1e-3
+
+
+def test_correspondence_maps_are_valid_and_a_template_maps_to_itself(first_run):
+    catalog = first_run["catalog"]
+    templates = first_run["run"]["summaries"]["correspond"]["templates"]
+    assert len(templates) == 2
+    sizes = {t: len(store.read_record(catalog.store_path, "shapes", t, ["vertices"])[0]["vertices"])
+             for t in templates}
+    for sid in store.read_manifest(catalog.store_path, "correspond")["ready"]:
+        maps, attrs = store.read_record(catalog.store_path, "correspondence", sid)
+        assert attrs["templates"] == templates
+        for t in templates:
+            index = maps[f"{t}__vertex_index"]
+            assert index.min() >= 0 and index.max() < sizes[t]
+            assert (maps[f"{t}__vertex_distance"] >= 0).all()
+            if sid == t:  # psi_tt is the identity map (up to coincident vertices) with zero distance
+                canonical = store.read_record(catalog.store_path, "canonical", t)[0]["vertices_canonical"]
+                np.testing.assert_array_equal(canonical[index], canonical)
+                assert (index == np.arange(sizes[t])).mean() > 0.95
+                assert maps[f"{t}__vertex_distance"].max() == 0
+    sms = first_run["run"]["summaries"]["correspond"]["sms"]
+    assert 0 < sms["baseline"]["mean"] <= 1 and 0 < sms["canonical"]["mean"] <= 1
+
+
+def test_asset_files_reopen_and_the_index_lists_every_asset(first_run):
+    catalog = first_run["catalog"]
+    rows = read_library_index(catalog.paths["assets"] / "library.csv")
+    assert len(rows) == N_CHAIRS * TOP_K
+    assert {r["target"] for r in rows} == {f"chair{i}" for i in range(N_CHAIRS)}
+    row = rows[0]
+    template, _ = store.read_record(catalog.store_path, "shapes", row["template"], ["vertices", "faces"])
+    ply = read_asset_ply(row["file_ply"])
+    glb = read_asset_glb(row["file_glb"])
+    n = len(template["vertices"])
+    assert len(ply["vertices"]) == n and len(glb["vertices"]) == n
+    np.testing.assert_array_equal(ply["faces"], template["faces"])
+    for key in ("canonical", "label", "target_vertex"):
+        assert len(ply[key]) == n
+    target_n = len(store.read_record(catalog.store_path, "shapes", row["target"], ["vertices"])[0]["vertices"])
+    assert ply["target_vertex"].min() >= 0 and ply["target_vertex"].max() < target_n
+    np.testing.assert_allclose(glb["canonical"], ply["canonical"], atol=1e-6)
+    assert np.isfinite(row["chamfer_l1"]) and row["volume_ratio"] > 0
+
+
+def test_rerun_is_a_no_op_then_new_shapes_are_embedded_and_removed_ones_leave(first_run, dask_cluster):
+    catalog, catalog_file, folder = first_run["catalog"], first_run["file"], first_run["folder"]
+    again = run(catalog_file, dask_cluster)
+    assert not any(again["did_work"].values()), again["did_work"]
+
+    write_chair(folder, 11, name="newchair")  # one of 7: under the default retrain share of 25%
+    grown = run(catalog_file, dask_cluster)
+    train = grown["summaries"]["train"]
+    assert not train["trained"] and train["embedded"] == ["newchair"]
+    assert grown["summaries"]["preprocess"]["processed"] == 1
+    assert grown["summaries"]["canonicalize"]["processed"] == 1
+    rows = read_library_index(catalog.paths["assets"] / "library.csv")
+    assert len(rows) == (N_CHAIRS + 1) * TOP_K and "newchair" in {r["target"] for r in rows}
+
+    (folder / "chair2.ply").unlink()
+    shrunk = run(catalog_file, dask_cluster)
+    assert shrunk["summaries"]["preprocess"]["gone"] == ["chair2"]
+    assert "chair2" not in store.read_manifest(catalog.store_path, "train")["shapes"]
+    rows = read_library_index(catalog.paths["assets"] / "library.csv")
+    assert len(rows) == N_CHAIRS * TOP_K
+    assert all("chair2" not in (r["template"], r["target"]) for r in rows)
