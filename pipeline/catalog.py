@@ -31,8 +31,7 @@ from typing import Any
 import yaml
 
 from pipeline.errors import CatalogError
-
-MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
+from pipeline.mesh_io import MESH_SUFFIXES, find_label_file
 LABEL_MODES = ("auto", "none")
 SOURCE_KINDS = ("directory", "procedural")
 
@@ -141,17 +140,9 @@ class Catalog:
                     f"catalog {self.name!r}: {mesh_path} and {entries[shape_id].mesh_path} "
                     f"map to the same shape id {shape_id!r}; rename one of them"
                 )
-            label_path = _find_label_file(mesh_path) if self.source["labels"] == "auto" else None
+            label_path = find_label_file(mesh_path) if self.source["labels"] == "auto" else None
             entries[shape_id] = ShapeEntry(shape_id=shape_id, mesh_path=mesh_path, label_path=label_path)
         return [entries[key] for key in sorted(entries)]
-
-
-def _find_label_file(mesh_path: Path) -> Path | None:
-    for suffix in (".seg", ".json"):
-        candidate = mesh_path.with_suffix(suffix)
-        if candidate.is_file():
-            return candidate
-    return None
 
 
 def _require_mapping(value: Any, where: str) -> dict:
