@@ -1,0 +1,229 @@
+"""The project's prefect.yaml on a real Prefect server: deploy, start a process worker, run a deployment.
+
+Exactly what the README tells a user to do, on loopback: create the work pool, `prefect --no-prompt
+deploy --all` from the project root, `prefect worker start --pool ...` in the background, then
+`prefect deployment run 'shapeflow-pipeline/on-demand' --param ... --watch` on a tiny catalog. The server
+is the session's (tests/conftest.py, stopped by PID there); the worker is stopped here by its PID and its
+whole process group (the flow-run process and its Dask workers) is checked to be gone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from flows.runtime import stop_process
+from pipeline import store
+from pipeline.catalog import load_catalog
+
+pytestmark = [pytest.mark.server, pytest.mark.slow]
+
+ROOT = Path(__file__).resolve().parents[2]
+BIN = Path(sys.executable).parent
+FLOW = "shapeflow-pipeline"
+TINY_STAGES = {
+    "preprocess": {"n_surface": 1024, "n_occupancy": 4096},
+    "train": {
+        "train": {
+            "steps": 5,
+            "val_every": 0,
+            "checkpoint_every": 5,
+            "batch_pairs": 2,
+            "points_per_shape": 128,
+            "val_fraction": 0.0,
+        }
+    },
+    "correspond": {"n_templates": 1, "sms_pairs": 4, "sms_points": 256},
+    "assets": {"top_k": 1, "formats": ["ply"], "quality_samples": 1000},
+}
+
+
+def write_tiny_catalog(tmp_path: Path, name: str = "tiny", count: int = 3, **overrides) -> Path:
+    """A procedural catalog of `count` chairs with tiny stage settings; returns the catalog file."""
+    entry = {"source": {"kind": "procedural", "family": "chair", "count": count, "seed": 0}, **TINY_STAGES, **overrides}
+    path = tmp_path / "data_catalog.yaml"
+    path.write_text(yaml.safe_dump({"data_root": "data", "catalogs": {name: entry}}))
+    return path
+
+
+def live_group_members(pgid: int) -> list[str]:
+    """Processes of process group `pgid` that are still alive (zombies count as gone), from /proc."""
+    alive = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:
+            continue
+        # pid (comm) state ppid pgrp ...: comm may contain spaces, so split after its closing parenthesis
+        fields = text[text.rindex(")") + 2 :].split()
+        if int(fields[2]) == pgid and fields[0] not in ("Z", "X"):
+            alive.append(f"{stat.parent.name} {text[text.index('(') : text.rindex(')') + 1]}")
+    return alive
+
+
+def process_alive(pid: int) -> bool:
+    """Whether `pid` is a running process (a zombie awaiting its parent's wait counts as gone)."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return text[text.rindex(")") + 2 :].split()[0] not in ("Z", "X")
+
+
+def start_background(
+    args: list[str], log: Path, env: dict[str, str] | None = None, cwd: Path = ROOT
+) -> subprocess.Popen:
+    """Start a command in its own process group (its PID is the group id), output to `log`."""
+    with open(log, "ab") as out:
+        return subprocess.Popen(
+            args,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env or dict(os.environ),
+            cwd=cwd,
+            start_new_session=True,
+        )
+
+
+def stop_and_assert_gone(process: subprocess.Popen, timeout_s: float = 30.0) -> float:
+    """SIGTERM the process group we started (by PID), assert it and its children are gone; returns seconds."""
+    started = time.perf_counter()
+    stop_process(process, timeout_s=timeout_s)
+    assert process.poll() is not None
+    assert process.returncode != -signal.SIGKILL, f"pid {process.pid} ignored SIGTERM for {timeout_s:.0f} s"
+    deadline = time.monotonic() + 15
+    while (alive := live_group_members(process.pid)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not alive, f"still running after stopping pid {process.pid}: {alive}"
+    return time.perf_counter() - started
+
+
+def cli(*args: str, timeout: float = 120, check: bool = True) -> subprocess.CompletedProcess:
+    """Run the `prefect` command from the project root (where prefect.yaml lies)."""
+    result = subprocess.run(
+        [str(BIN / "prefect"), *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=dict(os.environ),
+        stdin=subprocess.DEVNULL,
+    )
+    if check:
+        assert result.returncode == 0, f"prefect {' '.join(args)}:\n{result.stdout}\n{result.stderr}"
+    return result
+
+
+def test_prefect_yaml_declares_the_two_deployments():
+    config = yaml.safe_load((ROOT / "prefect.yaml").read_text())
+    deployments = {d["name"]: d for d in config["deployments"]}
+    assert set(deployments) == {"nightly-demo", "on-demand"}
+    nightly = deployments["nightly-demo"]
+    assert nightly["schedules"][0]["cron"] == "0 3 * * *" and nightly["parameters"]["catalog_name"] == "demo"
+    assert not config.get("push")  # local code: nothing is uploaded anywhere
+    # every parameter named in prefect.yaml is a parameter of the flow (the server enforces the schema)
+    from flows.pipeline import pipeline_flow
+
+    for deployment in deployments.values():
+        # a module path, not flows/pipeline.py: a file entrypoint puts flows/ first on sys.path, and
+        # flows/pipeline.py then shadows the `pipeline` package (measured: ImportError in the flow run)
+        assert deployment["entrypoint"] == "flows.pipeline:pipeline_flow"
+        assert set(deployment["parameters"]) <= set(pipeline_flow.parameters.properties)
+        assert deployment["parameters"]["show_progress"] is False
+
+
+def test_deploy_worker_and_run_on_a_tiny_catalog(tmp_path, prefect_server):
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import DeploymentFilter, DeploymentFilterId
+
+    config = yaml.safe_load((ROOT / "prefect.yaml").read_text())
+    (pool,) = {d["work_pool"]["name"] for d in config["deployments"]}
+    cli("work-pool", "create", pool, "--type", "process", "--overwrite")
+    cli("--no-prompt", "deploy", "--all")
+
+    with get_client(sync_client=True) as client:
+        nightly = client.read_deployment_by_name(f"{FLOW}/nightly-demo")
+        on_demand = client.read_deployment_by_name(f"{FLOW}/on-demand")
+        assert [s.schedule.cron for s in nightly.schedules] == ["0 3 * * *"]
+        assert nightly.work_pool_name == on_demand.work_pool_name == pool
+        # the pull step runs each flow from the project root, resolved when deploying
+        assert on_demand.pull_steps == [{"prefect.deployments.steps.set_working_directory": {"directory": str(ROOT)}}]
+        # no 03:00 run of the real `demo` catalog may ever reach this test's worker
+        client.delete_deployment(nightly.id)
+
+    catalog_file = write_tiny_catalog(tmp_path)
+    env = {**os.environ, "PREFECT_WORKER_QUERY_SECONDS": "1"}
+    worker = start_background(
+        [
+            str(BIN / "prefect"),
+            "worker",
+            "start",
+            "--pool",
+            pool,
+            "--type",
+            "process",
+            "--name",
+            "shapeflow-test-worker",
+            "--limit",
+            "1",
+        ],
+        tmp_path / "worker.log",
+        env,
+    )
+    try:
+        started = time.perf_counter()
+        run = cli(
+            "deployment",
+            "run",
+            f"{FLOW}/on-demand",
+            "--param",
+            "catalog_name=tiny",
+            "--param",
+            f"catalog_file={catalog_file}",
+            "--param",
+            "workers=1",
+            "--watch",
+            "--watch-timeout",
+            "400",
+            timeout=420,
+            check=False,
+        )
+        seconds = time.perf_counter() - started
+        worker_log = (tmp_path / "worker.log").read_text()
+        assert run.returncode == 0, f"{run.stdout}\n{run.stderr}\nworker log:\n{worker_log[-4000:]}"
+        assert worker.poll() is None, worker_log[-4000:]
+    finally:
+        stopped = stop_and_assert_gone(worker)
+    print(f"deployment run, submitted to completed: {seconds:.1f} s; worker stopped in {stopped:.1f} s")
+
+    with get_client(sync_client=True) as client:
+        (flow_run,) = client.read_flow_runs(
+            deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[on_demand.id]))
+        )
+    assert flow_run.state.is_completed(), flow_run.state
+    # the flow-run process the worker started (in a session of its own, with its LocalCluster) is gone too
+    flow_pid = int(str(flow_run.infrastructure_pid).rsplit(":", 1)[-1])
+    assert not process_alive(flow_pid) and not live_group_members(flow_pid)
+    assert flow_run.deployment_id == on_demand.id and flow_run.work_pool_name == pool
+    assert flow_run.parameters["catalog_name"] == "tiny" and flow_run.parameters["workers"] == 1
+
+    catalog = load_catalog(catalog_file, "tiny")
+    shapes = {f"chair_{i:04d}" for i in range(3)}
+    assert set(store.read_manifest(catalog.store_path, "preprocess")["ready"]) == shapes
+    assert store.read_manifest(catalog.store_path, "train")["checkpoint"]
+    assert set(store.read_manifest(catalog.store_path, "canonicalize")["ready"]) == shapes
+    assert set(store.list_records(catalog.store_path, "canonical")) == shapes
+    assert (catalog.paths["reports"] / "report.html").is_file()
+    (run_record,) = (catalog.paths["reports"] / "runs").glob("*.json")
+    record = json.loads(run_record.read_text())
+    assert record["stages"] == ["preprocess", "train", "canonicalize", "correspond", "assets", "report"]
+    assert all(record["did_work"].values())
