@@ -173,6 +173,70 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from flows.reconstruct import reconstruct_flow
+
+    summary = _run_flow(
+        reconstruct_flow,
+        args,
+        input_dir=args.input,
+        heldout=args.heldout,
+        fine_tune=False if args.no_finetune else None,
+        top_k=args.top_k,
+        n_points=args.points,
+        noise=args.noise,
+        normalize=not args.no_normalize,
+        force=args.force,
+    )
+    if summary.get("note"):
+        print(f"reconstruct {summary['catalog']}: {summary['note']}")
+    else:
+        print(
+            f"reconstruct {summary['catalog']}: {summary['observations']} observation(s) from {summary['input']}, "
+            f"{len(summary['failed'])} failed ({summary['seconds']:.0f} s)"
+        )
+        for method, secs in summary.get("seconds_per_shape", {}).items():
+            print(f"  {method}: {secs:.1f} s per shape")
+        for method, row in summary.get("methods", {}).items():
+            print(
+                f"  {method}: Chamfer-L1 x10 {row['chamfer_l1_x10']:.4f}, IoU {row['iou']:.4f}, "
+                f"NC {row['normal_consistency']:.4f}"
+            )
+        for failure in summary["failed"]:
+            print(f"  FAILED {failure['file']}: {failure['reason']}")
+    print(f"  meshes and metrics: {summary['folder']}")
+    _write_summary(args, summary)
+    return 0
+
+
+def cmd_interpolate(args: argparse.Namespace) -> int:
+    from flows.interpolate import DEFAULT_OUT, interpolate_flow
+    from flows.runtime import prefect_api
+
+    out = args.out
+    if out is None and args.catalog:
+        from pipeline.catalog import load_catalog
+
+        out = str(load_catalog(args.catalog_file, args.catalog).paths["reports"] / "pose")
+    with prefect_api():
+        summary = interpolate_flow(
+            meshes=args.meshes or None,
+            out_dir=out or DEFAULT_OUT,
+            variants=args.variants.split(",") if args.variants else None,
+            steps=args.steps,
+            vertices_per_step=args.vertices_per_step,
+            edges_per_step=args.edges_per_step,
+            max_seconds=args.max_seconds,
+            frames_per_segment=args.frames,
+            show_progress=not args.no_progress,
+        )
+    print(f"interpolate: {summary['key_frames']} ({summary['seconds']:.0f} s)")
+    print(summary["table"])
+    print(f"  frames, plot and table: {summary['folder']}")
+    _write_summary(args, summary)
+    return 0
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from flows.pipeline import pipeline_flow
     from flows.runtime import prefect_api
@@ -265,6 +329,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--retrain", action="store_true", help="train anew even if the model could be reused")
     p.add_argument("--fail-on-error", action="store_true", help="exit non-zero when any item failed")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("reconstruct", help="complete meshes from point clouds by retrieval + deformation")
+    _add_common(p)
+    p.add_argument("--input", default=None, help="folder of point clouds (PLY, XYZ, NPY) to reconstruct")
+    p.add_argument("--heldout", default=None, help="a preprocessed catalog whose shapes give noisy inputs")
+    p.add_argument("--no-finetune", action="store_true", help="deform with the trained network as it is")
+    p.add_argument("--top-k", type=int, default=None, help="templates retrieved per observation (default 5)")
+    p.add_argument("--points", type=int, default=None, help="input points per held-out shape (default 300)")
+    p.add_argument("--noise", type=float, default=None, help="noise std on held-out inputs (default 0.005)")
+    p.add_argument("--no-normalize", action="store_true", help="input points are already in the unit cube")
+    p.add_argument("--force", action="store_true", help="recompute even if the outputs are up to date")
+    p.set_defaults(func=cmd_reconstruct)
+
+    p = sub.add_parser("interpolate", help="pose interpolation between meshes of one connectivity")
+    p.add_argument("meshes", nargs="*", help="two or more key-frame meshes (default: the built-in figure)")
+    p.add_argument("--out", default=None, help="output folder (default data/05_reports/pose)")
+    p.add_argument("--catalog", default=None, help="write into this catalog's reports/pose (its report shows it)")
+    p.add_argument("--catalog-file", default="data_catalog.yaml", help="path of data_catalog.yaml")
+    p.add_argument("--variants", default=None, help="comma-separated subset of the flow variants (default all)")
+    p.add_argument("--steps", type=int, default=None, help="training steps per variant (paper: 1000)")
+    p.add_argument("--vertices-per-step", type=int, default=None, help="vertices drawn per step (0: all)")
+    p.add_argument("--edges-per-step", type=int, default=None, help="edges drawn per step (0: all)")
+    p.add_argument("--max-seconds", type=float, default=None, help="wall-clock budget per variant")
+    p.add_argument("--frames", type=int, default=21, help="frames per segment in the outputs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_interpolate)
 
     p = sub.add_parser("status", help="per catalog: each stage's state, counts, failures and last run")
     p.add_argument("catalog", nargs="?", default=None, help="one catalog (default: every catalog)")

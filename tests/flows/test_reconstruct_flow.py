@@ -1,0 +1,64 @@
+"""The reconstruct flow's input handling and tables (no Prefect server: plain functions)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from flows.reconstruct import load_point_folder, normalise_points, read_point_cloud, summary_table
+from pipeline.errors import InvalidMeshError
+from pipeline.metrics import MeshScores
+
+
+def cloud(n: int = 50, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-1, 1, size=(n, 3)).astype(np.float32)
+
+
+def test_point_cloud_formats_read_the_same_points(tmp_path):
+    pts = cloud()
+    np.save(tmp_path / "a.npy", np.hstack([pts, np.ones((len(pts), 2), np.float32)]))  # extra columns dropped
+    np.savetxt(tmp_path / "b.xyz", pts, header="x y z")
+    trimesh.PointCloud(pts).export(tmp_path / "c.ply")
+    for name in ("a.npy", "b.xyz", "c.ply"):
+        np.testing.assert_allclose(read_point_cloud(tmp_path / name), pts, atol=1e-6)
+
+
+def test_a_bad_file_is_recorded_and_the_others_go_on(tmp_path):
+    np.save(tmp_path / "good.npy", cloud())
+    (tmp_path / "garbage.ply").write_bytes(b"\x00\xff not a ply \x13" * 20)
+    np.save(tmp_path / "nan.npy", np.full((20, 3), np.nan))
+    np.savetxt(tmp_path / "few.xyz", cloud(3))
+    (tmp_path / "empty.xyz").write_text("")
+    (tmp_path / "notes.txt").write_text("not a point cloud: ignored")
+    points, sources, failures = load_point_folder(tmp_path)
+    assert list(points) == ["good"] and sources["good"].endswith("good.npy")
+    reasons = {f["observation"]: f["reason"] for f in failures}
+    assert set(reasons) == {"garbage", "nan", "few", "empty"}
+    assert all(f["file"].startswith(str(tmp_path)) for f in failures)
+    assert "NaN" in reasons["nan"] and "3 points" in reasons["few"] and "empty" in reasons["empty"]
+    with pytest.raises(InvalidMeshError, match="garbage.ply"):
+        read_point_cloud(tmp_path / "garbage.ply")
+
+
+def test_clashing_stems_keep_their_suffix(tmp_path):
+    np.save(tmp_path / "a.npy", cloud(seed=1))
+    np.savetxt(tmp_path / "a.xyz", cloud(seed=2))
+    points, _, failures = load_point_folder(tmp_path)
+    assert sorted(points) == ["a_npy", "a_xyz"] and not failures
+
+
+def test_normalisation_fits_the_unit_cube_and_inverts():
+    pts = cloud() * np.array([3.0, 1.0, 0.5]) + 7.0
+    normed, center, scale = normalise_points(pts)
+    assert np.ptp(normed, axis=0).max() == pytest.approx(1.0) and np.abs(normed).max() <= 0.5 + 1e-6
+    np.testing.assert_allclose(normed / scale + center, pts, atol=1e-5)
+
+
+def test_summary_table_counts_failures_at_worst_case():
+    good = MeshScores(0.01, 0.1, 0.9, 0.8, False).__dict__
+    table = summary_table({"shapeflow": [good, MeshScores.worst("no mesh").__dict__]}, {"shapeflow": 2.5})
+    row = next(line for line in table.splitlines() if line.startswith("| ShapeFlow without"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[-2:] == ["2", "1"] and cells[3] == "0.4000" and cells[5] == "2.5000"
+    assert "paper Table 1: ShapeFlow" in table
