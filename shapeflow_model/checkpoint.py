@@ -96,9 +96,7 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
         )
     vl = data["val_latents"]
     if vl is not None and (not isinstance(vl, Tensor) or vl.shape != (len(data["val_ids"]), c)):
-        raise CheckpointError(
-            f"{path}: held-out latent table does not match {len(data['val_ids'])} shapes x {c}"
-        )
+        raise CheckpointError(f"{path}: held-out latent table does not match {len(data['val_ids'])} shapes x {c}")
     return data
 
 

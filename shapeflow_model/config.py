@@ -26,6 +26,7 @@ FIXED_SOLVERS: tuple[str, ...] = ("rk4", "midpoint", "euler")
 SYMMETRY_PLANES: dict[str, int] = {"yz": 0, "xz": 1, "xy": 2}  # plane -> index of its normal axis
 PAIR_MODES: tuple[str, ...] = ("hub", "direct")
 CHAMFER_KINDS: tuple[str, ...] = ("squared", "l1")
+EMBED_INITS: tuple[str, ...] = ("nearest", "random")
 
 
 class ConfigError(ShapeFlowError, ValueError):
@@ -114,13 +115,10 @@ class FlowConfig:
         if self.latent_size < 1:
             raise ConfigError(f"FlowConfig.latent_size must be >= 1, got {self.latent_size}")
         if not self.widths or min(self.widths) < 1:
-            raise ConfigError(
-                f"FlowConfig.widths must be a non-empty tuple of positive ints, got {self.widths}"
-            )
+            raise ConfigError(f"FlowConfig.widths must be a non-empty tuple of positive ints, got {self.widths}")
         if self.activation not in ACTIVATIONS:
             raise ConfigError(
-                f"FlowConfig.activation: unknown activation {self.activation!r}; "
-                f"valid names are {list(ACTIVATIONS)}"
+                f"FlowConfig.activation: unknown activation {self.activation!r}; valid names are {list(ACTIVATIONS)}"
             )
         if self.divergence_free and self.activation not in SMOOTH_ACTIVATIONS:
             raise ConfigError(
@@ -134,13 +132,10 @@ class FlowConfig:
                 f"valid values are {sorted(SYMMETRY_PLANES)} or None"
             )
         if self.pair_mode not in PAIR_MODES:
-            raise ConfigError(
-                f"FlowConfig.pair_mode: unknown mode {self.pair_mode!r}; valid are {list(PAIR_MODES)}"
-            )
+            raise ConfigError(f"FlowConfig.pair_mode: unknown mode {self.pair_mode!r}; valid are {list(PAIR_MODES)}")
         if self.solver not in ADAPTIVE_SOLVERS + FIXED_SOLVERS:
             raise ConfigError(
-                f"FlowConfig.solver: unknown solver {self.solver!r}; "
-                f"valid are {list(ADAPTIVE_SOLVERS + FIXED_SOLVERS)}"
+                f"FlowConfig.solver: unknown solver {self.solver!r}; valid are {list(ADAPTIVE_SOLVERS + FIXED_SOLVERS)}"
             )
         if self.steps < 1:
             raise ConfigError(f"FlowConfig.steps must be >= 1, got {self.steps}")
@@ -195,11 +190,11 @@ class TrainConfig:
     # Held-out pairs the validation Chamfer is averaged over (each deformed both ways).
     val_pairs: int = 16
     # Adam steps that fit the held-out latents with the network frozen, before each validation.
-    val_fit_steps: int = 40
+    val_fit_steps: int = 30
     # Training shapes each held-out shape is compared with per fitting step.
     val_refs: int = 2
     # Points per shape in validation fitting and scoring.
-    val_points: int = 512
+    val_points: int = 256
     # Seed of the network initialisation, the latent table, the split and all sampling.
     seed: int = 0
     # Mirror each sampled point subset about the flow's symmetry plane (half sampled, half mirrored).
@@ -213,6 +208,9 @@ class TrainConfig:
     # Learning rate and initial std of latent fitting (held-out validation and embedding; paper: 1e-2, 1e-4).
     embed_lr: float = 1e-2
     embed_init_std: float = 1e-4
+    # How held-out latents start before fitting: "nearest" (latent of the training shape nearest by plain
+    # Chamfer: converges in a few dozen steps) or "random" (the paper's N(0, embed_init_std^2)).
+    embed_init: str = "nearest"
     # Wall-clock budget in seconds (stops after the step that crosses it; timing-dependent, for benchmarks).
     max_seconds: float | None = None
     # "auto" (CUDA when present, else CPU), "cpu", "cuda", "cuda:1", ...
@@ -262,8 +260,10 @@ class TrainConfig:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.chamfer not in CHAMFER_KINDS:
+            raise ConfigError(f"TrainConfig.chamfer: unknown kind {self.chamfer!r}; valid are {list(CHAMFER_KINDS)}")
+        if self.embed_init not in EMBED_INITS:
             raise ConfigError(
-                f"TrainConfig.chamfer: unknown kind {self.chamfer!r}; valid are {list(CHAMFER_KINDS)}"
+                f"TrainConfig.embed_init: unknown init {self.embed_init!r}; valid are {list(EMBED_INITS)}"
             )
         if self.symmetric_duplication and self.points_per_shape < 2:
             raise ConfigError("TrainConfig.symmetric_duplication needs points_per_shape >= 2")

@@ -100,9 +100,7 @@ class Deformer(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.field = VelocityField(cfg, generator)
-        self.sign = (
-            SignNet(cfg.latent_size, cfg.sign_widths, generator) if cfg.pair_mode == "direct" else None
-        )
+        self.sign = SignNet(cfg.latent_size, cfg.sign_widths, generator) if cfg.pair_mode == "direct" else None
         self.nfe = NFECounter()
 
     # ----------------------------------------------------------------------------------------- checks
@@ -112,8 +110,7 @@ class Deformer(nn.Module):
         for z in zs:
             if z.dim() != 2 or z.shape[0] != points.shape[0] or z.shape[1] != self.cfg.latent_size:
                 raise ValueError(
-                    f"latents must be (B, c) = ({points.shape[0]}, {self.cfg.latent_size}), "
-                    f"got {tuple(z.shape)}"
+                    f"latents must be (B, c) = ({points.shape[0]}, {self.cfg.latent_size}), got {tuple(z.shape)}"
                 )
 
     # ------------------------------------------------------------------------------------------ solve

@@ -17,9 +17,43 @@ from torch import Tensor
 
 from pipeline.errors import TrainingError
 
+from .config import EMBED_INITS, ConfigError
 from .deformer import Deformer
 from .losses import chamfer
 from .sampling import PointBank
+
+
+def _nearest_reference_latents(
+    new_bank: PointBank,
+    ref_ids: list[str],
+    train_points,
+    train_latents,
+    n_pts: int,
+    gen: torch.Generator,
+    dev,
+    dtype,
+    kind: str,
+) -> Tensor:
+    """Latent of the reference nearest (identity Chamfer) to each new shape: (m, c)."""
+    m = len(new_bank)
+    x_new = new_bank.sample(torch.arange(m), n_pts, gen).to(dtype)
+    best = torch.full((m,), float("inf"), device=dev, dtype=dtype)
+    arg = torch.zeros(m, dtype=torch.long, device=dev)
+    block = 64
+    with torch.no_grad():
+        for lo in range(0, len(ref_ids), block):
+            ids = ref_ids[lo : lo + block]
+            bank = PointBank(ids, train_points, dev)
+            x_ref = bank.sample(torch.arange(len(ids)), n_pts, gen).to(dtype)
+            a = x_new.repeat_interleave(len(ids), dim=0)
+            b = x_ref.repeat(m, 1, 1)
+            d = chamfer(a, b, kind).reshape(m, len(ids))
+            val, idx = d.min(dim=1)
+            better = val < best
+            best = torch.where(better, val, best)
+            arg = torch.where(better, idx + lo, arg)
+    table = torch.stack([torch.as_tensor(train_latents[sid]).reshape(-1) for sid in ref_ids]).to(dev, dtype)
+    return table[arg]
 
 
 @dataclass
@@ -47,13 +81,17 @@ def embed_shapes(
     chamfer_kind: str = "squared",
     seed: int = 0,
     score: bool = True,
+    init: str = "random",
 ) -> EmbedResult:
     """Fit latent codes for `new_points` {id: (N, 3)} against the training shapes (network frozen).
 
     train_latents {id: (c,)} and train_points {id: (N, 3)}: the references (ids present in both);
     a pool of at most `ref_pool` of them is drawn once, and each iteration compares every new shape with
     `refs` references from that pool. Adam (lr) from N(0, init_std^2), `iterations` updates.
-    `score`: also evaluate each returned latent against the whole pool (EmbedResult.final; one more solve).
+    `init`: "random" (the paper: N(0, init_std^2)) or "nearest" (start from the latent of the reference
+    shape nearest to the new one by plain Chamfer, no ODE solve: a retrieval warm start that converges in
+    far fewer iterations). `score`: also evaluate each returned latent against the whole pool
+    (EmbedResult.final; one more solve).
     The objective is a sum over new shapes, so each shape's fit does not depend on the others in the batch
     (except through an adaptive solver's shared step sizes).
     """
@@ -81,7 +119,14 @@ def embed_shapes(
         x_ref = ref_bank.sample(torch.arange(p), n_pts, gen).to(dtype)
         h_ref = model.to_hub(x_ref, z_ref)  # Phi_i0(X_i): fixed during the fit
 
-    z = (torch.randn(m, c, generator=gen) * init_std).to(dev, dtype).requires_grad_(True)
+    z = (torch.randn(m, c, generator=gen) * init_std).to(dev, dtype)
+    if init == "nearest":
+        z = z + _nearest_reference_latents(
+            new_bank, ref_ids, train_points, train_latents, n_pts, gen, dev, dtype, chamfer_kind
+        )
+    elif init != "random":
+        raise ConfigError(f"embed_shapes: unknown init {init!r}; valid are {list(EMBED_INITS)}")
+    z = z.requires_grad_(True)
     opt = torch.optim.Adam([z], lr=lr)
 
     def objective(z: Tensor, x_new: Tensor, pick: Tensor) -> Tensor:

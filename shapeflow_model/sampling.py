@@ -14,9 +14,7 @@ from pipeline.errors import TrainingError
 def as_points(sid: str, pts) -> Tensor:
     """Check one shape's points: (N, 3), finite, N >= 1 -> float32 CPU tensor. Errors name the shape."""
     try:
-        t = torch.as_tensor(
-            np.asarray(pts.detach().cpu() if isinstance(pts, Tensor) else pts), dtype=torch.float32
-        )
+        t = torch.as_tensor(np.asarray(pts.detach().cpu() if isinstance(pts, Tensor) else pts), dtype=torch.float32)
     except (TypeError, ValueError) as exc:
         raise TrainingError(f"shape {sid!r}: points are not a numeric array ({exc})") from exc
     if t.dim() != 2 or t.shape[1] != 3 or t.shape[0] < 1:

@@ -87,9 +87,7 @@ class _EdgeBank:
             v = as_points(sid, verts)
             conn = torch.as_tensor(np.asarray(conn)).long()
             if conn.dim() != 2 or conn.shape[1] not in (2, 3) or conn.shape[0] == 0:
-                raise TrainingError(
-                    f"shape {sid!r}: mesh needs (F, 3) faces or (E, 2) edges, got {tuple(conn.shape)}"
-                )
+                raise TrainingError(f"shape {sid!r}: mesh needs (F, 3) faces or (E, 2) edges, got {tuple(conn.shape)}")
             if int(conn.min()) < 0 or int(conn.max()) >= v.shape[0]:
                 raise TrainingError(f"shape {sid!r}: mesh indices out of range for {v.shape[0]} vertices")
             e = mesh_edges(conn) if conn.shape[1] == 3 else conn
@@ -298,6 +296,7 @@ class _Validator:
             chamfer_kind=cfg.chamfer,
             seed=int(cfg.seed) * 1000003 + run.step,
             score=False,
+            init=cfg.embed_init,
         )
         lat = {**train_lat, **{s: v.to(run.device) for s, v in emb.latents.items()}}
         a = [p[0] for p in self.pairs]
@@ -398,8 +397,7 @@ def train_deformation_space(
         gnorm = torch.nn.utils.clip_grad_norm_(params, float("inf"))
         if not bool(torch.isfinite(gnorm)):
             raise TrainingError(
-                f"non-finite gradient at step {step}; {last_path} keeps the last good state "
-                f"(step {saved_step})"
+                f"non-finite gradient at step {step}; {last_path} keeps the last good state (step {saved_step})"
             )
         run.optimizer.step()
         run.step = step
@@ -425,9 +423,7 @@ def train_deformation_space(
         save_checkpoint(best_path, run.payload(None))
     elif run.best is None:
         validate()
-    latents = {
-        sid: run.latents[k].detach().cpu().numpy().astype(np.float32) for k, sid in enumerate(train_ids)
-    }
+    latents = {sid: run.latents[k].detach().cpu().numpy().astype(np.float32) for k, sid in enumerate(train_ids)}
     best_val = run.best_val_latents if run.best_val_latents is not None else run.val_latents
     if best_val is not None:
         latents.update({sid: best_val[k].cpu().numpy().astype(np.float32) for k, sid in enumerate(val_ids)})

@@ -34,12 +34,7 @@ def test_paper_and_light_sizes():
     assert paper.widths == (2048, 1024, 512, 256, 128) and paper.latent_size == 128
     assert paper.solver == "dopri5" and paper.rtol == paper.atol == 1e-4 and paper.symmetry_plane == "yz"
     light = FlowConfig.preset("light")
-    assert (
-        light.widths == (64, 64, 64)
-        and light.latent_size == 32
-        and light.solver == "rk4"
-        and light.steps == 4
-    )
+    assert light.widths == (64, 64, 64) and light.latent_size == 32 and light.solver == "rk4" and light.steps == 4
     t = TrainConfig.preset("light")
     assert (t.lr_net, t.lr_latents, t.batch_pairs, t.points_per_shape) == (1e-3, 1e-2, 8, 512)
 

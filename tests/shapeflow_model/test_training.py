@@ -29,10 +29,7 @@ def ellipsoid(axes, n: int, seed: int) -> np.ndarray:
 
 def family(n_shapes: int = 10, n_points: int = 256) -> dict[str, np.ndarray]:
     """Ellipsoids trading the x axis for the z axis: a one-parameter family a flow can learn."""
-    return {
-        f"e{k}": ellipsoid((a, 0.25, 0.5 - a), n_points, k)
-        for k, a in enumerate(np.linspace(0.1, 0.4, n_shapes))
-    }
+    return {f"e{k}": ellipsoid((a, 0.25, 0.5 - a), n_points, k) for k, a in enumerate(np.linspace(0.1, 0.4, n_shapes))}
 
 
 TINY_FLOW = FlowConfig(latent_size=4, widths=(8,), solver="rk4", steps=2)
@@ -207,9 +204,7 @@ def test_non_finite_loss_raises_and_keeps_last_good_checkpoint(tmp_path, monkeyp
     monkeypatch.setattr(training, "chamfer", flaky)
     out = tmp_path / "run"
     with pytest.raises(TrainingError, match="non-finite loss .* step 5"):
-        train_deformation_space(
-            shapes, tiny_train(steps=8, checkpoint_every=2, val_fraction=0.0), TINY_FLOW, out
-        )
+        train_deformation_space(shapes, tiny_train(steps=8, checkpoint_every=2, val_fraction=0.0), TINY_FLOW, out)
     data = read_checkpoint(out / "last.pt")
     assert data["step"] == 4 and len(data["loss_history"]) == 4
     assert all(torch.isfinite(v).all() for v in data["model"].values())
@@ -222,9 +217,7 @@ def test_bad_inputs_name_the_shape(tmp_path):
     with pytest.raises(TrainingError, match="e2"):
         train_deformation_space(shapes, tiny_train(), TINY_FLOW, tmp_path)
     with pytest.raises(TrainingError, match="e1"):
-        train_deformation_space(
-            {"e0": shapes["e0"], "e1": np.zeros((4, 2))}, tiny_train(), TINY_FLOW, tmp_path
-        )
+        train_deformation_space({"e0": shapes["e0"], "e1": np.zeros((4, 2))}, tiny_train(), TINY_FLOW, tmp_path)
     with pytest.raises(TrainingError, match="at least 2"):
         train_deformation_space({"e0": shapes["e0"]}, tiny_train(), TINY_FLOW, tmp_path)
 
@@ -236,9 +229,7 @@ def test_edge_loss_and_symmetric_duplication(tmp_path):
         v = (m.vertices * np.array([a, 0.25, 0.5 - a])).astype(np.float32)
         meshes[f"s{k}"] = (v, m.faces)
         shapes[f"s{k}"] = v
-    cfg = tiny_train(
-        steps=2, val_fraction=0.0, edge_loss_weight=2.0, edges_per_shape=16, symmetric_duplication=True
-    )
+    cfg = tiny_train(steps=2, val_fraction=0.0, edge_loss_weight=2.0, edges_per_shape=16, symmetric_duplication=True)
     flow = TINY_FLOW.replace(symmetry_plane="yz")
     res = train_deformation_space(shapes, cfg, flow, tmp_path / "a", meshes=meshes)
     assert res.steps_done == 2 and np.isfinite(res.loss_history).all()
@@ -247,3 +238,14 @@ def test_edge_loss_and_symmetric_duplication(tmp_path):
         train_deformation_space(shapes, cfg, flow, tmp_path / "b")
     with pytest.raises(TrainingError, match="symmetry_plane"):
         train_deformation_space(shapes, cfg, TINY_FLOW, tmp_path / "c", meshes=meshes)
+
+
+def test_nearest_init_starts_from_the_matching_training_latent(trained):
+    shapes, result, _ = trained
+    model, latents, _ = load_model(result.last_checkpoint, "cpu")
+    refs = {s: latents[s] for s in result.train_ids}
+    target = result.train_ids[4]
+    emb = embed_shapes(model, refs, shapes, {"copy": shapes[target]}, iterations=0, init="nearest", score=False)
+    torch.testing.assert_close(emb.latents["copy"], latents[target], atol=1e-3, rtol=0)
+    with pytest.raises(ValueError, match="nearest"):
+        embed_shapes(model, refs, shapes, {"copy": shapes[target]}, iterations=0, init="zeros")

@@ -1,0 +1,401 @@
+"""Benchmarks of the ShapeFlow deformer: training-step cost and inference speed, or training quality.
+
+    python bench/bench_train.py speed [--full] [--out bench/results/train.md]
+        Seconds per training step and NFE (forward / backward) for the light and paper presets, batch
+        16 pairs x 512 points (both directions: 32 trajectories per leg), with dopri5 (1e-4), dopri5 +
+        adjoint, rk4 with 5 and 10 steps; the divergence-free variant's cost as a ratio to the plain one;
+        achieved GFLOP/s of a step against a large float32 matmul measured in the same run; inference
+        points/second deforming 50,000 points to the hub. On a CPU the paper preset runs a reduced batch
+        (1 pair, 1 step) and its per-step figures are scaled to 16 pairs (linear in points; labelled);
+        --full runs it at the full batch (minutes per step on 2 cores).
+
+    python bench/bench_train.py quality [--data shapes.npz | --data module:function] [--minutes 5]
+        Trains the light preset for N minutes and prints the held-out Chamfer ratio to the identity map
+        over time. --data: an .npz of {shape_id: (N, 3) points}, or a callable returning such a dict;
+        without it, 40 procedural chairs (MODEL.md calibration-like) are generated.
+
+Thread count: torch's default (all cores) unless --threads is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from shapeflow_model.config import FlowConfig, TrainConfig  # noqa: E402
+from shapeflow_model.deformer import Deformer, default_device  # noqa: E402
+from shapeflow_model.losses import chamfer  # noqa: E402
+from shapeflow_model.training import train_deformation_space  # noqa: E402
+
+SOLVERS = {
+    "dopri5": {"solver": "dopri5", "rtol": 1e-4, "atol": 1e-4},
+    "dopri5+adjoint": {"solver": "dopri5", "rtol": 1e-4, "atol": 1e-4, "adjoint": True},
+    "rk4 x5": {"solver": "rk4", "steps": 5},
+    "rk4 x10": {"solver": "rk4", "steps": 10},
+}
+
+
+# ------------------------------------------------------------------------------------------ FLOP model
+def mlp_flops_per_point(cfg: FlowConfig) -> float:
+    """Multiply-add FLOPs (x2) of one evaluation of h at one point (the products; activations excluded)."""
+    dims, prev = [], 0
+    for k, w in enumerate(cfg.widths):
+        fed = k == 0 or cfg.skip_input
+        # the latent part (Wz z) is computed once per solve, not per point: only x and hidden inputs count
+        dims.append((prev + (3 if fed else 0), w))
+        prev = w
+    dims.append((prev, 3))
+    flops = sum(2.0 * a * b for a, b in dims)
+    if cfg.divergence_free:
+        # three tangents through every hidden-to-hidden product and the output product
+        flops += 3 * sum(
+            2.0 * a * b
+            for (a, b) in [(cfg.widths[k - 1], cfg.widths[k]) for k in range(1, len(cfg.widths))] + [(prev, 3)]
+        )
+    if cfg.symmetry_plane is not None:
+        flops *= 2  # evaluated at x and at its mirror image
+    return flops
+
+
+def step_flops(cfg: FlowConfig, points: int, nfe_f: int, nfe_b: int) -> float:
+    """FLOPs of a step: forward evaluations + backward (2x forward each; the adjoint also recomputes h)."""
+    per = mlp_flops_per_point(cfg) * points
+    backward = (3.0 if cfg.adjoint else 2.0) * per * nfe_b
+    forward = per * (nfe_f if not cfg.adjoint else nfe_f - nfe_b)  # adjoint: nfe_f counts backward calls too
+    return forward + backward
+
+
+def matmul_ceiling(device: torch.device, n: int = 2048, reps: int = 5) -> float:
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
+    a @ b
+    best = float("inf")
+    for _ in range(reps):
+        _sync(device)
+        t = time.perf_counter()
+        a @ b
+        _sync(device)
+        best = min(best, time.perf_counter() - t)
+    return 2.0 * n**3 / best / 1e9
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+# ------------------------------------------------------------------------------------------- timing
+def time_training_step(
+    flow_cfg: FlowConfig, pairs: int, points: int, steps: int, device: torch.device, seed: int = 0
+) -> dict:
+    """Seconds per step (best of `steps`, after one warm-up step) and NFE of the last timed step."""
+    g = torch.Generator().manual_seed(seed)
+    model = Deformer(flow_cfg, generator=g).to(device)
+    n_shapes = max(2, 2 * pairs)
+    shapes = (torch.rand(n_shapes, points, 3, generator=g) - 0.5).to(device)
+    lat = torch.nn.Parameter((torch.randn(n_shapes, flow_cfg.latent_size, generator=g) * 0.1).to(device))
+    opt = torch.optim.Adam([{"params": model.parameters(), "lr": 1e-3}, {"params": [lat], "lr": 1e-2}])
+
+    def one_step() -> tuple[float, int, int]:
+        i = torch.randint(n_shapes, (pairs,), generator=g)
+        j = (i + 1 + torch.randint(n_shapes - 1, (pairs,), generator=g)) % n_shapes
+        rows = torch.cat((i, j)).to(device)
+        x = shapes[rows]
+        target = torch.cat((x[pairs:], x[:pairs]))
+        zs = lat[rows]
+        zd = torch.cat((zs[pairs:], zs[:pairs]))
+        _sync(device)
+        t0 = time.perf_counter()
+        model.nfe.reset()
+        out = model.pair(x, zs, zd)
+        loss = 2.0 * chamfer(out, target).mean()
+        nfe_f = model.nfe.forward
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        _sync(device)
+        return time.perf_counter() - t0, nfe_f, model.nfe.backward
+
+    one_step()  # warm-up (allocations, lazy imports)
+    times, nfe = [], (0, 0)
+    for _ in range(steps):
+        dt, nf, nb = one_step()
+        times.append(dt)
+        nfe = (nf, nb)
+    flops = step_flops(flow_cfg, 2 * pairs * points, *nfe)
+    return {
+        "seconds": min(times),
+        "median": float(np.median(times)),
+        "nfe_f": nfe[0],
+        "nfe_b": nfe[1],
+        "flops": flops,
+    }
+
+
+def time_inference(flow_cfg: FlowConfig, n_points: int, device: torch.device, chunk: int = 50_000) -> dict:
+    from shapeflow_model.deformer import deform_points
+
+    g = torch.Generator().manual_seed(1)
+    model = Deformer(flow_cfg, generator=g).to(device).eval()
+    pts = (torch.rand(n_points, 3, generator=g) - 0.5).numpy()
+    lat = {"a": torch.randn(flow_cfg.latent_size, generator=g) * 0.3}
+    deform_points(model, lat, pts[:1000], "a", None)  # warm-up
+    model.nfe.reset()
+    t = time.perf_counter()
+    deform_points(model, lat, pts, "a", None, chunk=chunk)
+    _sync(device)
+    dt = time.perf_counter() - t
+    return {"seconds": dt, "points_per_s": n_points / dt, "nfe": model.nfe.forward}
+
+
+# -------------------------------------------------------------------------------------------- speed
+def run_speed(args) -> str:
+    device = default_device()
+    ceiling = matmul_ceiling(device)
+    lines = [
+        "# Training-step and inference benchmark (bench/bench_train.py speed)",
+        "",
+        f"- device: {device} ({platform.processor() or platform.machine()}), torch {torch.__version__}, "
+        f"threads {torch.get_num_threads()}",
+        f"- float32 2048^3 matmul ceiling: **{ceiling:.0f} GFLOP/s** (best of 5, same run)",
+        "- step = both legs of 2 x pairs trajectories (Phi_ij X_i and Phi_ji X_j), symmetric Chamfer, "
+        "backward, Adam; best of the timed steps after one warm-up step",
+        "- NFE f/b: right-hand-side evaluations in the forward pass / vector-Jacobian products through "
+        "them in "
+        "the backward pass (per step, both legs)",
+        "- GFLOP/s counts only the network's matrix products (2 x multiply-adds), backward = 2 x forward "
+        "(3 x for the adjoint's recomputation); divergence-free adds 3 tangents per product",
+        "",
+        "| preset | solver | pairs x points | s / step | NFE f / b | GFLOP/s | % of matmul |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    results = {}
+    full_pairs, points = 16, 512
+    for preset in ("light", "paper"):
+        reduced = preset == "paper" and device.type == "cpu" and not args.full
+        pairs = 1 if reduced else full_pairs
+        steps = 1 if preset == "paper" else args.steps
+        for name, kw in SOLVERS.items():
+            cfg = FlowConfig.preset(preset, **kw)
+            r = time_training_step(cfg, pairs, points, steps, device)
+            scale = full_pairs / pairs
+            sec = r["seconds"] * scale
+            gflops = r["flops"] / r["seconds"] / 1e9
+            label = f"{full_pairs} x {points}" + (f" (scaled from {pairs} x {points})" if reduced else "")
+            lines.append(
+                f"| {preset} | {name} | {label} | {sec:.3f} | {r['nfe_f']} / {r['nfe_b']} | "
+                f"{gflops:.1f} | {100 * gflops / ceiling:.0f}% |"
+            )
+            results[(preset, name)] = r
+            print(lines[-1], flush=True)
+    # divergence-free cost ratio (light, rk4 x5), same batch
+    plain = results[("light", "rk4 x5")]
+    div = time_training_step(
+        FlowConfig.preset("light", divergence_free=True, solver="rk4", steps=5),
+        full_pairs,
+        points,
+        args.steps,
+        device,
+    )
+    sym = time_training_step(
+        FlowConfig.preset("light", symmetry_plane="yz", solver="rk4", steps=5),
+        full_pairs,
+        points,
+        args.steps,
+        device,
+    )
+    both = time_training_step(
+        FlowConfig.preset("light", divergence_free=True, symmetry_plane="yz", solver="rk4", steps=5),
+        full_pairs,
+        points,
+        args.steps,
+        device,
+    )
+    lines += [
+        "",
+        "| variant (light, rk4 x5, 16 x 512) | s / step | ratio to plain | GFLOP/s |",
+        "|---|---|---|---|",
+    ]
+    for label, r in (
+        ("plain", plain),
+        ("divergence-free (curl)", div),
+        ("mirror-symmetric", sym),
+        ("divergence-free + symmetric", both),
+    ):
+        lines.append(
+            f"| {label} | {r['seconds']:.3f} | {r['seconds'] / plain['seconds']:.2f} | "
+            f"{r['flops'] / r['seconds'] / 1e9:.1f} |"
+        )
+        print(lines[-1], flush=True)
+    # inference
+    lines += [
+        "",
+        "| inference: 50,000 points to the hub | points | s | points / s | NFE |",
+        "|---|---|---|---|---|",
+    ]
+    inf_cases = [
+        ("light (rk4 x4)", FlowConfig.preset("light"), 50_000),
+        ("light, dopri5 1e-4", FlowConfig.preset("light", solver="dopri5"), 50_000),
+    ]
+    paper_n = 50_000 if (device.type != "cpu" or args.full) else 5_000
+    inf_cases.append(("paper (dopri5 1e-4, symmetric)", FlowConfig.preset("paper"), paper_n))
+    for label, cfg, n in inf_cases:
+        r = time_inference(cfg, n, device)
+        lines.append(f"| {label} | {n:,} | {r['seconds']:.2f} | {r['points_per_s']:,.0f} | {r['nfe']} |")
+        print(lines[-1], flush=True)
+    if device.type == "cpu" and not args.full:
+        lines += [
+            "",
+            "Paper preset on CPU: a 1-pair batch and 5,000 inference points (rate figures are "
+            "per point and scale linearly); run with --full for the whole batch.",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------------------------ quality
+def procedural_chairs(n: int = 40, points: int = 2048, seed: int = 0) -> dict[str, np.ndarray]:
+    """Chairs made of boxes (seat, back, optional arms) and cylinder legs, area-weighted surface samples,
+    each scaled into the unit cube (longest side 1, centred)."""
+    rng = np.random.default_rng(seed)
+    chairs = {}
+    for k in range(n):
+        sw, sd, st = rng.uniform(0.4, 0.6), rng.uniform(0.35, 0.55), rng.uniform(0.04, 0.08)
+        lh, lr = rng.uniform(0.35, 0.55), rng.uniform(0.02, 0.035)
+        bh, bt, tilt = rng.uniform(0.3, 0.6), rng.uniform(0.03, 0.06), rng.uniform(-0.05, 0.3)
+        parts = [
+            ("box", (0, lh + st / 2, 0), (sw / 2, st / 2, sd / 2), 0.0),
+            ("box", (0, lh + st + bh / 2, -sd / 2 + bt / 2), (sw / 2, bh / 2, bt / 2), tilt),
+        ]
+        for sx in (-1, 1):
+            for sz in (-1, 1):
+                parts.append(("cyl", (sx * (sw / 2 - lr), lh / 2, sz * (sd / 2 - lr)), (lr, lh / 2), 0.0))
+        if k % 3 == 0:
+            ah = rng.uniform(0.15, 0.25)
+            for sx in (-1, 1):
+                parts.append(("box", (sx * (sw / 2 - 0.02), lh + st + ah, 0), (0.02, 0.02, sd / 2), 0.0))
+                parts.append(("cyl", (sx * (sw / 2 - 0.02), lh + st + ah / 2, sd / 2 - 0.03), (0.015, ah / 2), 0.0))
+        areas = []
+        for kind, _, size, _ in parts:
+            if kind == "box":
+                a, b, c = size
+                areas.append(8 * (a * b + b * c + a * c))
+            else:
+                r, h = size
+                areas.append(2 * np.pi * r * 2 * h)
+        counts = rng.multinomial(points, np.array(areas) / np.sum(areas))
+        pts = []
+        for (kind, centre, size, tilt), m in zip(parts, counts, strict=True):
+            if m == 0:
+                continue
+            if kind == "box":
+                half = np.array(size)
+                face_area = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]] * 2)
+                face = rng.choice(6, m, p=face_area / face_area.sum())
+                p = rng.uniform(-1, 1, (m, 3)) * half
+                axis = face % 3
+                p[np.arange(m), axis] = np.where(face < 3, 1, -1) * half[axis]
+                if tilt:  # rotate the back about x through its bottom edge
+                    c, s = np.cos(tilt), np.sin(tilt)
+                    y, z = p[:, 1] + half[1], p[:, 2]
+                    p[:, 1], p[:, 2] = c * y - s * z - half[1], s * y + c * z - s * half[1]
+            else:
+                r, h = size
+                th = rng.uniform(0, 2 * np.pi, m)
+                p = np.stack((r * np.cos(th), rng.uniform(-h, h, m), r * np.sin(th)), axis=1)
+            pts.append(p + np.array(centre))
+        x = np.concatenate(pts)
+        lo, hi = x.min(0), x.max(0)
+        chairs[f"chair_{k:03d}"] = ((x - (lo + hi) / 2) / (hi - lo).max()).astype(np.float32)
+    return chairs
+
+
+def load_shapes(spec: str | None) -> dict[str, np.ndarray]:
+    if spec is None:
+        return procedural_chairs()
+    if spec.endswith(".npz"):
+        with np.load(spec) as data:
+            return {k: np.asarray(data[k], np.float32) for k in data.files}
+    module, _, func = spec.partition(":")
+    return dict(getattr(importlib.import_module(module), func)())
+
+
+def run_quality(args) -> str:
+    shapes = load_shapes(args.data)
+    flow_cfg = FlowConfig.preset(args.preset)
+    cfg = TrainConfig.preset(
+        args.preset,
+        steps=10**7,
+        max_seconds=args.minutes * 60.0,
+        val_every=args.val_every,
+        checkpoint_every=10**6,
+        seed=args.seed,
+    )
+    marks: list[tuple[float, int, float]] = []
+    t0 = time.perf_counter()
+
+    def progress(step: int, loss: float, val: float | None) -> None:
+        if val is not None:
+            marks.append((time.perf_counter() - t0, step, val))
+            print(
+                f"  {marks[-1][0]:7.1f} s  step {step:6d}  loss {loss:.5f}  held-out / identity {val:.3f}",
+                flush=True,
+            )
+
+    with tempfile.TemporaryDirectory() as tmp:
+        res = train_deformation_space(shapes, cfg, flow_cfg, Path(tmp), resume=False, progress=progress)
+    val_s = sum(v["seconds"] for v in res.val_history)
+    lines = [
+        f"# Training quality ({args.preset} preset, {len(shapes)} shapes: {len(res.train_ids)} train, "
+        f"{len(res.val_ids)} held out; {args.minutes} min budget)",
+        "",
+        f"- data: {args.data or 'procedural chairs (bench/bench_train.py)'}; device {default_device()}, "
+        f"threads {torch.get_num_threads()}",
+        f"- {res.steps_done} steps in {res.seconds:.0f} s ({val_s:.0f} s of it validating: held-out latents "
+        f"fitted {cfg.val_fit_steps} Adam steps with the network frozen)",
+        "",
+        "| wall s | step | held-out Chamfer / identity |",
+        "|---|---|---|",
+    ] + [f"| {t:.0f} | {s} | {v:.3f} |" for t, s, v in marks]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="mode", required=True)
+    sp = sub.add_parser("speed")
+    sp.add_argument("--full", action="store_true", help="paper preset at the full batch on CPU too")
+    sp.add_argument("--steps", type=int, default=3, help="timed steps per light configuration")
+    sp.add_argument("--out", default=str(Path(__file__).parent / "results" / "train.md"))
+    sp.add_argument("--threads", type=int)
+    sq = sub.add_parser("quality")
+    sq.add_argument("--data", help=".npz of {id: (N, 3)} or module:callable returning such a dict")
+    sq.add_argument("--minutes", type=float, default=5.0)
+    sq.add_argument("--preset", default="light")
+    sq.add_argument("--val-every", type=int, default=100)
+    sq.add_argument("--seed", type=int, default=0)
+    sq.add_argument("--out", help="also write the table to this Markdown file")
+    sq.add_argument("--threads", type=int)
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    text = run_speed(args) if args.mode == "speed" else run_quality(args)
+    print()
+    print(text)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
+        print(f"written to {args.out}")
+
+
+if __name__ == "__main__":
+    main()
