@@ -50,8 +50,9 @@ def _renderings(catalog: Catalog, shape_ids: list[str], out_dir: Path) -> list[t
     for sid in shape_ids[:RENDERED_SHAPES]:
         shape, _ = store.read_record(catalog.store_path, "shapes", sid, ["surface_points"])
         canonical, _ = store.read_record(catalog.store_path, "canonical", sid, ["surface_canonical"])
+        # Shapes are y-up; matplotlib's 3D axes are z-up: show (x, z, y) so that chairs stand.
         path = render_colored_points_png(
-            shape["surface_points"][:6000],
+            shape["surface_points"][:6000][:, [0, 2, 1]],
             canonical_colors(canonical["surface_canonical"][:6000]),
             out_dir / f"canonical_{sid}.png",
             title=sid,
