@@ -94,12 +94,14 @@ class FlowConfig:
     adjoint: bool = False
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
-        # MODEL.md calibration: [x, z] -> 3 x 64 ELU -> 3, latent 32, rk4 with 4 steps per leg.
-        "light": {},
+        # MODEL.md calibration: [x, z] -> 3 x 64 ELU -> 3, latent 32, rk4 with 4 steps per leg. Without the
+        # input re-concatenation: 13% cheaper per step and no worse on held-out chairs (measured, 300 steps).
+        "light": {"skip_input": False},
         # Paper, ShapeNet: n_f = 128, ReLU, dopri5 at 1e-4, symmetry about the yz plane.
         "paper": {
             "latent_size": 128,
             "widths": (2048, 1024, 512, 256, 128),
+            "skip_input": True,
             "activation": "relu",
             "symmetry_plane": "yz",
             "solver": "dopri5",
@@ -193,8 +195,12 @@ class TrainConfig:
     val_fit_steps: int = 30
     # Training shapes each held-out shape is compared with per fitting step.
     val_refs: int = 2
-    # Points per shape in validation fitting and scoring.
-    val_points: int = 256
+    # Points per shape when scoring held-out pairs (capped by the smallest shape). Many, because the Chamfer
+    # between two samples of one surface has a floor ~ area / (pi N): at 256 points it is a fifth of a
+    # typical chair-to-chair identity Chamfer, which would hide the flow's progress.
+    val_points: int = 2048
+    # Points per shape and fitting step when fitting held-out latents (cheap, noisy is fine).
+    val_fit_points: int = 256
     # Seed of the network initialisation, the latent table, the split and all sampling.
     seed: int = 0
     # Mirror each sampled point subset about the flow's symmetry plane (half sampled, half mirrored).
@@ -244,6 +250,7 @@ class TrainConfig:
             "checkpoint_every",
             "val_pairs",
             "val_points",
+            "val_fit_points",
             "edges_per_shape",
         )
         for name in positive:

@@ -273,11 +273,12 @@ class _Validator:
         self.pairs = _val_pairs(run.train_ids, run.val_ids, cfg.val_pairs, cfg.seed)
         ids = sorted({s for p in self.pairs for s in p})
         gen = torch.Generator().manual_seed(int(cfg.seed) + 32452843)
+        # Fixed subsets without replacement, the same size for all (so that pairs stack into one batch).
+        n = min([cfg.val_points] + [points[s].shape[0] for s in ids])
         self.subsets = {}
         for sid in ids:
             p = points[sid]
-            idx = torch.randint(p.shape[0], (cfg.val_points,), generator=gen)
-            self.subsets[sid] = p[idx].to(run.device)
+            self.subsets[sid] = p[torch.randperm(p.shape[0], generator=gen)[:n]].to(run.device)
 
     def __call__(self) -> tuple[dict[str, Any], Tensor]:
         run, cfg = self.run, self.run.cfg
@@ -292,7 +293,7 @@ class _Validator:
             lr=cfg.embed_lr,
             init_std=cfg.embed_init_std,
             refs=cfg.val_refs,
-            points_per_shape=cfg.val_points,
+            points_per_shape=cfg.val_fit_points,
             chamfer_kind=cfg.chamfer,
             seed=int(cfg.seed) * 1000003 + run.step,
             score=False,

@@ -46,6 +46,7 @@ def tiny_train(**kw) -> TrainConfig:
         val_pairs=2,
         val_fit_steps=3,
         val_points=32,
+        val_fit_points=32,
         device="cpu",
     )
     return TrainConfig(**{**base, **kw})
@@ -63,7 +64,8 @@ def trained(tmp_path_factory):
         val_fraction=0.2,
         val_pairs=4,
         val_fit_steps=30,
-        val_points=128,
+        val_points=256,
+        val_fit_points=128,
         lr_net=3e-3,
         device="cpu",
     )
