@@ -82,6 +82,11 @@ def start_background(
     args: list[str], log: Path, env: dict[str, str] | None = None, cwd: Path = ROOT
 ) -> subprocess.Popen:
     """Start a command in its own process group (its PID is the group id), output to `log`."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        # An ignored SIGINT is inherited (a `cmd &` of a shell script without job control ignores it), and
+        # a Prefect worker then hangs on SIGTERM: it turns SIGTERM into a SIGINT to itself (measured).
+        # A Python handler here is reset to the default in the child instead.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     with open(log, "ab") as out:
         return subprocess.Popen(
             args,
