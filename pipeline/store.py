@@ -168,7 +168,8 @@ class StoreLock:
     """
 
     def __init__(self, store_path: Path, owner: str = "pipeline run"):
-        self.path = Path(store_path).with_name(Path(store_path).name + ".lock")
+        self.store_path = Path(store_path)
+        self.path = self.store_path.with_name(self.store_path.name + ".lock")
         self.owner = owner
         self.nested = False
 
@@ -186,7 +187,7 @@ class StoreLock:
                     return self
                 if holder and (holder.get("host") != socket.gethostname() or _pid_alive(holder["pid"])):
                     raise StoreError(
-                        f"{self.path.parent}: another run holds this store ({holder.get('owner')}, pid "
+                        f"{self.store_path}: another run holds this store ({holder.get('owner')}, pid "
                         f"{holder.get('pid')} on {holder.get('host')} since {holder.get('since')}); "
                         f"wait for it to finish, or delete {self.path} if that process is gone"
                     ) from None
