@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -366,10 +367,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _terminate(signum, frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main(argv: list[str] | None = None) -> int:
     from pipeline.errors import ShapeFlowError
 
     args = build_parser().parse_args(argv)
+    # SIGTERM (a scheduler, `kill`) unwinds like Ctrl-C, so that the Prefect server this command started,
+    # its Dask cluster and the store lock are released instead of being left behind.
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         return args.func(args)
     except ShapeFlowError as exc:
