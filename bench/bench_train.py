@@ -96,9 +96,16 @@ def _sync(device: torch.device) -> None:
 
 # ------------------------------------------------------------------------------------------- timing
 def time_training_step(
-    flow_cfg: FlowConfig, pairs: int, points: int, steps: int, device: torch.device, seed: int = 0
+    flow_cfg: FlowConfig,
+    pairs: int,
+    points: int,
+    steps: int,
+    device: torch.device,
+    seed: int = 0,
+    warmup: bool = True,
 ) -> dict:
-    """Seconds per step (best of `steps`, after one warm-up step) and NFE of the last timed step."""
+    """Seconds per step (best of `steps`, after one warm-up step unless `warmup` is False) and the NFE of
+    the last timed step."""
     g = torch.Generator().manual_seed(seed)
     model = Deformer(flow_cfg, generator=g).to(device)
     n_shapes = max(2, 2 * pairs)
@@ -126,7 +133,8 @@ def time_training_step(
         _sync(device)
         return time.perf_counter() - t0, nfe_f, model.nfe.backward
 
-    one_step()  # warm-up (allocations, lazy imports)
+    if warmup:
+        one_step()  # allocations; the process-wide lazy imports are paid once in run_speed
     times, nfe = [], (0, 0)
     for _ in range(steps):
         dt, nf, nb = one_step()
@@ -181,13 +189,14 @@ def run_speed(args) -> str:
     ]
     results = {}
     full_pairs, points = 16, 512
+    time_training_step(FlowConfig(latent_size=4, widths=(8,)), 1, 16, 1, device)  # process-wide warm-up
     for preset in ("light", "paper"):
         reduced = preset == "paper" and device.type == "cpu" and not args.full
         pairs = 1 if reduced else full_pairs
         steps = 1 if preset == "paper" else args.steps
         for name, kw in SOLVERS.items():
             cfg = FlowConfig.preset(preset, **kw)
-            r = time_training_step(cfg, pairs, points, steps, device)
+            r = time_training_step(cfg, pairs, points, steps, device, warmup=preset == "light")
             scale = full_pairs / pairs
             sec = r["seconds"] * scale
             gflops = r["flops"] / r["seconds"] / 1e9

@@ -251,3 +251,20 @@ def test_nearest_init_starts_from_the_matching_training_latent(trained):
     torch.testing.assert_close(emb.latents["copy"], latents[target], atol=1e-3, rtol=0)
     with pytest.raises(ValueError, match="nearest"):
         embed_shapes(model, refs, shapes, {"copy": shapes[target]}, iterations=0, init="zeros")
+
+
+@pytest.mark.parametrize(
+    "flow",
+    [
+        TINY_FLOW.replace(pair_mode="direct", activation="silu"),
+        TINY_FLOW.replace(solver="dopri5", adjoint=True, rtol=1e-3, atol=1e-3),
+        TINY_FLOW.replace(divergence_free=True, symmetry_plane="xy", activation="softplus"),
+    ],
+    ids=["direct", "dopri5-adjoint", "curl-symmetric"],
+)
+def test_training_variants_run_and_resume(tmp_path, flow):
+    shapes = family(5, 48)
+    first = train_deformation_space(shapes, tiny_train(steps=2, val_every=0), flow, tmp_path)
+    more = train_deformation_space(shapes, tiny_train(steps=3, val_every=0), flow, tmp_path)
+    assert more.resumed_from == 2 and more.loss_history[:2] == first.loss_history
+    assert np.isfinite(more.loss_history).all() and more.best is not None
