@@ -19,6 +19,11 @@ catalogs:
       simplify_ratio: 0.1
       n_surface: 16384
       n_occupancy: 100000
+    train:
+      preset: light            # the CPU default; `paper` for the paper's sizes on a GPU
+      train: {steps: 600}      # a few minutes on 2 cores (README: the demo end to end)
+    correspond: {n_templates: 3, sms_pairs: 200}
+    assets: {top_k: 3}
 
   demo_tables:
     description: Built-in procedural tables.

@@ -1,0 +1,84 @@
+"""The README's main job end to end on a fresh data root: `shapeflow run demo`, then the same rerun.
+
+    .venv/bin/python bench/bench_demo.py
+
+Copies the `demo` entry of data_catalog.yaml into a temporary catalog file whose data root is a fresh
+temporary folder, runs the whole pipeline through the CLI (its own Prefect server on loopback, a 2-worker
+LocalCluster), then reruns it unchanged, and writes bench/results/demo.md.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "bench" / "results" / "demo.md"
+
+
+def run_pipeline(catalog_file: Path, summary: Path) -> tuple[dict, float]:
+    started = time.perf_counter()
+    subprocess.run([str(Path(sys.executable).with_name("shapeflow")), "run", "demo", "--catalog-file",
+                    str(catalog_file), "--no-progress", "--summary-json", str(summary)], check=True)
+    return json.loads(summary.read_text()), time.perf_counter() - started
+
+
+def main() -> None:
+    document = yaml.safe_load((ROOT / "data_catalog.yaml").read_text())
+    with tempfile.TemporaryDirectory() as tmp:
+        catalog_file = Path(tmp) / "data_catalog.yaml"
+        catalog_file.write_text(yaml.safe_dump({"data_root": "data", "layout": document.get("layout", {}),
+                                                "catalogs": {"demo": document["catalogs"]["demo"]}}))
+        first, first_wall = run_pipeline(catalog_file, Path(tmp) / "first.json")
+        second, second_wall = run_pipeline(catalog_file, Path(tmp) / "second.json")
+    s = first["summaries"]
+    best = s["train"].get("best") or {}
+    sms = s["correspond"]["sms"]
+    lines = [
+        f"`python bench/bench_demo.py` ({platform.machine()}, {os.cpu_count()} cores, "
+        f"{time.strftime('%Y-%m-%d')}): `shapeflow run demo` on a fresh data root, then rerun unchanged.",
+        "",
+        "| stage | seconds (first run) | what it did | rerun: did work |",
+        "|---|---:|---|---|",
+    ]
+    did = {
+        "preprocess": f"{s['preprocess']['processed']} shapes, {len(s['preprocess']['failed'])} failed",
+        "train": f"{s['train'].get('steps')} steps, light preset",
+        "canonicalize": f"{s['canonicalize']['processed']} shapes",
+        "correspond": f"{s['correspond']['processed']} shapes x {len(s['correspond']['templates'])} templates",
+        "assets": f"{s['assets']['processed']} assets",
+        "report": "report.html",
+    }
+    for stage in first["stages"]:
+        lines.append(f"| {stage} | {s[stage]['stage_seconds']:.1f} | {did[stage]} | "
+                     f"{'yes' if second['did_work'][stage] else 'no'} |")
+    lines += [
+        f"| **whole command** (server start and cluster included) | **{first_wall:.0f}** | | "
+        f"rerun: {second_wall:.0f} s |",
+        "",
+        f"- held-out validation Chamfer through the hub: **{best.get('ratio', float('nan')):.3f} x the identity "
+        f"map's** ({best.get('chamfer', float('nan')):.5f} vs {best.get('identity', float('nan')):.5f}, "
+        f"squared, at step {best.get('step')})",
+        f"- round trip |Phi_0i(Phi_i0(x)) - x| (rk4 x 4): mean {s['canonicalize']['round_trip_mean']:.1e}, "
+        f"max {s['canonicalize']['round_trip_max']:.1e}",
+        f"- Semantic Matching Score on {sms['canonical']['n']} random pairs: canonical space "
+        f"**{sms['canonical']['mean']:.3f}** vs nearest neighbour in the original space "
+        f"{sms['baseline']['mean']:.3f} (paper, ShapeNet chairs: 0.816 vs 0.779)",
+        f"- assets: mean Chamfer-L1 to the target {s['assets']['mean_chamfer_l1']:.4f}, "
+        f"{s['assets']['self_intersecting']} of {s['assets']['assets']} self-intersecting",
+    ]
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
