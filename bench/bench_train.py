@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import platform
 import sys
 import tempfile
@@ -338,9 +339,21 @@ def load_shapes(spec: str | None) -> dict[str, np.ndarray]:
     return dict(getattr(importlib.import_module(module), func)())
 
 
+def _overrides(items: list[str] | None) -> dict:
+    """["lr_net=2e-3", "widths=[32,32]"] -> {"lr_net": 0.002, "widths": [32, 32]} (JSON values, else strings)."""
+    out = {}
+    for item in items or []:
+        key, _, value = item.partition("=")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out
+
+
 def run_quality(args) -> str:
     shapes = load_shapes(args.data)
-    flow_cfg = FlowConfig.preset(args.preset)
+    flow_cfg = FlowConfig.preset(args.preset, **_overrides(args.flow))
     cfg = TrainConfig.preset(
         args.preset,
         steps=10**7,
@@ -348,8 +361,9 @@ def run_quality(args) -> str:
         val_every=args.val_every,
         checkpoint_every=10**6,
         seed=args.seed,
+        **_overrides(args.train),
     )
-    marks: list[tuple[float, int, float]] = []
+    marks: list[tuple[float, int, float]] = []  # (wall s, step, held-out ratio)
     t0 = time.perf_counter()
 
     def progress(step: int, loss: float, val: float | None) -> None:
@@ -368,13 +382,18 @@ def run_quality(args) -> str:
         f"{len(res.val_ids)} held out; {args.minutes} min budget)",
         "",
         f"- data: {args.data or 'procedural chairs (bench/bench_train.py)'}; device {default_device()}, "
+        f"overrides train {_overrides(args.train)} flow {_overrides(args.flow)}, "
         f"threads {torch.get_num_threads()}",
         f"- {res.steps_done} steps in {res.seconds:.0f} s ({val_s:.0f} s of it validating: held-out latents "
-        f"fitted {cfg.val_fit_steps} Adam steps with the network frozen)",
+        f"fitted {cfg.val_fit_steps} Adam steps with the network frozen, init {cfg.embed_init!r}); "
+        f"Chamfer {cfg.chamfer!r} on {cfg.val_points} fixed points per shape, {cfg.val_pairs} pairs both ways",
+        "- training pairs: the same score on fixed training pairs with their trained latents (diagnostic)",
         "",
-        "| wall s | step | held-out Chamfer / identity |",
-        "|---|---|---|",
-    ] + [f"| {t:.0f} | {s} | {v:.3f} |" for t, s, v in marks]
+        "| wall s | step | held-out Chamfer / identity | training pairs / identity |",
+        "|---|---|---|---|",
+    ]
+    train_ratio = {v["step"]: v.get("train_ratio", float("nan")) for v in res.val_history}
+    lines += [f"| {t:.0f} | {s} | {v:.3f} | {train_ratio.get(s, float('nan')):.3f} |" for t, s, v in marks]
     return "\n".join(lines) + "\n"
 
 
@@ -392,6 +411,8 @@ def main(argv: list[str] | None = None) -> None:
     sq.add_argument("--preset", default="light")
     sq.add_argument("--val-every", type=int, default=100)
     sq.add_argument("--seed", type=int, default=0)
+    sq.add_argument("--train", nargs="*", metavar="KEY=VALUE", help="TrainConfig overrides (JSON values)")
+    sq.add_argument("--flow", nargs="*", metavar="KEY=VALUE", help="FlowConfig overrides (JSON values)")
     sq.add_argument("--out", help="also write the table to this Markdown file")
     sq.add_argument("--threads", type=int)
     args = ap.parse_args(argv)

@@ -271,7 +271,12 @@ class _Validator:
         self.run = run
         self.points = points
         self.pairs = _val_pairs(run.train_ids, run.val_ids, cfg.val_pairs, cfg.seed)
-        ids = sorted({s for p in self.pairs for s in p})
+        # Training pairs scored the same way (with their trained latents): a diagnostic of over-fitting,
+        # never used to choose the best checkpoint.
+        gen_pairs = torch.Generator().manual_seed(int(cfg.seed) + 49979687)
+        i, j = _sample_pairs(len(run.train_ids), cfg.val_pairs, gen_pairs)
+        self.train_pairs = [(run.train_ids[a], run.train_ids[b]) for a, b in zip(i.tolist(), j.tolist(), strict=True)]
+        ids = sorted({s for p in self.pairs + self.train_pairs for s in p})
         gen = torch.Generator().manual_seed(int(cfg.seed) + 32452843)
         # Fixed subsets without replacement, the same size for all (so that pairs stack into one batch).
         n = min([cfg.val_points] + [points[s].shape[0] for s in ids])
@@ -300,27 +305,33 @@ class _Validator:
             init=cfg.embed_init,
         )
         lat = {**train_lat, **{s: v.to(run.device) for s, v in emb.latents.items()}}
-        a = [p[0] for p in self.pairs]
-        b = [p[1] for p in self.pairs]
-        xa = torch.stack([self.subsets[s] for s in a])
-        xb = torch.stack([self.subsets[s] for s in b])
-        za = torch.stack([lat[s] for s in a])
-        zb = torch.stack([lat[s] for s in b])
-        with torch.no_grad():
-            out = run.model.pair(torch.cat((xa, xb)), torch.cat((za, zb)), torch.cat((zb, za)))
-            tgt = torch.cat((xb, xa))
-            c_flow = float(chamfer(out, tgt, cfg.chamfer).mean()) * 2.0
-            c_id = float(chamfer(torch.cat((xa, xb)), tgt, cfg.chamfer).mean()) * 2.0
+        c_flow, c_id = self._score(self.pairs, lat)
+        t_flow, t_id = self._score(self.train_pairs, lat)
         val_lat = torch.stack([emb.latents[s] for s in run.val_ids])
         rec = {
             "step": run.step,
             "chamfer": c_flow,
             "identity": c_id,
             "ratio": c_flow / c_id if c_id > 0 else float("nan"),
+            "train_ratio": t_flow / t_id if t_id > 0 else float("nan"),
             "fit_loss": emb.losses[-1] if emb.losses else float("nan"),
             "seconds": time.perf_counter() - t0,
         }
         return rec, val_lat
+
+    @torch.no_grad()
+    def _score(self, pairs: list[tuple[str, str]], lat: Mapping[str, Tensor]) -> tuple[float, float]:
+        """Mean over pairs of C(Phi_ab X_a, X_b) + C(X_a, Phi_ba X_b), and the same for the identity map."""
+        cfg = self.run.cfg
+        xa = torch.stack([self.subsets[a] for a, _ in pairs])
+        xb = torch.stack([self.subsets[b] for _, b in pairs])
+        za = torch.stack([lat[a] for a, _ in pairs])
+        zb = torch.stack([lat[b] for _, b in pairs])
+        out = self.run.model.pair(torch.cat((xa, xb)), torch.cat((za, zb)), torch.cat((zb, za)))
+        tgt = torch.cat((xb, xa))
+        c_flow = float(chamfer(out, tgt, cfg.chamfer).mean()) * 2.0
+        c_id = float(chamfer(torch.cat((xa, xb)), tgt, cfg.chamfer).mean()) * 2.0
+        return c_flow, c_id
 
 
 def train_deformation_space(
