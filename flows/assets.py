@@ -20,14 +20,14 @@ import numpy as np
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
-from flows.common import chunked, content_key, current_model, now, run_chunks
+from flows.common import chunked, content_key, current_model, now, options_from_dict, run_chunks
 from flows.correspond import load_canonical_shape
 from flows.train import load_latent_table
 from pipeline import store
 from pipeline.assets import asset_quality, write_asset_glb, write_asset_ply, write_library_index
 from pipeline.catalog import load_catalog
 from pipeline.correspondence import nearest_correspondence, nearest_in_latent, transfer_labels
-from pipeline.errors import CatalogError, StoreError
+from pipeline.errors import StoreError
 
 STAGE = "assets"
 
@@ -43,21 +43,16 @@ class AssetsConfig:
     # Points sampled on the deformed mesh for its Chamfer-L1 to the target.
     quality_samples: int = 30_000
 
+    def __post_init__(self) -> None:
+        bad = sorted(set(self.formats) - {"ply", "glb"})
+        if bad:
+            raise ValueError(f"formats: unknown format(s) {bad}; valid are ['glb', 'ply']")
+        if self.top_k < 1:
+            raise ValueError("top_k must be >= 1")
+
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str = "assets") -> AssetsConfig:
-        valid = set(cls.__dataclass_fields__)
-        unknown = sorted(set(data) - valid)
-        if unknown:
-            raise CatalogError(f"{where}: unknown key(s) {unknown}; valid keys are {sorted(valid)}")
-        data = dict(data)
-        if "formats" in data:
-            data["formats"] = tuple(data["formats"])
-            bad = sorted(set(data["formats"]) - {"ply", "glb"})
-            if bad:
-                raise CatalogError(f"{where}.formats: unknown format(s) {bad}; valid are ['glb', 'ply']")
-        if int(data.get("top_k", 1)) < 1:
-            raise CatalogError(f"{where}.top_k must be >= 1")
-        return cls(**data)
+        return options_from_dict(cls, data, where)
 
 
 def asset_id(template: str, target: str) -> str:
@@ -83,9 +78,9 @@ def assets_chunk(
     def shape(sid: str) -> dict[str, np.ndarray]:
         if sid not in cache:
             cache[sid] = load_canonical_shape(store_path, sid)
-            cache[sid]["surface_normals"] = store.read_record(store_path, "shapes", sid, ["surface_normals"])[
-                0
-            ]["surface_normals"]
+            cache[sid]["surface_normals"] = store.read_record(store_path, "shapes", sid, ["surface_normals"])[0][
+                "surface_normals"
+            ]
         return cache[sid]
 
     rows = []
@@ -200,30 +195,22 @@ def assets_flow(
             store_path, assets_dir, model["checkpoint"], chunk, {sid: latents[sid] for sid in needed}, cfg
         )
 
-    def on_crash(chunk: list[dict], exc: BaseException) -> list[dict]:
-        reason = f"asset task failed: {type(exc).__name__}: {exc}"
-        results = []
-        for job in chunk:
-            aid = asset_id(job["template"], job["target"])
-            store.write_failure(store_path, STAGE, aid, aid, reason, job["key"])
-            results.append({"shape_id": aid, "status": "failed", "reason": reason})
-        return results
+    def describe(job: dict) -> tuple[str, str, str]:
+        aid = asset_id(job["template"], job["target"])
+        return aid, aid, job["key"]
 
     results = run_chunks(
         submit,
         chunked(todo, assets_per_task),
-        f"assets {catalog.name}",
-        show_progress,
-        on_crash,
+        store_path=store_path,
+        stage=STAGE,
+        describe=describe,
+        desc=f"assets {catalog.name}",
+        show_progress=show_progress,
         unit="asset",
     )
-    for result in results:
-        if result["status"] == "ok":
-            store.remove_record(store_path, "failures", store.failure_name(STAGE, result["shape_id"]))
     records = store.list_records(store_path, "assets")
-    rows = [
-        records[aid]["row"] for aid, job in wanted.items() if records.get(aid, {}).get("key") == job["key"]
-    ]
+    rows = [records[aid]["row"] for aid, job in wanted.items() if records.get(aid, {}).get("key") == job["key"]]
     index_files = write_library_index(assets_dir / "library.csv", rows) if rows else []
     summary = {
         "catalog": catalog.name,

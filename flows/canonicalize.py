@@ -47,17 +47,13 @@ def canonicalize_chunk(
 
     started = time.perf_counter()
     model, _, _ = load_model(checkpoint)
-    shapes = [
-        store.read_record(store_path, "shapes", sid, ["surface_points", "vertices"])[0] for sid in shape_ids
-    ]
+    shapes = [store.read_record(store_path, "shapes", sid, ["surface_points", "vertices"])[0] for sid in shape_ids]
     z = [latents[sid] for sid in shape_ids]
     samples_hub = deform_many(model, [s["surface_points"] for s in shapes], z, "to_hub", chunk_points)
     vertices_hub = deform_many(model, [s["vertices"] for s in shapes], z, "to_hub", chunk_points)
     back = deform_many(model, [h[:ROUND_TRIP_POINTS] for h in samples_hub], z, "from_hub", chunk_points)
     results = []
-    for sid, shape, s_hub, v_hub, s_back in zip(
-        shape_ids, shapes, samples_hub, vertices_hub, back, strict=True
-    ):
+    for sid, shape, s_hub, v_hub, s_back in zip(shape_ids, shapes, samples_hub, vertices_hub, back, strict=True):
         error = np.linalg.norm(s_back - shape["surface_points"][:ROUND_TRIP_POINTS], axis=1)
         attrs = {
             "key": keys[sid],
@@ -107,18 +103,15 @@ def canonicalize_flow(
             chunk_points,
         )
 
-    def on_crash(chunk: list[str], exc: BaseException) -> list[dict]:
-        reason = f"canonicalisation task failed: {type(exc).__name__}: {exc}"
-        for sid in chunk:
-            store.write_failure(store_path, STAGE, sid, sid, reason, keys[sid])
-        return [{"shape_id": sid, "status": "failed", "reason": reason} for sid in chunk]
-
     results = run_chunks(
-        submit, chunked(todo, shapes_per_task), f"canonicalize {catalog.name}", show_progress, on_crash
+        submit,
+        chunked(todo, shapes_per_task),
+        store_path=store_path,
+        stage=STAGE,
+        describe=lambda sid: (sid, sid, keys[sid]),
+        desc=f"canonicalize {catalog.name}",
+        show_progress=show_progress,
     )
-    for result in results:
-        if result["status"] == "ok":
-            store.remove_record(store_path, "failures", store.failure_name(STAGE, result["shape_id"]))
     records = store.list_records(store_path, "canonical")
     ready = sorted(sid for sid in keys if records.get(sid, {}).get("key") == keys[sid])
     round_trip = [records[sid]["round_trip_mean"] for sid in ready]

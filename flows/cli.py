@@ -28,8 +28,7 @@ def _add_common(parser: argparse.ArgumentParser, dask: bool = True) -> None:
         parser.add_argument(
             "--dask-address",
             default=None,
-            help="address of an existing Dask scheduler (tcp://host:8786); "
-            "default: a LocalCluster on this machine",
+            help="address of an existing Dask scheduler (tcp://host:8786); default: a LocalCluster on this machine",
         )
         parser.add_argument("--workers", type=int, default=2, help="LocalCluster worker processes")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -111,9 +110,7 @@ def _print_train(summary: dict) -> None:
 def cmd_train(args: argparse.Namespace) -> int:
     from flows.train import train_flow
 
-    summary = _run_flow(
-        train_flow, args, dask=False, preset=args.preset, steps=args.steps, retrain=args.retrain
-    )
+    summary = _run_flow(train_flow, args, dask=False, preset=args.preset, steps=args.steps, retrain=args.retrain)
     _print_train(summary)
     _write_summary(args, summary)
     return 0
@@ -168,9 +165,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from flows.report import report_flow
 
     summary = _run_flow(report_flow, args, dask=False)
-    print(
-        f"report {summary['catalog']}: {summary['report']}" + ("" if summary["written"] else " (unchanged)")
-    )
+    print(f"report {summary['catalog']}: {summary['report']}" + ("" if summary["written"] else " (unchanged)"))
     return 0
 
 
@@ -320,9 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, dask=False)
     p.set_defaults(func=cmd_report)
 
-    p = sub.add_parser(
-        "run", help="the whole pipeline: preprocess, train, canonicalize, correspond, assets, report"
-    )
+    p = sub.add_parser("run", help="the whole pipeline: preprocess, train, canonicalize, correspond, assets, report")
     _add_common(p)
     p.add_argument("--stages", default="all", help="comma-separated subset of the stages (default: all)")
     p.add_argument("--preset", default=None, help="model preset: light (CPU default) or paper (GPU)")

@@ -14,7 +14,7 @@ from tqdm import tqdm
 
 from pipeline import store
 from pipeline.catalog import Catalog
-from pipeline.errors import StoreError
+from pipeline.errors import CatalogError, StoreError
 
 
 def content_key(*parts: Any) -> str:
@@ -42,15 +42,20 @@ def chunked(items: Sequence, size: int) -> list[list]:
 def run_chunks(
     submit: Callable[[list], Any],
     chunks: list[list],
+    *,
+    store_path: Path,
+    stage: str,
+    describe: Callable[[Any], tuple[str, str, str]],
     desc: str,
     show_progress: bool,
-    on_crash: Callable[[list, BaseException], list[dict[str, Any]]],
     unit: str = "shape",
 ) -> list[dict[str, Any]]:
     """Submit one task per chunk, gather the per-item result dicts as they complete, with a progress bar.
 
-    A chunk whose task itself failed (a crashed worker, a native abort) is turned into per-item failure
-    results by `on_crash`, so the run goes on and nothing is dropped.
+    Each result dict has `shape_id` (the item's id) and `status` ("ok" or "failed"). The store's failure
+    records follow: an item that succeeded loses its old failure record; every item of a chunk whose task
+    itself failed (a crashed worker, a native abort) gets one, so the run goes on and nothing is dropped.
+    `describe(item) -> (item id, source, cache key)`.
     """
     futures = {submit(chunk): chunk for chunk in chunks}
     results: list[dict[str, Any]] = []
@@ -60,12 +65,34 @@ def run_chunks(
         try:
             chunk_results = future.result()
         except Exception as exc:  # noqa: BLE001 - isolate the chunk, keep the run going
-            chunk_results = on_crash(chunk, exc)
+            reason = (
+                f"{stage} task failed (worker crash or error outside the per-item guard): {type(exc).__name__}: {exc}"
+            )
+            chunk_results = []
+            for item in chunk:
+                item_id, source, key = describe(item)
+                store.write_failure(store_path, stage, item_id, source, reason, key)
+                chunk_results.append({"shape_id": item_id, "status": "failed", "reason": reason, "source": source})
+        for result in chunk_results:
+            if result["status"] == "ok":
+                store.remove_record(store_path, "failures", store.failure_name(stage, result["shape_id"]))
         results.extend(chunk_results)
         bar.update(len(chunk))
         bar.set_postfix(failed=sum(r.get("status") == "failed" for r in results))
     bar.close()
     return results
+
+
+def options_from_dict(cls: type, data: dict[str, Any], where: str) -> Any:
+    """A frozen options dataclass from a catalog section; unknown keys are refused, lists become tuples."""
+    valid = set(cls.__dataclass_fields__)
+    unknown = sorted(set(data) - valid)
+    if unknown:
+        raise CatalogError(f"{where}: unknown key(s) {unknown}; valid keys are {sorted(valid)}")
+    try:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+    except (TypeError, ValueError) as exc:
+        raise CatalogError(f"{where}: {exc}") from exc
 
 
 def ready_shapes(catalog: Catalog) -> list[str]:
@@ -87,7 +114,5 @@ def current_model(catalog: Catalog) -> dict[str, Any]:
     """The train stage's manifest: checkpoint path and sha, latent table path and its per-shape keys."""
     manifest = store.read_manifest(catalog.store_path, "train")
     if "checkpoint" not in manifest:
-        raise StoreError(
-            f"catalog {catalog.name!r}: no trained model yet; run `shapeflow train {catalog.name}`"
-        )
+        raise StoreError(f"catalog {catalog.name!r}: no trained model yet; run `shapeflow train {catalog.name}`")
     return manifest

@@ -18,7 +18,7 @@ import numpy as np
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
-from flows.common import chunked, content_key, current_model, now, run_chunks
+from flows.common import chunked, content_key, current_model, now, options_from_dict, run_chunks
 from flows.train import load_latent_table
 from pipeline import store
 from pipeline.catalog import load_catalog
@@ -48,14 +48,7 @@ class CorrespondConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str = "correspond") -> CorrespondConfig:
-        valid = set(cls.__dataclass_fields__)
-        unknown = sorted(set(data) - valid)
-        if unknown:
-            raise CatalogError(f"{where}: unknown key(s) {unknown}; valid keys are {sorted(valid)}")
-        data = dict(data)
-        if "templates" in data:
-            data["templates"] = tuple(data["templates"])
-        return cls(**data)
+        return options_from_dict(cls, data, where)
 
 
 def vertex_labels_from_faces(faces: np.ndarray, face_labels: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -77,16 +70,12 @@ def load_canonical_shape(store_path: Path, shape_id: str) -> dict[str, np.ndarra
         ["vertices", "faces", "face_labels", "surface_points", "surface_labels"],
     )
     canonical, _ = store.read_record(store_path, "canonical", shape_id)
-    shape["vertex_labels"] = vertex_labels_from_faces(
-        shape["faces"], shape["face_labels"], len(shape["vertices"])
-    )
+    shape["vertex_labels"] = vertex_labels_from_faces(shape["faces"], shape["face_labels"], len(shape["vertices"]))
     return {**shape, **canonical}
 
 
 @task(name="correspond-shapes", cache_policy=NO_CACHE)
-def correspond_chunk(
-    store_path: Path, shape_ids: list[str], templates: list[str], keys: dict[str, str]
-) -> list[dict]:
+def correspond_chunk(store_path: Path, shape_ids: list[str], templates: list[str], keys: dict[str, str]) -> list[dict]:
     started = time.perf_counter()
     refs = {t: load_canonical_shape(store_path, t) for t in templates}
     results = []
@@ -108,9 +97,7 @@ def correspond_chunk(
                 if part == "sample":
                     own = shape[labels]
                     mask = own >= 0
-                    agreement[template] = (
-                        float((transferred[mask] == own[mask]).mean()) if mask.any() else None
-                    )
+                    agreement[template] = float((transferred[mask] == own[mask]).mean()) if mask.any() else None
         attrs = {"key": keys[sid], "templates": templates, "label_agreement": agreement}
         store.write_record(store_path, "correspondence", sid, arrays, attrs)
         results.append({"shape_id": sid, "status": "ok"})
@@ -150,9 +137,7 @@ def correspond_flow(
     if cfg.templates:
         missing = sorted(set(cfg.templates) - set(shape_ids))
         if missing:
-            raise CatalogError(
-                f"catalog {catalog.name!r}.correspond.templates: not canonical shapes: {missing}"
-            )
+            raise CatalogError(f"catalog {catalog.name!r}.correspond.templates: not canonical shapes: {missing}")
         templates = list(cfg.templates)
     else:
         templates = choose_templates({sid: latents[sid] for sid in shape_ids}, cfg.n_templates)
@@ -164,14 +149,14 @@ def correspond_flow(
     def submit(chunk: list[str]):
         return correspond_chunk.submit(store_path, chunk, templates, {sid: keys[sid] for sid in chunk})
 
-    def on_crash(chunk: list[str], exc: BaseException) -> list[dict]:
-        reason = f"correspondence task failed: {type(exc).__name__}: {exc}"
-        for sid in chunk:
-            store.write_failure(store_path, STAGE, sid, sid, reason, keys[sid])
-        return [{"shape_id": sid, "status": "failed", "reason": reason} for sid in chunk]
-
     results = run_chunks(
-        submit, chunked(todo, shapes_per_task), f"correspond {catalog.name}", show_progress, on_crash
+        submit,
+        chunked(todo, shapes_per_task),
+        store_path=store_path,
+        stage=STAGE,
+        describe=lambda sid: (sid, sid, keys[sid]),
+        desc=f"correspond {catalog.name}",
+        show_progress=show_progress,
     )
 
     previous = store.read_manifest(store_path, STAGE)

@@ -36,12 +36,7 @@ def parse_stages(stages: list[str] | str | None) -> list[str]:
 
 
 def stage_did_work(summary: dict[str, Any]) -> bool:
-    return bool(
-        summary.get("attempted")
-        or summary.get("trained")
-        or summary.get("embedded")
-        or summary.get("written")
-    )
+    return bool(summary.get("attempted") or summary.get("trained") or summary.get("embedded") or summary.get("written"))
 
 
 @flow(name="shapeflow-pipeline")

@@ -78,7 +78,6 @@ def preprocess_chunk(
             arrays, attrs = processed_to_record(processed)
             attrs.update(key=key, source=entry.source, label_names=list(label_names), metadata=raw.metadata)
             store.write_record(store_path, "shapes", entry.shape_id, arrays, attrs)
-            store.remove_record(store_path, "failures", store.failure_name(STAGE, entry.shape_id))
             results.append(
                 {
                     "shape_id": entry.shape_id,
@@ -146,18 +145,14 @@ def preprocess_flow(
             chunk, [plan["keys"][e.shape_id] for e in chunk], cfg, catalog.label_names, store_path
         )
 
-    def on_crash(chunk: list[ShapeEntry], exc: BaseException) -> list[dict[str, Any]]:
-        reason = f"worker crashed while processing this shape's chunk: {type(exc).__name__}: {exc}"
-        for entry in chunk:
-            store.write_failure(
-                store_path, STAGE, entry.shape_id, entry.source, reason, plan["keys"][entry.shape_id]
-            )
-        return [
-            {"shape_id": e.shape_id, "status": "failed", "reason": reason, "source": e.source} for e in chunk
-        ]
-
     results = run_chunks(
-        submit, chunked(todo, chunk_size), f"preprocess {catalog.name}", show_progress, on_crash
+        submit,
+        chunked(todo, chunk_size),
+        store_path=store_path,
+        stage=STAGE,
+        describe=lambda e: (e.shape_id, e.source, plan["keys"][e.shape_id]),
+        desc=f"preprocess {catalog.name}",
+        show_progress=show_progress,
     )
 
     records = store.list_records(store_path, "shapes")

@@ -75,9 +75,7 @@ def build_report_data(catalog: Catalog, manifests: dict[str, dict], run: dict | 
     }
     if run:
         info["this run"] = {
-            stage: (
-                "did work" if s.get("attempted") or s.get("trained") or s.get("embedded") else "nothing to do"
-            )
+            stage: ("did work" if s.get("attempted") or s.get("trained") or s.get("embedded") else "nothing to do")
             for stage, s in run.items()
         }
     train = manifests.get("train", {})
@@ -142,8 +140,7 @@ def build_report_data(catalog: Catalog, manifests: dict[str, dict], run: dict | 
             )
         )
         data.assets = [
-            {"name": row["asset_id"], "path": row["file_glb"] or row["file_ply"]}
-            for row in rows[:VIEWER_ASSETS]
+            {"name": row["asset_id"], "path": row["file_glb"] or row["file_ply"]} for row in rows[:VIEWER_ASSETS]
         ]
     data.tables = tables
     volume_png = reports / "pose" / "volume_ratio.png"

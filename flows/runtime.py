@@ -177,9 +177,7 @@ def dask_task_runner(address: str | None = None, n_workers: int = 2):
     client_kwargs = {"direct_to_workers": True}
     if address:
         return DaskTaskRunner(address=address, client_kwargs=client_kwargs)
-    return DaskTaskRunner(
-        cluster_kwargs={"n_workers": n_workers, **LOCAL_CLUSTER_KWARGS}, client_kwargs=client_kwargs
-    )
+    return DaskTaskRunner(cluster_kwargs={"n_workers": n_workers, **LOCAL_CLUSTER_KWARGS}, client_kwargs=client_kwargs)
 
 
 @contextlib.contextmanager

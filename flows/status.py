@@ -59,22 +59,16 @@ def format_status(entries: list[dict[str, Any]]) -> str:
         lines.append(f"catalog {entry['catalog']}  ({entry['store']})")
         if entry["locked_by"]:
             holder = entry["locked_by"]
-            lines.append(
-                f"  RUNNING: {holder.get('owner')} (pid {holder.get('pid')} since {holder.get('since')})"
-            )
+            lines.append(f"  RUNNING: {holder.get('owner')} (pid {holder.get('pid')} since {holder.get('since')})")
         if not entry["exists"]:
             lines.append(f"  not preprocessed yet: run `shapeflow run {entry['catalog']}`")
             continue
         lines.append(f"  {'stage':<13} {'state':<8} {'ready':>6} {'gone':>5}  last run")
         for s in entry["stages"]:
-            lines.append(
-                f"  {s['stage']:<13} {s['state']:<8} {s['ready']:>6} {s['gone']:>5}  {s['last_run']}"
-            )
+            lines.append(f"  {s['stage']:<13} {s['state']:<8} {s['ready']:>6} {s['gone']:>5}  {s['last_run']}")
         lines.append(f"  failures: {len(entry['failures'])}")
         for failure in entry["failures"][:MAX_LISTED_FAILURES]:
-            lines.append(
-                f"    [{failure['stage']}] {failure['source']}: {failure['reason'].splitlines()[0][:200]}"
-            )
+            lines.append(f"    [{failure['stage']}] {failure['source']}: {failure['reason'].splitlines()[0][:200]}")
         if len(entry["failures"]) > MAX_LISTED_FAILURES:
             lines.append(f"    ... and {len(entry['failures']) - MAX_LISTED_FAILURES} more")
     return "\n".join(lines)

@@ -38,8 +38,7 @@ def train_settings(catalog: Catalog, preset: str | None = None, steps: int | Non
     unknown = sorted(set(options) - TRAIN_OPTION_KEYS)
     if unknown:
         raise CatalogError(
-            f"catalog {catalog.name!r}.train: unknown key(s) {unknown}; "
-            f"valid keys are {sorted(TRAIN_OPTION_KEYS)}"
+            f"catalog {catalog.name!r}.train: unknown key(s) {unknown}; valid keys are {sorted(TRAIN_OPTION_KEYS)}"
         )
     preset = preset or options.get("preset", "light")
     train_cfg = TrainConfig.preset(preset, **dict(options.get("train", {}) or {}))
@@ -60,8 +59,7 @@ def train_settings(catalog: Catalog, preset: str | None = None, steps: int | Non
 
 def load_surface_points(store_path: Path, shape_ids: list[str]) -> dict[str, np.ndarray]:
     return {
-        sid: store.read_record(store_path, "shapes", sid, ["surface_points"])[0]["surface_points"]
-        for sid in shape_ids
+        sid: store.read_record(store_path, "shapes", sid, ["surface_points"])[0]["surface_points"] for sid in shape_ids
     }
 
 
@@ -129,9 +127,7 @@ def train_task(
             points, train_cfg, settings["flow_cfg"], run_dir, resume=resume, progress=progress
         )
     except CheckpointError as exc:
-        raise CheckpointError(
-            f"{exc}\n(cannot resume training: pass --retrain to start this run afresh)"
-        ) from exc
+        raise CheckpointError(f"{exc}\n(cannot resume training: pass --retrain to start this run afresh)") from exc
     finally:
         bar.close()
     return {
@@ -182,9 +178,7 @@ def train_flow(
     settings = train_settings(catalog, preset, steps)
     ready = ready_shapes(catalog)
     if len(ready) < 2:
-        raise StoreError(
-            f"catalog {catalog.name!r}: training needs at least 2 preprocessed shapes, {len(ready)} ready"
-        )
+        raise StoreError(f"catalog {catalog.name!r}: training needs at least 2 preprocessed shapes, {len(ready)} ready")
     pkeys = preprocess_keys(catalog)
     config_key = content_key(settings["train_cfg"].identity_dict(), settings["flow_cfg"].to_dict())
     try:
@@ -289,7 +283,5 @@ def train_flow(
         "last_run": now(),
     }
     store.write_manifest(catalog.store_path, STAGE, manifest)
-    summary.update(
-        checkpoint=str(checkpoint), latent_table=str(table_path), seconds=time.perf_counter() - started
-    )
+    summary.update(checkpoint=str(checkpoint), latent_table=str(table_path), seconds=time.perf_counter() - started)
     return summary
