@@ -126,7 +126,7 @@ def variant_task(
         result = train_pose_flow(frames, faces, cfg, progress)
     finally:
         bar.close()
-    seq = interpolate(result.model, frames, n_eval, cfg.steps_per_frame)
+    seq = interpolate(result, frames, n_eval, cfg.steps_per_frame)
     summary = summarise_sequence(seq, frames, faces)
     summary.update(seconds=result.seconds, steps=result.steps_done, final_loss=result.losses[-1])
     return {

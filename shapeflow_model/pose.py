@@ -77,6 +77,11 @@ class PoseConfig:
     # Vertices and mesh edges drawn per step (0: all; a subset keeps a CPU step short, the loss unbiased).
     vertices_per_step: int = 0
     edges_per_step: int = 0
+    # The flow works on coordinates rescaled so that the key frames' bounding box has this longest side
+    # (centred at its middle; outputs are mapped back). The reference code multiplied SMPL (~1.7 tall) by 5;
+    # measured on the built-in figure: extent 4.5-9 fits twice as close in 600 steps as extent 0.9, and it
+    # makes training independent of the meshes' units.
+    frame_extent: float = 8.0
     # Hidden widths of the odd sign network s(u) (the reference code: one layer of 5).
     sign_widths: tuple[int, ...] = (5,)
     # Seed of the network initialisation and of the vertex / edge draws.
@@ -98,8 +103,8 @@ class PoseConfig:
         for name in ("vertices_per_step", "edges_per_step", "edge_loss_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"PoseConfig.{name} must be >= 0, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ConfigError(f"PoseConfig.lr must be > 0, got {self.lr}")
+        if not (self.lr > 0 and self.frame_extent > 0):
+            raise ConfigError(f"PoseConfig.lr and frame_extent must be > 0, got {self.lr}, {self.frame_extent}")
         if self.divergence_free and self.activation.lower() not in SMOOTH_ACTIVATIONS:
             raise ConfigError(
                 f"PoseConfig: a divergence-free flow needs one of {list(SMOOTH_ACTIVATIONS)}, got {self.activation!r}"
@@ -203,11 +208,23 @@ class PoseResult:
     model: Deformer
     config: PoseConfig
     latents: np.ndarray  # (T, 1) fixed key-frame latents
-    losses: list[float] = field(default_factory=list)  # total loss per step
-    fit_losses: list[float] = field(default_factory=list)  # vertex-to-vertex term per step
-    edge_losses: list[float] = field(default_factory=list)  # edge-length term per step (0 when unweighted)
+    center: np.ndarray  # (3,) the flow sees (x - center) * scale
+    scale: float
+    losses: list[float] = field(default_factory=list)  # total loss per step, in the flow's frame
+    fit_losses: list[float] = field(default_factory=list)  # vertex-to-vertex term per step, input units
+    edge_losses: list[float] = field(default_factory=list)  # edge-length term per step, input units (0: off)
     steps_done: int = 0
     seconds: float = 0.0
+
+
+def frame_transform(frames: np.ndarray, extent: float) -> tuple[np.ndarray, float]:
+    """(center (3,), scale) mapping the key frames' joint bounding box to longest side `extent`."""
+    v = np.asarray(frames, dtype=np.float64).reshape(-1, 3)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    size = float((hi - lo).max())
+    if not size > 0:
+        raise TrainingError("key frames: all vertices coincide")
+    return (lo + hi) / 2.0, float(extent) / size
 
 
 def train_pose_flow(
@@ -223,14 +240,15 @@ def train_pose_flow(
     gen = torch.Generator().manual_seed(int(cfg.seed))
     model = Deformer(cfg.flow_config(), generator=gen).to(dev)
     z = torch.as_tensor(key_latents(len(v_np)), device=dev)
-    x = torch.as_tensor(v_np, device=dev)
+    center, scale = frame_transform(v_np, cfg.frame_extent)
+    x = torch.as_tensor(((v_np - center) * scale).astype(np.float32), device=dev)
     edges = mesh_edges(torch.as_tensor(f_np))
     n_seg, n_v, n_e = len(v_np) - 1, v_np.shape[1], len(edges)
     grid, frame_idx = _grid(cfg.train_frames, cfg.steps_per_frame, dev, x.dtype)
     alpha = torch.linspace(0.0, 1.0, cfg.train_frames, device=dev, dtype=x.dtype)[:, None, None, None]
     src, z_src, z_dst = _segment_rows(x, z)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    result = PoseResult(model, cfg, key_latents(len(v_np)))
+    result = PoseResult(model, cfg, key_latents(len(v_np)), center, scale)
     use_edges = cfg.edge_loss_weight > 0
     for step in range(1, cfg.steps + 1):
         vid = (
@@ -269,8 +287,8 @@ def train_pose_flow(
         loss.backward()
         opt.step()
         result.losses.append(float(loss.detach()))
-        result.fit_losses.append(float(fit.detach()))
-        result.edge_losses.append(float(edge.detach()))
+        result.fit_losses.append(float(fit.detach()) / scale)
+        result.edge_losses.append(float(edge.detach()) / scale)
         result.steps_done = step
         if progress is not None:
             progress(step, result.losses[-1])
@@ -294,11 +312,14 @@ class PoseSequence:
 
 @torch.no_grad()
 def interpolate(
-    model: Deformer, frames: np.ndarray, frames_per_segment: int = 21, steps_per_frame: int = 1
+    result: PoseResult, frames: np.ndarray, frames_per_segment: int = 21, steps_per_frame: int = 1
 ) -> PoseSequence:
     """In-between frames of a trained flow on every segment of the key frames (T, V, 3), all vertices:
-    `frames_per_segment` frames per segment (both ends included; shared ends are listed once)."""
-    x = torch.as_tensor(np.asarray(frames, np.float32), device=model.device)
+    `frames_per_segment` frames per segment (both ends included; shared ends are listed once), in the
+    frames' own units."""
+    model, center, scale = result.model, result.center, result.scale
+    v = (np.asarray(frames, np.float64) - center) * scale
+    x = torch.as_tensor(v.astype(np.float32), device=model.device)
     n_seg = len(x) - 1
     z = torch.as_tensor(key_latents(len(x)), device=x.device)
     src, z_src, z_dst = _segment_rows(x, z)
@@ -315,7 +336,10 @@ def interpolate(
         out_b.append(blended[start:, s])
         out_f.append(fw[start:, s])
         out_k.append(bw[start:, s])
-    cat = lambda parts: torch.cat(parts).cpu().numpy()  # noqa: E731
+
+    def cat(parts: list[Tensor]) -> np.ndarray:
+        return (torch.cat(parts).cpu().numpy().astype(np.float64) / scale + center).astype(np.float32)
+
     return PoseSequence(np.concatenate(params), np.concatenate(segment), cat(out_b), cat(out_f), cat(out_k))
 
 

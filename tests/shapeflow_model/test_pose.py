@@ -37,7 +37,7 @@ def trained(figure):
     for variant in ("unconstrained", "divergence_free"):
         result = train_pose_flow(frames, faces, PoseConfig.preset(variant, **SHORT))
         # The trained frames: 5 per segment on the training grid (1 RK4 step between frames).
-        seq = interpolate(result.model, frames, frames_per_segment=5, steps_per_frame=1)
+        seq = interpolate(result, frames, frames_per_segment=5, steps_per_frame=1)
         out[variant] = (result, seq, summarise_sequence(seq, frames, faces))
     return out
 
@@ -70,13 +70,13 @@ def test_frames_are_the_deformer_pair_at_the_frame_latents(figure, trained):
     result, seq, _ = trained["unconstrained"]
     model = result.model
     z = torch.as_tensor(key_latents(2))
-    x0 = torch.as_tensor(frames[:1])
+    x0 = torch.as_tensor(((frames[:1] - result.center) * result.scale).astype(np.float32))
     with torch.no_grad():
-        # Same ODE and grid (4 RK4 steps over [0, 1]) as the flow's own direct-mode pair.
-        whole = model.pair(x0, z[:1], z[1:]).numpy()[0]
+        # Same ODE and grid (4 RK4 steps over [0, 1]) as the flow's own direct-mode pair, in the flow's frame.
+        whole = model.pair(x0, z[:1], z[1:]).numpy()[0] / result.scale + result.center
     np.testing.assert_allclose(seq.forward[-1], whole, atol=1e-5)
-    np.testing.assert_array_equal(seq.forward[0], frames[0])  # a = 0 is the key frame itself
-    np.testing.assert_array_equal(seq.backward[-1], frames[1])
+    np.testing.assert_allclose(seq.forward[0], frames[0], atol=1e-6)  # a = 0 is the key frame itself
+    np.testing.assert_allclose(seq.backward[-1], frames[1], atol=1e-6)
     np.testing.assert_allclose(seq.blended, 0.5 * (seq.forward + seq.backward), atol=1e-6)
     assert seq.params.tolist() == [0.0, 0.25, 0.5, 0.75, 1.0]
 
@@ -103,6 +103,8 @@ def test_bad_inputs_and_configs_are_refused(figure):
         PoseConfig(divergence_free=True, activation="relu")
     assert PoseConfig.preset("divergence_free_edge").edge_loss_weight == 2.0
     assert PoseConfig().widths == (256, 128, 64, 32, 16)
+    with pytest.raises(ConfigError, match="frame_extent"):
+        PoseConfig(frame_extent=0.0)
 
 
 def test_volume_table_puts_the_paper_beside_ours():

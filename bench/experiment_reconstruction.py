@@ -1,0 +1,226 @@
+"""The paper's reconstruction experiment on held-out built-in chairs (Table 1 metrics, OccNet conventions).
+
+    python bench/experiment_reconstruction.py [--train 32] [--test 8] [--minutes 3] [--out FILE.md] [--append]
+
+Train the light preset for a few minutes on `--train` procedural chairs (seed 0), then reconstruct `--test`
+other chairs (seed 1, never seen) from 300 surface points + Gaussian noise (sigma 0.005 on the unit cube, as
+the reference code; the paper text says 0.05) as complete meshes. Methods: ShapeFlow with and without
+fine-tuning (embedding -> top-5 retrieval -> deformation, ranked by Chamfer to the input), retrieval only
+(the nearest training shape in latent space, undeformed), and the training shape nearest the input points by
+Chamfer (undeformed). Scores: Chamfer-L1 (and x10, the paper's scale), IoU, normal consistency
+(`pipeline.metrics.evaluate_mesh`, 100,000 points on each surface, IoU on the uniform occupancy points).
+Everything runs in this process; no Prefect.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # spinning OpenMP threads stall on a busy machine
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from flows.reconstruct import score_meshes, summary_table  # noqa: E402
+from pipeline.correspondence import nearest_to_latent  # noqa: E402
+from pipeline.metrics import sample_surface  # noqa: E402
+from pipeline.preprocess import PreprocessConfig, preprocess_shape  # noqa: E402
+from pipeline.shapes.procedural import generate_shape  # noqa: E402
+from shapeflow_model.checkpoint import load_model  # noqa: E402
+from shapeflow_model.config import FlowConfig, TrainConfig  # noqa: E402
+from shapeflow_model.deformer import deform_points  # noqa: E402
+from shapeflow_model.reconstruction import (  # noqa: E402
+    ReconstructConfig,
+    Template,
+    embed_observations,
+    nearest_by_chamfer,
+    noisy_observation,
+    reconstruct,
+)
+from shapeflow_model.training import train_deformation_space  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results" / "reconstruction.md"
+DIAG = "diagnostic_deformed_nearest"
+SHORT = {
+    "shapeflow_finetuned": "ShapeFlow",
+    "shapeflow": "ShapeFlow no ft",
+    "retrieval": "retrieval only",
+    "nearest_chamfer": "nearest by Chamfer",
+    DIAG: "nearest, deformed",
+}
+LABELS = {DIAG: "Diagnostic, not the paper's method: the Chamfer-nearest shape deformed to the embedded latent"}
+
+
+def build_shapes(n: int, seed: int, cfg: PreprocessConfig) -> dict:
+    out = {}
+    for index in range(n):
+        out[f"chair_s{seed}_{index:04d}"] = preprocess_shape(generate_shape("chair", index, seed), cfg)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--train", type=int, default=32, help="training chairs (seed 0)")
+    parser.add_argument("--test", type=int, default=8, help="held-out chairs (seed 1)")
+    parser.add_argument("--minutes", type=float, default=3.0, help="training wall-clock budget")
+    parser.add_argument("--points", type=int, default=300)
+    parser.add_argument("--noise", type=float, default=0.005)
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--append", action="store_true", help="append this run's section to --out")
+    parser.add_argument("--work", type=Path, default=None, help="keep the checkpoint here (default: temp)")
+    args = parser.parse_args()
+    t_all = time.perf_counter()
+
+    pre = PreprocessConfig(n_surface=16384, n_occupancy=100_000)
+    t0 = time.perf_counter()
+    train = build_shapes(args.train, 0, pre)
+    test = build_shapes(args.test, 1, pre)
+    t_pre = time.perf_counter() - t0
+    print(f"preprocessed {len(train)} + {len(test)} chairs in {t_pre:.0f} s", flush=True)
+
+    import tempfile
+
+    work = args.work or Path(tempfile.mkdtemp(prefix="sf-recon-"))
+    train_cfg = TrainConfig.preset(
+        "light", steps=100_000, max_seconds=args.minutes * 60, val_fraction=0.0, checkpoint_every=100_000, device="cpu"
+    )
+    flow_cfg = FlowConfig.preset("light")
+    t0 = time.perf_counter()
+    result = train_deformation_space(
+        {s: p.surface_points for s, p in train.items()}, train_cfg, flow_cfg, work, resume=False
+    )
+    t_train = time.perf_counter() - t0
+    loss = result.loss_history
+    print(
+        f"trained {result.steps_done} steps in {t_train:.0f} s; loss {np.mean(loss[:20]):.5f} -> "
+        f"{np.mean(loss[-20:]):.5f}",
+        flush=True,
+    )
+
+    model, latents, _ = load_model(result.best_checkpoint, "cpu")
+    train_points = {s: p.surface_points for s, p in train.items()}
+    templates = {s: Template(p.vertices, p.faces, p.surface_points) for s, p in train.items()}
+    observations = {
+        s: noisy_observation(p.surface_points, args.points, args.noise, seed=k) for k, (s, p) in enumerate(test.items())
+    }
+    cfg = ReconstructConfig()
+    emb = embed_observations(model, latents, train_points, observations, cfg)
+    print(f"embedded {len(observations)} observations in {emb.seconds:.0f} s", flush=True)
+    runs = {
+        "shapeflow": reconstruct(
+            model, latents, train_points, templates, observations, cfg.replace(finetune_iterations=0), embedding=emb
+        )
+    }
+    t0 = time.perf_counter()
+    runs["shapeflow_finetuned"] = reconstruct(model, latents, train_points, templates, observations, cfg, embedding=emb)
+    print(f"fine-tuned and deformed in {time.perf_counter() - t0:.0f} s", flush=True)
+    t0 = time.perf_counter()
+    nearest = nearest_by_chamfer(observations, train_points)
+    t_nearest = (time.perf_counter() - t0) / len(observations)
+
+    per_method = {m: [] for m in ("shapeflow_finetuned", "shapeflow", "retrieval", "nearest_chamfer", DIAG)}
+    lat_np = {s: v.cpu().numpy() for s, v in latents.items()}
+    shape_rows = []
+    t0 = time.perf_counter()
+    for k, (sid, p) in enumerate(test.items()):
+        n_uniform = int(p.stats["n_occupancy_uniform"])
+        pts, nrm = sample_surface(p.vertices, p.faces, 100_000, seed=k, source=sid)
+        gt = {
+            "points": pts,
+            "normals": nrm,
+            "occ_points": p.occupancy_points[:n_uniform],
+            "occ": p.occupancy[:n_uniform],
+        }
+        rec = runs["shapeflow_finetuned"][sid]
+        meshes = {m: (runs[m][sid].best.vertices, runs[m][sid].best.faces) for m in runs}
+        meshes["retrieval"] = (templates[rec.retrieved[0]].vertices, templates[rec.retrieved[0]].faces)
+        near = templates[nearest[sid][0]]
+        meshes["nearest_chamfer"] = (near.vertices, near.faces)
+        # Diagnostic: the deformation alone, applied to the best undeformed candidate there is.
+        moved = deform_points(model, latents, near.vertices, nearest[sid][0], emb.latents[sid])
+        meshes[DIAG] = (moved, near.faces)
+        scores = score_meshes(gt, meshes)
+        for m in per_method:
+            per_method[m].append(scores[m])
+        # Where the Chamfer-nearest training shape ranks among the latent neighbours (0: nearest).
+        rank = nearest_to_latent(lat_np, emb.latents[sid], len(lat_np)).index(nearest[sid][0])
+        shape_rows.append(
+            (
+                sid,
+                rec.retrieved[0],
+                rec.best.template_id,
+                runs["shapeflow"][sid].best.template_id,
+                nearest[sid][0],
+                rank,
+                scores,
+            )
+        )
+    t_eval = time.perf_counter() - t0
+
+    seconds = {m: float(np.mean([runs[m][s].seconds for s in observations])) for m in runs}
+    seconds["retrieval"] = emb.seconds / len(observations)
+    seconds["nearest_chamfer"] = t_nearest
+    table = summary_table(per_method, seconds).replace(DIAG, LABELS[DIAG])
+    machine = (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__} "
+        f"({torch.get_num_threads()} threads)"
+    )
+    lines = [
+        "# Reconstruction from sparse noisy points (the paper's Table 1 task, our data)",
+        "",
+        f"`python bench/experiment_reconstruction.py --train {args.train} --test {args.test} "
+        f"--minutes {args.minutes:g}` on {machine}, {time.strftime('%Y-%m-%d')}; whole run "
+        f"{time.perf_counter() - t_all:.0f} s.",
+        "",
+        f"- Data: {args.train} built-in procedural chairs (seed 0) to train on, {args.test} others (seed 1) "
+        f"held out (never trained on), preprocessed as the pipeline does ({t_pre:.0f} s).",
+        f"- Model: the `light` preset (3 x 64 ELU, latent 32, rk4 x 4), trained {result.steps_done} steps in "
+        f"{t_train:.0f} s (time budget {args.minutes:g} min); training loss (squared Chamfer through the hub) "
+        f"{np.mean(loss[:20]):.5f} -> {np.mean(loss[-20:]):.5f}.",
+        f"- Input: {args.points} surface points + Gaussian noise sigma {args.noise} on the unit cube (the "
+        "reference code's sigma; the paper text says 0.05). Output: a complete mesh.",
+        f"- ShapeFlow: embed (30 Adam steps, lr 1e-2, from N(0, 1e-4), 4 references per step, all observations "
+        f"in one batch: {emb.seconds:.0f} s for {len(observations)}), top-5 latent retrieval, optional "
+        "fine-tuning (30 steps, Adam 1e-3, a copy of the network + the latents), deformation of the 5 templates, "
+        "the one nearest the input points (Chamfer-L1) wins.",
+        "- Metrics: OccNet's (`pipeline.metrics.evaluate_mesh`): 100,000 points on each surface, IoU on the "
+        "50,000 uniform occupancy points of the padded cube; means over the held-out shapes.",
+        f"- s / shape: wall time per shape (the embedding's batch time shared out); scoring took "
+        f"{t_eval / len(observations):.1f} s per shape (5 meshes). The reference code took about 9.4 minutes "
+        "per shape on a GPU (one process per shape).",
+        "",
+        table,
+        "Per shape (Chamfer-L1 x10 / IoU):",
+        "",
+        "| shape | nearest latent | ShapeFlow ft: template | no ft: template | nearest Chamfer (its latent rank) | "
+        + " | ".join(SHORT[m] for m in per_method)
+        + " |",
+        "|---|---|---|---|---|" + "---:|" * len(per_method),
+    ]
+    for sid, nl, ft, noft, nc, rank, scores in shape_rows:
+        cells = [f"{scores[m]['chamfer_l1_x10']:.3f} / {scores[m]['iou']:.3f}" for m in per_method]
+        lines.append(f"| {sid} | {nl} | {ft} | {noft} | {nc} ({rank}) | " + " | ".join(cells) + " |")
+    ranks = [r[5] for r in shape_rows]
+    lines += [
+        "",
+        f"Latent retrieval: the Chamfer-nearest training shape is among the top-5 latent neighbours for "
+        f"{sum(r < 5 for r in ranks)} of {len(ranks)} shapes (median latent rank {int(np.median(ranks))}, "
+        f"0 = nearest, of {len(train)} training shapes).",
+    ]
+    text = "\n".join(lines) + "\n"
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.append and args.out.is_file():
+        text = args.out.read_text() + "\n" + text.replace("# Reconstruction", "## Another run: reconstruction", 1)
+    args.out.write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
