@@ -11,6 +11,16 @@ from shapeflow_model.config import FlowConfig
 from shapeflow_model.deformer import Deformer
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    """Tiny networks gain nothing from a second thread, and on a busy shared machine every parallel region
+    can stall for a scheduler slice (measured: 10x slower); restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def _model(seed=0, **kw) -> Deformer:
     cfg = FlowConfig(**{"latent_size": 8, "widths": (32, 32), "activation": "softplus", **kw})
     return Deformer(cfg, generator=torch.Generator().manual_seed(seed)).double()

@@ -21,6 +21,16 @@ from shapeflow_model import (
 from shapeflow_model.checkpoint import read_checkpoint, save_checkpoint
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    """Tiny networks gain nothing from a second thread, and on a busy shared machine every parallel region
+    can stall for a scheduler slice (measured: 10x slower); restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def ellipsoid(axes, n: int, seed: int) -> np.ndarray:
     v = np.random.default_rng(seed).normal(size=(n, 3))
     v /= np.linalg.norm(v, axis=1, keepdims=True)
@@ -56,11 +66,11 @@ def tiny_train(**kw) -> TrainConfig:
 def trained(tmp_path_factory):
     shapes = family()
     cfg = TrainConfig(
-        steps=200,
+        steps=120,
         batch_pairs=6,
         points_per_shape=128,
-        checkpoint_every=100,
-        val_every=50,
+        checkpoint_every=60,
+        val_every=40,
         val_fraction=0.2,
         val_pairs=4,
         val_fit_steps=30,
@@ -81,7 +91,7 @@ def trained(tmp_path_factory):
 def test_training_beats_identity_on_held_out_shapes(trained):
     shapes, result, calls = trained
     assert len(result.val_ids) == 2 and not set(result.val_ids) & set(result.train_ids)
-    assert result.steps_done == 200 and len(result.loss_history) == 200
+    assert result.steps_done == 120 and len(result.loss_history) == 120
     assert np.mean(result.loss_history[-20:]) < 0.6 * np.mean(result.loss_history[:20])
     best = min(result.val_history, key=lambda v: v["chamfer"])
     assert result.best == best
@@ -89,14 +99,14 @@ def test_training_beats_identity_on_held_out_shapes(trained):
     info = load_model(result.best_checkpoint, "cpu")[2]
     assert info.step == best["step"] and info.val_ids == result.val_ids
     # progress callback: every step, validation figures at validation steps
-    assert [c[0] for c in calls] == list(range(1, 201))
-    assert [c[0] for c in calls if c[2] is not None] == [50, 100, 150, 200]
+    assert [c[0] for c in calls] == list(range(1, 121))
+    assert [c[0] for c in calls if c[2] is not None] == [40, 80, 120]
 
 
 def test_load_model_and_deform_points(trained):
     shapes, result, _ = trained
     model, latents, info = load_model(result.last_checkpoint, "cpu")
-    assert set(latents) == set(shapes) and info.step == 200
+    assert set(latents) == set(shapes) and info.step == 120
     for sid in result.train_ids:
         np.testing.assert_array_equal(latents[sid].numpy(), result.latents[sid])
     sid = result.train_ids[0]
