@@ -8,7 +8,9 @@ ratio along the interpolation parameter for linear interpolation and each varian
 
     OUT/<method>/frame_NN.ply   in-between frames (the paper's averaged frames; key frames included)
     OUT/volume_ratio.png        volume ratio against the interpolation parameter, every method
-    OUT/volume.md               min / max ratios beside the paper's figures (embedded by the HTML report)
+    OUT/volume.md               min / max ratios beside the paper's figures (a bare table: the HTML report
+                                embeds it)
+    OUT/notes.md                what was run, then the table
     OUT/volume.json             the curves, training losses and settings
 
 OUT is catalog-independent (default data/05_reports/pose); give a catalog's `reports/pose` folder to have
@@ -187,13 +189,15 @@ def interpolate_flow(
 
     table = volume_table(rows)
     steps_note = ", ".join(f"{v}: {rows[v]['steps']} steps in {rows[v]['seconds']:.0f} s" for v in variants)
-    text = (
+    notes = (
         f"Key frames: {described}. Ratio = enclosed volume of the averaged frame "
         "(Phi_k->a(X_k) + Phi_k+1->a(X_k+1)) / 2 over the first key frame's; one-sided = each single flow map "
         "against its own source frame (exactly what a divergence-free flow conserves). Paper: SMPL human, "
         f"1000 steps. Ours: {steps_note}.\n\n{table}"
     )
-    _atomic_write(out / "volume.md", text.encode())
+    # volume.md is a bare table (the HTML report embeds it as one); the prose goes to notes.md.
+    _atomic_write(out / "volume.md", table.encode())
+    _atomic_write(out / "notes.md", notes.encode())
     plot_volume_curves(rows, out / "volume_ratio.png", f"Volume along the interpolation ({described.split(',')[0]})")
     record = {
         "last_run": now(),

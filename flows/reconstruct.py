@@ -18,7 +18,8 @@ latent space, and the training shape nearest the input points by Chamfer.
 Outputs, replaced as a whole (built aside, then swapped in) under `reports/reconstruction/`:
     meshes/<observation>.ply                  best mesh (ShapeFlow, fine-tuned when enabled)
     meshes/<observation>/rank<k>__<template>.ply  every ranked candidate, best first
-    metrics.md                                 the table the HTML report embeds
+    metrics.md                                 the table the HTML report embeds (a bare Markdown table)
+    notes.md                                   the input, the settings and every failure, then the table
     metrics.json                               settings, per-observation rankings, scores, failures
 Cached on content: a rerun with the same model, inputs and settings does nothing.
 """
@@ -44,6 +45,7 @@ from flows.common import (
     current_model,
     file_sha256,
     now,
+    options_from_dict,
     preprocess_keys,
     ready_shapes,
     run_chunks,
@@ -82,18 +84,21 @@ class ObservationConfig:
 
 def reconstruct_settings(catalog: Catalog, overrides: dict[str, Any]) -> tuple[Any, ObservationConfig]:
     """ReconstructConfig and ObservationConfig from the catalog's `reconstruct:` section, then overrides."""
+    from shapeflow_model.config import ConfigError
     from shapeflow_model.reconstruction import ReconstructConfig
 
     options = {**catalog.options(STAGE), **{k: v for k, v in overrides.items() if v is not None}}
     obs_keys = {f.name for f in fields(ObservationConfig)}
     rec_keys = {f.name for f in fields(ReconstructConfig)}
+    where = f"catalog {catalog.name!r}.{STAGE}"
     unknown = sorted(set(options) - obs_keys - rec_keys)
     if unknown:
-        raise CatalogError(
-            f"catalog {catalog.name!r}.{STAGE}: unknown key(s) {unknown}; valid keys are {sorted(obs_keys | rec_keys)}"
-        )
-    rec = ReconstructConfig.from_dict({k: v for k, v in options.items() if k in rec_keys})
-    obs = ObservationConfig(**{k: v for k, v in options.items() if k in obs_keys})
+        raise CatalogError(f"{where}: unknown key(s) {unknown}; valid keys are {sorted(obs_keys | rec_keys)}")
+    try:
+        rec = ReconstructConfig.from_dict({k: v for k, v in options.items() if k in rec_keys})
+    except ConfigError as exc:
+        raise CatalogError(f"{where}: {exc}") from exc
+    obs = options_from_dict(ObservationConfig, {k: v for k, v in options.items() if k in obs_keys}, where)
     if obs.n_points < MIN_POINTS or obs.noise < 0:
         raise CatalogError(f"{STAGE}: n_points must be >= {MIN_POINTS} and noise >= 0, got {obs}")
     return rec, obs
@@ -297,16 +302,14 @@ def score_chunk(store_path: Path, jobs: list[dict[str, Any]]) -> list[dict[str, 
             gt = ground_truth(store_path, job["shape_id"])
             out.append(
                 {
-                    "observation": job["observation"],
+                    "shape_id": job["observation"],
                     "status": "ok",
                     "scores": score_meshes(gt, job["meshes"]),
                     "seconds": time.perf_counter() - started,
                 }
             )
         except (ShapeFlowError, ValueError) as exc:
-            out.append(
-                {"observation": job["observation"], "status": "failed", "reason": f"{type(exc).__name__}: {exc}"}
-            )
+            out.append({"shape_id": job["observation"], "status": "failed", "reason": f"{type(exc).__name__}: {exc}"})
     return out
 
 
@@ -480,23 +483,14 @@ def reconstruct_flow(
             meshes["nearest_chamfer"] = (near.vertices, near.faces)
             jobs.append({"observation": oid, "shape_id": oid, "meshes": meshes})
 
-        def on_crash(chunk: list[dict], exc: BaseException) -> list[dict]:
-            return [
-                {
-                    "observation": j["observation"],
-                    "status": "failed",
-                    "reason": f"scoring task failed: {type(exc).__name__}: {exc}",
-                }
-                for j in chunk
-            ]
-
         scored = run_chunks(
             lambda chunk: score_chunk.submit(gt_store, chunk),
             chunked(jobs, 2),
-            "score reconstructions",
-            show_progress,
-            on_crash,
-            unit="shape",
+            store_path=catalog.store_path,
+            stage=STAGE,
+            describe=lambda job: (job["observation"], sources.get(job["observation"], job["observation"]), key),
+            desc="score reconstructions",
+            show_progress=show_progress,
         )
         order = [
             m
@@ -504,34 +498,36 @@ def reconstruct_flow(
             if m in runs or m in ("retrieval", "nearest_chamfer")
         ]
         for item in scored:
-            oid = item["observation"]
+            oid = item["shape_id"]
             if item["status"] != "ok":
-                failures.append({"observation": oid, "file": sources.get(oid, oid), "reason": item["reason"]})
+                source = sources.get(oid, oid)
+                failures.append({"observation": oid, "file": source, "reason": item["reason"]})
+                store.write_failure(catalog.store_path, STAGE, oid, source, item["reason"], key)
                 item["scores"] = {m: asdict(MeshScores.worst(item["reason"])) for m in order}
             per_obs[oid]["scores"] = item["scores"]
             per_obs[oid]["nearest_chamfer_template"] = result["nearest"][oid][0]
         per_method = {m: [per_obs[oid]["scores"][m] for oid in observations] for m in order}
 
     seconds = {m: float(np.mean([runs[m][oid].seconds for oid in observations])) for m in runs} if observations else {}
-    lines = [f"Input: {input_kind}; {len(observations)} observation(s), {len(failures)} failed.", ""]
+    # metrics.md is a bare table (the HTML report embeds it as one); the prose goes to notes.md.
+    notes = [f"Input: {input_kind}; {len(observations)} observation(s), {len(failures)} failed.", ""]
     if gt_store is not None:
-        lines += [
-            f"{obs_cfg.n_points} surface points + Gaussian noise sigma {obs_cfg.noise} (unit cube; the "
-            "reference code's value, the paper text says 0.05); complete meshes scored with OccNet's metrics "
-            f"({GT_SURFACE_POINTS} points per surface, IoU on the uniform occupancy points).",
-            "",
-            summary_table(per_method, seconds),
-        ]
+        notes.append(
+            f"{obs_cfg.n_points} surface points + Gaussian noise sigma {obs_cfg.noise} (unit cube; the reference "
+            "code's value, the paper text says 0.05); complete meshes scored with OccNet's metrics "
+            f"({GT_SURFACE_POINTS} points per surface, IoU on the uniform occupancy points)."
+        )
+        table = summary_table(per_method, seconds)
     else:
         rows = {
             oid: {"fit": runs[primary][oid].best.fit, "seconds": runs[primary][oid].seconds} for oid in observations
         }
-        lines.append(
-            markdown_table(rows, {"fit": "Chamfer-L1 to the input points", "seconds": "s"}, first_header="Observation")
+        table = markdown_table(
+            rows, {"fit": "Chamfer-L1 to the input points", "seconds": "s"}, first_header="Observation"
         )
-    for f in failures:
-        lines.append(f"- FAILED {f['file']}: {f['reason']}")
-    (tmp / "metrics.md").write_text("\n".join(lines) + "\n")
+    notes += [f"- FAILED {f['file']}: {f['reason']}" for f in failures]
+    (tmp / "metrics.md").write_text(table)
+    (tmp / "notes.md").write_text("\n".join(notes) + "\n\n" + table)
     summary.update(
         methods={m: summarise([MeshScores(**s) for s in v]) for m, v in per_method.items()},
         seconds_per_shape=seconds,
