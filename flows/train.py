@@ -159,7 +159,10 @@ def embed_task(
     references = load_surface_points(catalog.store_path, reference_ids)
     new_points = load_surface_points(catalog.store_path, new_ids)
     ref_latents = {sid: torch.as_tensor(latents[sid]) for sid in reference_ids}
-    result = embed_shapes(model, ref_latents, references, new_points, iterations=iterations, score=False)
+    # Start each new latent at its nearest training shape's: 30 iterations from N(0, 1e-4) do not travel
+    # far enough (held-out chairs: 0.59 vs 0.72 x the identity Chamfer, bench/results/train_quality.md).
+    result = embed_shapes(model, ref_latents, references, new_points, iterations=iterations, score=False,
+                          init="nearest")
     return {sid: vector.detach().cpu().numpy().astype(np.float32) for sid, vector in result.latents.items()}
 
 
