@@ -4,10 +4,11 @@
 
 Train the light preset for a few minutes on `--train` procedural chairs (seed 0), then reconstruct `--test`
 other chairs (seed 1, never seen) from 300 surface points + Gaussian noise (sigma 0.005 on the unit cube, as
-the reference code; the paper text says 0.05) as complete meshes. Methods: ShapeFlow with and without
-fine-tuning (embedding -> top-5 retrieval -> deformation, ranked by Chamfer to the input), retrieval only
-(the nearest training shape in latent space, undeformed), and the training shape nearest the input points by
-Chamfer (undeformed). Scores: Chamfer-L1 (and x10, the paper's scale), IoU, normal consistency
+the reference code; the paper text says 0.05) as complete meshes. Methods: ShapeFlow (embedding -> top-5
+retrieval -> deformation, ranked by Chamfer to the input) with and without fine-tuning, retrieving by latent
+distance (the paper) or by fit (every template deformed); retrieval only (the nearest training shape in latent
+space, undeformed); the training shape nearest the input points by Chamfer (undeformed). Scores: Chamfer-L1
+(and x10, the paper's scale), IoU, normal consistency
 (`pipeline.metrics.evaluate_mesh`, 100,000 points on each surface, IoU on the uniform occupancy points).
 Everything runs in this process; no Prefect.
 """
@@ -35,7 +36,6 @@ from pipeline.preprocess import PreprocessConfig, preprocess_shape  # noqa: E402
 from pipeline.shapes.procedural import generate_shape  # noqa: E402
 from shapeflow_model.checkpoint import load_model  # noqa: E402
 from shapeflow_model.config import FlowConfig, TrainConfig  # noqa: E402
-from shapeflow_model.deformer import deform_points  # noqa: E402
 from shapeflow_model.reconstruction import (  # noqa: E402
     ReconstructConfig,
     Template,
@@ -47,15 +47,22 @@ from shapeflow_model.reconstruction import (  # noqa: E402
 from shapeflow_model.training import train_deformation_space  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "reconstruction.md"
-DIAG = "diagnostic_deformed_nearest"
+LABELS = {
+    "fit_ft": "ShapeFlow, fit retrieval, fine-tuned",
+    "fit": "ShapeFlow, fit retrieval, no fine-tuning",
+    "latent_ft": "ShapeFlow, latent retrieval (the paper), fine-tuned",
+    "latent": "ShapeFlow, latent retrieval (the paper), no fine-tuning",
+    "retrieval": "Retrieval only (nearest training shape in latent space, undeformed)",
+    "nearest_chamfer": "Nearest training shape to the input points by Chamfer (undeformed)",
+}
 SHORT = {
-    "shapeflow_finetuned": "ShapeFlow",
-    "shapeflow": "ShapeFlow no ft",
+    "fit_ft": "fit + ft",
+    "fit": "fit",
+    "latent_ft": "latent + ft",
+    "latent": "latent",
     "retrieval": "retrieval only",
     "nearest_chamfer": "nearest by Chamfer",
-    DIAG: "nearest, deformed",
 }
-LABELS = {DIAG: "Diagnostic, not the paper's method: the Chamfer-nearest shape deformed to the embedded latent"}
 
 
 def build_shapes(n: int, seed: int, cfg: PreprocessConfig) -> dict:
@@ -113,19 +120,22 @@ def main() -> None:
     cfg = ReconstructConfig()
     emb = embed_observations(model, latents, train_points, observations, cfg)
     print(f"embedded {len(observations)} observations in {emb.seconds:.0f} s", flush=True)
-    runs = {
-        "shapeflow": reconstruct(
-            model, latents, train_points, templates, observations, cfg.replace(finetune_iterations=0), embedding=emb
-        )
-    }
-    t0 = time.perf_counter()
-    runs["shapeflow_finetuned"] = reconstruct(model, latents, train_points, templates, observations, cfg, embedding=emb)
-    print(f"fine-tuned and deformed in {time.perf_counter() - t0:.0f} s", flush=True)
+    runs = {}
+    for name, retrieval, iterations in (
+        ("fit_ft", "fit", cfg.finetune_iterations),
+        ("fit", "fit", 0),
+        ("latent_ft", "latent", cfg.finetune_iterations),
+        ("latent", "latent", 0),
+    ):
+        t0 = time.perf_counter()
+        run_cfg = cfg.replace(retrieval=retrieval, finetune_iterations=iterations)
+        runs[name] = reconstruct(model, latents, train_points, templates, observations, run_cfg, embedding=emb)
+        print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
     t0 = time.perf_counter()
     nearest = nearest_by_chamfer(observations, train_points)
     t_nearest = (time.perf_counter() - t0) / len(observations)
 
-    per_method = {m: [] for m in ("shapeflow_finetuned", "shapeflow", "retrieval", "nearest_chamfer", DIAG)}
+    per_method = {m: [] for m in (*runs, "retrieval", "nearest_chamfer")}
     lat_np = {s: v.cpu().numpy() for s, v in latents.items()}
     shape_rows = []
     t0 = time.perf_counter()
@@ -138,14 +148,11 @@ def main() -> None:
             "occ_points": p.occupancy_points[:n_uniform],
             "occ": p.occupancy[:n_uniform],
         }
-        rec = runs["shapeflow_finetuned"][sid]
         meshes = {m: (runs[m][sid].best.vertices, runs[m][sid].best.faces) for m in runs}
-        meshes["retrieval"] = (templates[rec.retrieved[0]].vertices, templates[rec.retrieved[0]].faces)
+        first = templates[runs["latent"][sid].retrieved[0]]
+        meshes["retrieval"] = (first.vertices, first.faces)
         near = templates[nearest[sid][0]]
         meshes["nearest_chamfer"] = (near.vertices, near.faces)
-        # Diagnostic: the deformation alone, applied to the best undeformed candidate there is.
-        moved = deform_points(model, latents, near.vertices, nearest[sid][0], emb.latents[sid])
-        meshes[DIAG] = (moved, near.faces)
         scores = score_meshes(gt, meshes)
         for m in per_method:
             per_method[m].append(scores[m])
@@ -154,9 +161,9 @@ def main() -> None:
         shape_rows.append(
             (
                 sid,
-                rec.retrieved[0],
-                rec.best.template_id,
-                runs["shapeflow"][sid].best.template_id,
+                runs["fit_ft"][sid].best.template_id,
+                runs["latent_ft"][sid].best.template_id,
+                runs["latent"][sid].retrieved[0],
                 nearest[sid][0],
                 rank,
                 scores,
@@ -167,7 +174,7 @@ def main() -> None:
     seconds = {m: float(np.mean([runs[m][s].seconds for s in observations])) for m in runs}
     seconds["retrieval"] = emb.seconds / len(observations)
     seconds["nearest_chamfer"] = t_nearest
-    table = summary_table(per_method, seconds).replace(DIAG, LABELS[DIAG])
+    table = summary_table(per_method, seconds, LABELS)
     machine = (
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__} "
         f"({torch.get_num_threads()} threads)"
@@ -187,32 +194,35 @@ def main() -> None:
         f"- Input: {args.points} surface points + Gaussian noise sigma {args.noise} on the unit cube (the "
         "reference code's sigma; the paper text says 0.05). Output: a complete mesh.",
         f"- ShapeFlow: embed (30 Adam steps, lr 1e-2, from N(0, 1e-4), 4 references per step, all observations "
-        f"in one batch: {emb.seconds:.0f} s for {len(observations)}), top-5 latent retrieval, optional "
-        "fine-tuning (30 steps, Adam 1e-3, a copy of the network + the latents), deformation of the 5 templates, "
-        "the one nearest the input points (Chamfer-L1) wins.",
+        f"in one batch: {emb.seconds:.0f} s for {len(observations)}); retrieve 5 training shapes, either nearest "
+        "in latent space (the paper) or by fit (every template deformed to the embedded latent, the 5 nearest the "
+        "input points by Chamfer-L1 kept); optionally fine-tune (30 steps, Adam 1e-3, a copy of the network + the "
+        "latents) on them; deform the 5 templates; the one nearest the input points (Chamfer-L1) wins. The same "
+        "embedding serves all four ShapeFlow rows.",
         "- Metrics: OccNet's (`pipeline.metrics.evaluate_mesh`): 100,000 points on each surface, IoU on the "
         "50,000 uniform occupancy points of the padded cube; means over the held-out shapes.",
         f"- s / shape: wall time per shape (the embedding's batch time shared out); scoring took "
-        f"{t_eval / len(observations):.1f} s per shape (5 meshes). The reference code took about 9.4 minutes "
+        f"{t_eval / len(observations):.1f} s per shape (6 meshes). The reference code took about 9.4 minutes "
         "per shape on a GPU (one process per shape).",
         "",
         table,
-        "Per shape (Chamfer-L1 x10 / IoU):",
+        "Per shape (Chamfer-L1 x10 / IoU; templates chosen by fit + ft, latent + ft, nearest latent, nearest by "
+        "Chamfer with its rank among the latent neighbours, 0 = nearest):",
         "",
-        "| shape | nearest latent | ShapeFlow ft: template | no ft: template | nearest Chamfer (its latent rank) | "
+        "| shape | fit + ft | latent + ft | nearest latent | nearest Chamfer (rank) | "
         + " | ".join(SHORT[m] for m in per_method)
         + " |",
         "|---|---|---|---|---|" + "---:|" * len(per_method),
     ]
-    for sid, nl, ft, noft, nc, rank, scores in shape_rows:
+    for sid, fit_t, lat_t, nl, nc, rank, scores in shape_rows:
         cells = [f"{scores[m]['chamfer_l1_x10']:.3f} / {scores[m]['iou']:.3f}" for m in per_method]
-        lines.append(f"| {sid} | {nl} | {ft} | {noft} | {nc} ({rank}) | " + " | ".join(cells) + " |")
+        lines.append(f"| {sid} | {fit_t} | {lat_t} | {nl} | {nc} ({rank}) | " + " | ".join(cells) + " |")
     ranks = [r[5] for r in shape_rows]
     lines += [
         "",
         f"Latent retrieval: the Chamfer-nearest training shape is among the top-5 latent neighbours for "
-        f"{sum(r < 5 for r in ranks)} of {len(ranks)} shapes (median latent rank {int(np.median(ranks))}, "
-        f"0 = nearest, of {len(train)} training shapes).",
+        f"{sum(r < 5 for r in ranks)} of {len(ranks)} shapes (median latent rank {int(np.median(ranks))} of "
+        f"{len(train)}).",
     ]
     text = "\n".join(lines) + "\n"
     args.out.parent.mkdir(parents=True, exist_ok=True)

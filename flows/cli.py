@@ -179,6 +179,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         heldout=args.heldout,
         fine_tune=False if args.no_finetune else None,
         top_k=args.top_k,
+        retrieval=args.retrieval,
         n_points=args.points,
         noise=args.noise,
         normalize=not args.no_normalize,
@@ -330,6 +331,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--heldout", default=None, help="a preprocessed catalog whose shapes give noisy inputs")
     p.add_argument("--no-finetune", action="store_true", help="deform with the trained network as it is")
     p.add_argument("--top-k", type=int, default=None, help="templates retrieved per observation (default 5)")
+    p.add_argument(
+        "--retrieval",
+        choices=("latent", "fit"),
+        default=None,
+        help="latent: nearest in latent space (the paper, default); fit: every template deformed, best fits kept",
+    )
     p.add_argument("--points", type=int, default=None, help="input points per held-out shape (default 300)")
     p.add_argument("--noise", type=float, default=None, help="noise std on held-out inputs (default 0.005)")
     p.add_argument("--no-normalize", action="store_true", help="input points are already in the unit cube")

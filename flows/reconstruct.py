@@ -210,15 +210,20 @@ def score_meshes(gt: dict[str, np.ndarray], meshes: dict[str, tuple[np.ndarray, 
     return out
 
 
-def summary_table(per_method: dict[str, list[dict[str, Any]]], seconds: dict[str, float] | None = None) -> str:
+def summary_table(
+    per_method: dict[str, list[dict[str, Any]]],
+    seconds: dict[str, float] | None = None,
+    labels: dict[str, str] | None = None,
+) -> str:
     """The Markdown table of method means (worst-case scores included for failures), with the paper's
-    Table 1 ShapeFlow and OccNet rows (ShapeNet, 13 classes) beside ours for scale."""
+    Table 1 ShapeFlow and OccNet rows (ShapeNet, 13 classes) beside ours for scale. Row names: `labels`,
+    else METHODS, else the key."""
     rows = {}
     for method, scores in per_method.items():
         row = summarise([MeshScores(**s) for s in scores])
         if seconds and method in seconds:
             row["seconds"] = seconds[method]
-        rows[METHODS.get(method, method)] = row
+        rows[(labels or {}).get(method) or METHODS.get(method, method)] = row
     for name in ("ShapeFlow", "OccNet"):
         rows[f"paper Table 1: {name} (ShapeNet)"] = dict(PAPER_TABLE1[name])
     columns = {
@@ -359,6 +364,7 @@ def reconstruct_flow(
     heldout: str | None = None,
     fine_tune: bool | None = None,
     top_k: int | None = None,
+    retrieval: str | None = None,
     n_points: int | None = None,
     noise: float | None = None,
     normalize: bool = True,
@@ -371,7 +377,7 @@ def reconstruct_flow(
     catalog = load_catalog(catalog_file, catalog_name)
     if input_dir and heldout:
         raise CatalogError("reconstruct: give either a folder of point clouds or a held-out catalog, not both")
-    overrides = {"top_k": top_k, "n_points": n_points, "noise": noise}
+    overrides = {"top_k": top_k, "retrieval": retrieval, "n_points": n_points, "noise": noise}
     if fine_tune is False:
         overrides["finetune_iterations"] = 0
     rec_cfg, obs_cfg = reconstruct_settings(catalog, overrides)
@@ -517,7 +523,9 @@ def reconstruct_flow(
             "code's value, the paper text says 0.05); complete meshes scored with OccNet's metrics "
             f"({GT_SURFACE_POINTS} points per surface, IoU on the uniform occupancy points)."
         )
-        table = summary_table(per_method, seconds)
+        retrieval = "latent retrieval" if rec_cfg.retrieval == "latent" else "fit retrieval"
+        labels = {m: f"{METHODS[m]}, {retrieval}" for m in ("shapeflow", "shapeflow_finetuned")}
+        table = summary_table(per_method, seconds, labels)
     else:
         rows = {
             oid: {"fit": runs[primary][oid].best.fit, "seconds": runs[primary][oid].seconds} for oid in observations

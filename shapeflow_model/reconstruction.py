@@ -3,7 +3,8 @@
 For new observations (point clouds in the shapes' normalised frame):
   1. embed them all at once into the trained space (`embed_shapes`: only their latents are optimised,
      N(0, 1e-4) start, Adam 1e-2, 30 iterations);
-  2. retrieve for each the top-k training shapes nearest its latent (`nearest_to_latent`);
+  2. retrieve for each the top-k training shapes nearest its latent (`nearest_to_latent`), or, with
+     retrieval="fit", the k whose templates deformed to its latent lie nearest its points;
   3. optionally fine-tune, per observation, a COPY of the network together with the observation's latent
      and the retrieved shapes' latents on those k shapes (30 iterations, Adam 1e-3 as the reference code),
      so the trained model is never changed;
@@ -38,6 +39,9 @@ from .embedding import embed_shapes
 from .losses import chamfer
 from .sampling import PointBank, as_points
 
+#: retrieval modes of ReconstructConfig.retrieval.
+RETRIEVALS: tuple[str, ...] = ("latent", "fit")
+
 #: progress(stage, done, total): stage is "embed", "finetune" or "deform".
 ProgressFn = Callable[[str, int, int], None]
 
@@ -46,8 +50,13 @@ ProgressFn = Callable[[str, int, int], None]
 class ReconstructConfig:
     """How new observations are embedded, fine-tuned on their retrieved shapes and turned into meshes."""
 
-    # Training shapes retrieved per observation (nearest in latent space), deformed and ranked.
+    # Training shapes retrieved per observation, deformed and ranked.
     top_k: int = 5
+    # How they are retrieved: "latent" (the paper: the top_k nearest the embedded latent) or "fit" (every
+    # template deformed to the embedded latent, the top_k nearest the input points by Chamfer-L1 kept).
+    # "fit" costs one more batched solve over all templates; it does not trust latent distances, which a
+    # briefly trained space embeds new shapes too roughly for (see bench/results/reconstruction.md).
+    retrieval: str = "latent"
     # Adam iterations of the embedding (only the new latents move), its learning rate and N(0, std^2) start.
     embed_iterations: int = 30
     embed_lr: float = 1e-2
@@ -88,6 +97,10 @@ class ReconstructConfig:
         for name in ("embed_lr", "embed_init_std", "finetune_lr"):
             if not float(getattr(self, name)) > 0:
                 raise ConfigError(f"ReconstructConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.retrieval not in RETRIEVALS:
+            raise ConfigError(
+                f"ReconstructConfig.retrieval: unknown mode {self.retrieval!r}; valid are {list(RETRIEVALS)}"
+            )
         if self.chamfer not in CHAMFER_KINDS:
             raise ConfigError(
                 f"ReconstructConfig.chamfer: unknown kind {self.chamfer!r}; valid are {list(CHAMFER_KINDS)}"
@@ -142,7 +155,7 @@ class Reconstruction:
 
     observation_id: str
     latent: np.ndarray  # (c,) embedded latent (before fine-tuning)
-    retrieved: list[str]  # top-k training shapes by latent distance, nearest first
+    retrieved: list[str]  # the top-k training shapes retrieved (latent distance or fit order, best first)
     candidates: list[Candidate]
     fine_tuned: bool
     embed_loss: float  # the batch's mean embedding objective at the last iteration
@@ -319,6 +332,7 @@ def reconstruct(
 ) -> dict[str, Reconstruction]:
     """Reconstruct every observation {id: (M, 3) points} as deformed training templates, best first.
 
+    Retrieval per `cfg.retrieval`: "latent" (the paper) or "fit" (see ReconstructConfig).
     train_latents {id: (c,)} and train_points {id: (N, 3)}: the training shapes (embedding references);
     templates {id: Template}: the retrievable ones (ids that also have a latent). `embedding`: latents
     from `embed_observations` to reuse (e.g. with and without fine-tuning); embedded here when None.
@@ -358,8 +372,15 @@ def reconstruct(
     plans = []
     for oid in obs_ids:
         z = np.asarray(embedding.latents[oid], dtype=np.float32).reshape(-1)
-        retrieved = [str(s) for s in nearest_to_latent(lat_np, z, k)]
-        plans.append({"id": oid, "z": z, "retrieved": retrieved})
+        order = nearest_to_latent(lat_np, z, k if cfg.retrieval == "latent" else len(pool))
+        plans.append({"id": oid, "z": z, "retrieved": [str(s) for s in order]})
+    if cfg.retrieval == "fit":
+        # Every template deformed to each observation (one batched pass), the k best fits kept.
+        z_src = torch.stack([z_table[s] for p in plans for s in p["retrieved"]])
+        z_dst = torch.stack([torch.as_tensor(p["z"]) for p in plans for _ in p["retrieved"]])
+        ranked = _rank_many(model, plans, z_src, z_dst, templates, tpl_points, obs_pts, lat_np, cfg, embed_loss)
+        for plan, rec in zip(plans, ranked, strict=True):
+            plan["retrieved"] = [c.template_id for c in rec.candidates[:k]]
 
     results: dict[str, Reconstruction] = {}
     if cfg.finetune_iterations > 0:

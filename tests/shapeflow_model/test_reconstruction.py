@@ -100,6 +100,18 @@ def test_fits_and_vertices_match_an_independent_deformation(space):
             assert cand.fit == pytest.approx(float(fit), rel=1e-4)
 
 
+def test_fit_retrieval_keeps_the_best_fitting_templates_of_all(space):
+    model, latents, points, templates, observations = space
+    base = ReconstructConfig(top_k=3, embed_iterations=5, finetune_iterations=0, rank_points=10_000)
+    emb = embed_observations(model, latents, points, observations, base)
+    every = reconstruct(model, latents, points, templates, observations, base.replace(top_k=8), embedding=emb)
+    fit = reconstruct(model, latents, points, templates, observations, base.replace(retrieval="fit"), embedding=emb)
+    for oid, rec in fit.items():
+        best3 = every[oid].candidates[:3]
+        assert rec.retrieved == [c.template_id for c in best3] == [c.template_id for c in rec.candidates]
+        assert [c.fit for c in rec.candidates] == pytest.approx([c.fit for c in best3], rel=1e-5)
+
+
 def test_an_embedding_missing_an_observation_is_refused(space):
     model, latents, points, templates, observations = space
     with pytest.raises(TrainingError, match="wide"):
@@ -137,3 +149,5 @@ def test_config_presets_and_unknown_keys():
         ReconstructConfig.from_dict({"topk": 3})
     with pytest.raises(ConfigError, match="top_k"):
         ReconstructConfig(top_k=0)
+    with pytest.raises(ConfigError, match="'latent', 'fit'"):
+        ReconstructConfig(retrieval="nearest")
