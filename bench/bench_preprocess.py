@@ -87,6 +87,13 @@ def main() -> None:
             f"| {r['workers']} | {r['processed']} | {r['failed']} | {r['wall']:.1f} | "
             f"{r['processed'] / r['wall']:.2f} | " + " | ".join(f"{r['steps'][s]:.3f}" for s in STEPS) + " |"
         )
+    lines += [
+        "",
+        "Occupancy (100,000 winding-number queries per shape) is most of the work. libigl's fast winding number "
+        "runs on every hardware thread inside one call, so one worker already keeps both cores busy: on 2 cores "
+        "a second worker adds contention, not throughput (per-shape seconds roughly double). More cores or "
+        "machines (`--dask-address`) are where more workers pay.",
+    ]
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
