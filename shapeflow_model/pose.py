@@ -312,11 +312,16 @@ class PoseSequence:
 
 @torch.no_grad()
 def interpolate(
-    result: PoseResult, frames: np.ndarray, frames_per_segment: int = 21, steps_per_frame: int = 1
+    result: PoseResult,
+    frames: np.ndarray,
+    frames_per_segment: int = 21,
+    steps_per_frame: int = 1,
+    chunk: int = 8192,
 ) -> PoseSequence:
     """In-between frames of a trained flow on every segment of the key frames (T, V, 3), all vertices:
     `frames_per_segment` frames per segment (both ends included; shared ends are listed once), in the
-    frames' own units."""
+    frames' own units. Vertices go through in chunks of `chunk` (exact: a fixed-step solve treats every
+    point on its own)."""
     model, center, scale = result.model, result.center, result.scale
     v = (np.asarray(frames, np.float64) - center) * scale
     x = torch.as_tensor(v.astype(np.float32), device=model.device)
@@ -324,7 +329,11 @@ def interpolate(
     z = torch.as_tensor(key_latents(len(x)), device=x.device)
     src, z_src, z_dst = _segment_rows(x, z)
     grid, idx = _grid(frames_per_segment, steps_per_frame, x.device, x.dtype)
-    traj = _trajectory(model, src, z_src, z_dst, grid)[idx.to(x.device)]  # (E, 2S, V, 3)
+    idx = idx.to(x.device)
+    traj = torch.cat(
+        [_trajectory(model, src[:, lo : lo + chunk], z_src, z_dst, grid)[idx] for lo in range(0, src.shape[1], chunk)],
+        dim=2,
+    )  # (E, 2S, V, 3)
     fw, bw = traj[:, :n_seg], traj.flip(0)[:, n_seg:]
     blended = 0.5 * (fw + bw)
     a = np.linspace(0.0, 1.0, frames_per_segment)

@@ -81,6 +81,13 @@ def test_frames_are_the_deformer_pair_at_the_frame_latents(figure, trained):
     assert seq.params.tolist() == [0.0, 0.25, 0.5, 0.75, 1.0]
 
 
+def test_chunked_interpolation_is_exact(figure, trained):
+    frames, _ = figure
+    result, seq, _ = trained["divergence_free"]
+    again = interpolate(result, frames, frames_per_segment=5, steps_per_frame=1, chunk=100)
+    np.testing.assert_allclose(again.blended, seq.blended, atol=1e-6)
+
+
 def test_linear_interpolation_hits_the_key_frames_and_loses_volume(figure):
     frames, faces = figure
     three = np.stack([frames[0], frames[1], frames[0]])
