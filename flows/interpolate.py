@@ -86,7 +86,7 @@ def plot_volume_curves(curves: dict[str, dict[str, Any]], path: Path, title: str
     ax.set_ylabel("enclosed volume / volume of the first key frame")
     ax.set_title(title or "Volume along the pose interpolation")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower left")
+    ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")

@@ -53,6 +53,7 @@ from flows.common import (
 from flows.train import load_latent_table
 from pipeline import store
 from pipeline.catalog import Catalog, load_catalog
+from pipeline.correspondence import nearest_to_latent
 from pipeline.errors import CatalogError, InvalidMeshError, ShapeFlowError, StoreError
 from pipeline.metrics import PAPER_TABLE1, MeshScores, evaluate_mesh, markdown_table, sample_surface, summarise
 
@@ -294,7 +295,16 @@ def reconstruct_task(
         )
         bar.close()
     nearest = nearest_by_chamfer(observations, train_points, seed=rec_cfg.seed) if with_baselines else {}
-    return {"runs": runs, "nearest": nearest, "templates": templates, "embed_seconds": emb.seconds}
+    # The retrieval-only baseline: the nearest training shape in latent space, whatever `retrieval` is.
+    lat_np = {sid: np.asarray(v, np.float32) for sid, v in train_lat.items()}
+    latent_nearest = {oid: str(nearest_to_latent(lat_np, z, 1)[0]) for oid, z in emb.latents.items()}
+    return {
+        "runs": runs,
+        "nearest": nearest,
+        "latent_nearest": latent_nearest,
+        "templates": templates,
+        "embed_seconds": emb.seconds,
+    }
 
 
 @task(name="score-reconstructions", cache_policy=NO_CACHE)
@@ -447,7 +457,7 @@ def reconstruct_flow(
         "failed": failures,
         "folder": str(out_dir),
     }
-    result = {"runs": {}, "nearest": {}, "templates": {}, "embed_seconds": 0.0}
+    result = {"runs": {}, "nearest": {}, "latent_nearest": {}, "templates": {}, "embed_seconds": 0.0}
     if observations:
         result = reconstruct_task(catalog.store_path, model, observations, rec_cfg, gt_store is not None, show_progress)
     runs = result["runs"]
@@ -483,7 +493,7 @@ def reconstruct_flow(
         jobs = []
         for oid in observations:
             meshes = {m: (runs[m][oid].best.vertices, runs[m][oid].best.faces) for m in runs}
-            retrieved = templates[runs[primary][oid].retrieved[0]]
+            retrieved = templates[result["latent_nearest"][oid]]
             meshes["retrieval"] = (retrieved.vertices, retrieved.faces)
             near = templates[result["nearest"][oid][0]]
             meshes["nearest_chamfer"] = (near.vertices, near.faces)
@@ -512,6 +522,7 @@ def reconstruct_flow(
                 item["scores"] = {m: asdict(MeshScores.worst(item["reason"])) for m in order}
             per_obs[oid]["scores"] = item["scores"]
             per_obs[oid]["nearest_chamfer_template"] = result["nearest"][oid][0]
+            per_obs[oid]["nearest_latent_template"] = result["latent_nearest"][oid]
         per_method = {m: [per_obs[oid]["scores"][m] for oid in observations] for m in order}
 
     seconds = {m: float(np.mean([runs[m][oid].seconds for oid in observations])) for m in runs} if observations else {}
@@ -531,7 +542,7 @@ def reconstruct_flow(
             oid: {"fit": runs[primary][oid].best.fit, "seconds": runs[primary][oid].seconds} for oid in observations
         }
         table = markdown_table(
-            rows, {"fit": "Chamfer-L1 to the input points", "seconds": "s"}, first_header="Observation"
+            rows, {"fit": "Chamfer-L1 to the input points (unit cube)", "seconds": "s"}, first_header="Observation"
         )
     notes += [f"- FAILED {f['file']}: {f['reason']}" for f in failures]
     (tmp / "metrics.md").write_text(table)
