@@ -77,6 +77,7 @@ def main() -> None:
     parser.add_argument("--train", type=int, default=32, help="training chairs (seed 0)")
     parser.add_argument("--test", type=int, default=8, help="held-out chairs (seed 1)")
     parser.add_argument("--minutes", type=float, default=3.0, help="training wall-clock budget")
+    parser.add_argument("--embed-iterations", type=int, default=30, help="embedding Adam steps (paper: 30)")
     parser.add_argument("--points", type=int, default=300)
     parser.add_argument("--noise", type=float, default=0.005)
     parser.add_argument("--out", type=Path, default=RESULTS)
@@ -117,7 +118,7 @@ def main() -> None:
     observations = {
         s: noisy_observation(p.surface_points, args.points, args.noise, seed=k) for k, (s, p) in enumerate(test.items())
     }
-    cfg = ReconstructConfig()
+    cfg = ReconstructConfig(embed_iterations=args.embed_iterations)
     emb = embed_observations(model, latents, train_points, observations, cfg)
     print(f"embedded {len(observations)} observations in {emb.seconds:.0f} s", flush=True)
     runs = {}
@@ -183,7 +184,8 @@ def main() -> None:
         "# Reconstruction from sparse noisy points (the paper's Table 1 task, our data)",
         "",
         f"`python bench/experiment_reconstruction.py --train {args.train} --test {args.test} "
-        f"--minutes {args.minutes:g}` on {machine}, {time.strftime('%Y-%m-%d')}; whole run "
+        f"--minutes {args.minutes:g} --embed-iterations {args.embed_iterations}` on {machine}, "
+        f"{time.strftime('%Y-%m-%d')}; whole run "
         f"{time.perf_counter() - t_all:.0f} s.",
         "",
         f"- Data: {args.train} built-in procedural chairs (seed 0) to train on, {args.test} others (seed 1) "
@@ -193,7 +195,8 @@ def main() -> None:
         f"{np.mean(loss[:20]):.5f} -> {np.mean(loss[-20:]):.5f}.",
         f"- Input: {args.points} surface points + Gaussian noise sigma {args.noise} on the unit cube (the "
         "reference code's sigma; the paper text says 0.05). Output: a complete mesh.",
-        f"- ShapeFlow: embed (30 Adam steps, lr 1e-2, from N(0, 1e-4), 4 references per step, all observations "
+        f"- ShapeFlow: embed ({args.embed_iterations} Adam steps, lr 1e-2, from N(0, 1e-4), 4 references per step, "
+        "all observations "
         f"in one batch: {emb.seconds:.0f} s for {len(observations)}); retrieve 5 training shapes, either nearest "
         "in latent space (the paper) or by fit (every template deformed to the embedded latent, the 5 nearest the "
         "input points by Chamfer-L1 kept); optionally fine-tune (30 steps, Adam 1e-3, a copy of the network + the "
