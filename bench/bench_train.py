@@ -33,10 +33,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from shapeflow_model.config import FlowConfig, TrainConfig  # noqa: E402
-from shapeflow_model.deformer import Deformer, default_device  # noqa: E402
-from shapeflow_model.losses import chamfer  # noqa: E402
-from shapeflow_model.training import train_deformation_space  # noqa: E402
+from shapeflow_model import (  # noqa: E402  # noqa: E402
+    Deformer,
+    FlowConfig,
+    TrainConfig,
+    chamfer,  # noqa: E402
+    default_device,
+    train_deformation_space,  # noqa: E402
+)
 
 SOLVERS = {
     "dopri5": {"solver": "dopri5", "rtol": 1e-4, "atol": 1e-4},
@@ -152,7 +156,7 @@ def time_training_step(
 
 
 def time_inference(flow_cfg: FlowConfig, n_points: int, device: torch.device, chunk: int = 50_000) -> dict:
-    from shapeflow_model.deformer import deform_points
+    from shapeflow_model import deform_points
 
     g = torch.Generator().manual_seed(1)
     model = Deformer(flow_cfg, generator=g).to(device).eval()

@@ -30,12 +30,16 @@ import torch  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from flows.reconstruct import score_meshes, summary_table  # noqa: E402
-from pipeline.correspondence import nearest_to_latent  # noqa: E402
 from pipeline.metrics import sample_surface  # noqa: E402
 from pipeline.preprocess import PreprocessConfig, preprocess_shape  # noqa: E402
 from pipeline.shapes.procedural import generate_shape  # noqa: E402
-from shapeflow_model.checkpoint import load_model  # noqa: E402
-from shapeflow_model.config import FlowConfig, TrainConfig  # noqa: E402
+from shapeflow_model import (  # noqa: E402
+    FlowConfig,
+    TrainConfig,
+    load_model,  # noqa: E402
+    nearest_to_latent,  # noqa: E402
+    train_deformation_space,  # noqa: E402
+)
 from shapeflow_model.reconstruction import (  # noqa: E402
     ReconstructConfig,
     Template,
@@ -44,7 +48,6 @@ from shapeflow_model.reconstruction import (  # noqa: E402
     noisy_observation,
     reconstruct,
 )
-from shapeflow_model.training import train_deformation_space  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "reconstruction.md"
 LABELS = {

@@ -26,8 +26,9 @@ from flows.train import load_latent_table
 from pipeline import store
 from pipeline.assets import asset_quality, write_asset_glb, write_asset_ply, write_library_index
 from pipeline.catalog import load_catalog
-from pipeline.correspondence import nearest_correspondence, nearest_in_latent, transfer_labels
+from pipeline.correspondence import nearest_correspondence, transfer_labels
 from pipeline.errors import StoreError
+from shapeflow_model import nearest_in_latent
 
 STAGE = "assets"
 
@@ -69,8 +70,7 @@ def assets_chunk(
     cfg: AssetsConfig,
 ) -> list[dict]:
     """jobs: [{target, template, key}]. Writes the files and store records; returns index rows."""
-    from shapeflow_model.checkpoint import load_model
-    from shapeflow_model.deformer import deform_points
+    from shapeflow_model import deform_points, load_model
 
     model, _, _ = load_model(checkpoint)
     cache: dict[str, dict[str, np.ndarray]] = {}

@@ -42,8 +42,7 @@ def canonicalize_chunk(
     keys: dict[str, str],
     chunk_points: int,
 ) -> list[dict]:
-    from shapeflow_model.checkpoint import load_model
-    from shapeflow_model.inference import deform_many
+    from shapeflow_model import deform_many, load_model
 
     started = time.perf_counter()
     model, _, _ = load_model(checkpoint)
@@ -89,7 +88,7 @@ def canonicalize_flow(
     todo = [sid for sid in sorted(keys) if done.get(sid, {}).get("key") != keys[sid]]
     latents = load_latent_table(Path(model["latent_table"])) if todo else {}
     if todo:
-        from shapeflow_model.checkpoint import load_model
+        from shapeflow_model import load_model
 
         load_model(model["checkpoint"], device="cpu")  # an unreadable model fails the stage, not each shape
 

@@ -23,13 +23,13 @@ from flows.train import load_latent_table
 from pipeline import store
 from pipeline.catalog import load_catalog
 from pipeline.correspondence import (
-    choose_templates,
     nearest_correspondence,
     sms_markdown,
     sms_table,
     transfer_labels,
 )
 from pipeline.errors import CatalogError, StoreError
+from shapeflow_model import choose_templates
 
 STAGE = "correspond"
 

@@ -53,9 +53,9 @@ from flows.common import (
 from flows.train import load_latent_table
 from pipeline import store
 from pipeline.catalog import Catalog, load_catalog
-from pipeline.correspondence import nearest_to_latent
 from pipeline.errors import CatalogError, InvalidMeshError, ShapeFlowError, StoreError
 from pipeline.metrics import PAPER_TABLE1, MeshScores, evaluate_mesh, markdown_table, sample_surface, summarise
+from shapeflow_model import nearest_to_latent
 
 STAGE = "reconstruct"
 POINT_SUFFIXES = (".ply", ".xyz", ".npy")
@@ -85,7 +85,7 @@ class ObservationConfig:
 
 def reconstruct_settings(catalog: Catalog, overrides: dict[str, Any]) -> tuple[Any, ObservationConfig]:
     """ReconstructConfig and ObservationConfig from the catalog's `reconstruct:` section, then overrides."""
-    from shapeflow_model.config import ConfigError
+    from shapeflow_model import ConfigError
     from shapeflow_model.reconstruction import ReconstructConfig
 
     options = {**catalog.options(STAGE), **{k: v for k, v in overrides.items() if v is not None}}
@@ -269,7 +269,7 @@ def reconstruct_task(
     """Embed all observations once, then reconstruct with (when enabled) and without fine-tuning."""
     from tqdm import tqdm
 
-    from shapeflow_model.checkpoint import load_model
+    from shapeflow_model import load_model
     from shapeflow_model.reconstruction import embed_observations, nearest_by_chamfer, reconstruct
 
     net, _, _ = load_model(model["checkpoint"])

@@ -23,10 +23,7 @@ from flows.common import content_key, current_model, file_sha256, now, preproces
 from pipeline import store
 from pipeline.catalog import Catalog, load_catalog
 from pipeline.errors import CatalogError, CheckpointError, StoreError
-from shapeflow_model.checkpoint import load_model, read_checkpoint
-from shapeflow_model.config import FlowConfig, TrainConfig
-from shapeflow_model.embedding import embed_shapes
-from shapeflow_model.training import train_deformation_space
+from shapeflow_model import FlowConfig, TrainConfig, embed_shapes, load_model, read_checkpoint, train_deformation_space
 
 STAGE = "train"
 TRAIN_OPTION_KEYS = {"preset", "flow", "train", "retrain_share", "embed_iterations"}

@@ -34,7 +34,8 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import InvalidMeshError
-from pipeline.metrics import chamfer_l1, enclosed_volume, normal_consistency, sample_surface
+from pipeline.metrics import chamfer_l1, normal_consistency, sample_surface
+from shapeflow_model import enclosed_volume
 
 # The colour box: the unit cube of normalised shapes padded by 0.05 on each side, fixed so that colours
 # are comparable across shapes (a per-shape min/max box would give the same point different colours).

@@ -32,6 +32,7 @@ import yaml
 
 from pipeline.errors import CatalogError
 from pipeline.mesh_io import MESH_SUFFIXES, find_label_file
+
 LABEL_MODES = ("auto", "none")
 SOURCE_KINDS = ("directory", "procedural")
 

@@ -6,9 +6,19 @@ record or a terminal message tells the user where to look without a traceback.
 
 from __future__ import annotations
 
+# The root of the family and the model library's errors live in shapeflow_model (which imports nothing from
+# pipeline/); they are re-exported here so that pipeline code and callers have one place to import from.
+from shapeflow_model import CheckpointError, ConfigError, ShapeFlowError, TrainingError
 
-class ShapeFlowError(Exception):
-    """Base class of every error this project raises on purpose."""
+__all__ = [
+    "CatalogError",
+    "CheckpointError",
+    "ConfigError",
+    "InvalidMeshError",
+    "ShapeFlowError",
+    "StoreError",
+    "TrainingError",
+]
 
 
 class CatalogError(ShapeFlowError):
@@ -26,11 +36,3 @@ class InvalidMeshError(ShapeFlowError):
 
 class StoreError(ShapeFlowError):
     """A Zarr store that is missing, locked by another run, or holds inconsistent data."""
-
-
-class CheckpointError(ShapeFlowError):
-    """A checkpoint that is corrupt, incomplete or does not match the requested configuration."""
-
-
-class TrainingError(ShapeFlowError):
-    """Training cannot go on (for example a non-finite loss)."""

@@ -22,10 +22,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from pipeline.errors import CheckpointError
-
 from .config import ConfigError, FlowConfig, TrainConfig
 from .deformer import Deformer, resolve_device
+from .errors import CheckpointError
 
 FORMAT = "shapeflow-checkpoint-v1"
 REQUIRED = (

@@ -15,7 +15,7 @@ import dataclasses
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
-from pipeline.errors import ShapeFlowError
+from .errors import ConfigError
 
 #: activation names accepted by the flow network (case-insensitive).
 ACTIVATIONS: tuple[str, ...] = ("elu", "silu", "softplus", "relu", "leakyrelu")
@@ -27,10 +27,6 @@ SYMMETRY_PLANES: dict[str, int] = {"yz": 0, "xz": 1, "xy": 2}  # plane -> index 
 PAIR_MODES: tuple[str, ...] = ("hub", "direct")
 CHAMFER_KINDS: tuple[str, ...] = ("squared", "l1")
 EMBED_INITS: tuple[str, ...] = ("nearest", "random")
-
-
-class ConfigError(ShapeFlowError, ValueError):
-    """A configuration value or key that is not valid (the message lists the valid choices)."""
 
 
 def _from_dict(cls: type, data: dict[str, Any]) -> Any:

@@ -15,10 +15,9 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from pipeline.errors import TrainingError
-
 from .config import EMBED_INITS, ConfigError
 from .deformer import Deformer
+from .errors import TrainingError
 from .losses import chamfer
 from .sampling import PointBank
 

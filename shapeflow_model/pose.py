@@ -29,11 +29,10 @@ import torch
 from torch import Tensor
 from torchdiffeq import odeint
 
-from pipeline.errors import TrainingError
-from pipeline.metrics import enclosed_volume
-
 from .config import SMOOTH_ACTIVATIONS, ConfigError, FlowConfig
 from .deformer import Deformer, resolve_device
+from .errors import TrainingError
+from .geometry import enclosed_volume
 from .losses import mesh_edges
 
 #: progress(step, loss): called after every training step.

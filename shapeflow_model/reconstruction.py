@@ -30,12 +30,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from pipeline.correspondence import nearest_to_latent
-from pipeline.errors import TrainingError
-
 from .config import CHAMFER_KINDS, ConfigError
 from .deformer import Deformer
 from .embedding import embed_shapes
+from .errors import TrainingError
+from .latents import nearest_to_latent
 from .losses import chamfer
 from .sampling import PointBank, as_points
 

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from pipeline.errors import TrainingError
+from .errors import TrainingError
 
 
 def as_points(sid: str, pts) -> Tensor:

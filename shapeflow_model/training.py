@@ -26,12 +26,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from pipeline.errors import CheckpointError, TrainingError
-
 from .checkpoint import build_deformer, read_checkpoint, save_checkpoint
 from .config import FlowConfig, TrainConfig
 from .deformer import Deformer, resolve_device
 from .embedding import embed_shapes
+from .errors import CheckpointError, TrainingError
 from .losses import chamfer, mesh_edges
 from .sampling import PointBank, as_points, mirror_duplicate
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline import correspondence as C
-from pipeline.errors import InvalidMeshError, ShapeFlowError
+from pipeline.errors import InvalidMeshError
 
 
 def _brute_nn(src, dst):
@@ -160,36 +160,3 @@ def test_sms_table_on_copies():
     md = C.sms_markdown(table)
     assert "| ShapeFlow, canonical space | 1.000 | 0.000 | 6 | 0.816 |" in md
     assert md.count("\n") == 4
-
-
-def _latents():
-    return {
-        "a": np.array([3.0, 0.0]),
-        "b": np.array([0.0, 1.0]),
-        "c": np.array([-1.0, 0.0]),  # same norm as b: the tie goes to "b"
-        "d": np.array([0.1, 0.1]),
-        "e": np.array([2.9, 0.5]),
-    }
-
-
-def test_choose_templates_nearest_the_hub():
-    assert C.choose_templates(_latents(), 3) == ["d", "b", "c"]
-    assert C.choose_templates(_latents(), 10) == ["d", "b", "c", "e", "a"]
-    shuffled = dict(reversed(list(_latents().items())))
-    assert C.choose_templates(shuffled, 3) == ["d", "b", "c"]  # independent of dict order
-    with pytest.raises(ValueError):
-        C.choose_templates(_latents(), 0)
-
-
-def test_nearest_in_latent():
-    lat = _latents()
-    # Distances from a=(3,0): e 0.51, d 2.91, b 3.16, c 4.
-    assert C.nearest_in_latent(lat, "a", 2) == ["e", "d"]
-    assert C.nearest_in_latent(lat, "a", 2, exclude_self=False) == ["a", "e"]
-    assert C.nearest_in_latent(lat, "d", 10) == ["b", "c", "e", "a"]
-    assert C.nearest_to_latent(lat, np.zeros(2), 3) == ["d", "b", "c"]  # b and c tie at 1: by id
-    assert C.nearest_to_latent(lat, np.zeros(2), 3, exclude=["b"]) == ["d", "c", "e"]
-    with pytest.raises(ShapeFlowError, match="'zz' has no latent"):
-        C.nearest_in_latent(lat, "zz", 2)
-    with pytest.raises(ShapeFlowError, match="different sizes"):
-        C.choose_templates({**lat, "f": np.zeros(3)}, 1)

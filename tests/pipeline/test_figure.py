@@ -9,7 +9,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import InvalidMeshError
-from pipeline.metrics import enclosed_volume, sample_surface, winding_number
+from pipeline.metrics import sample_surface, winding_number
 from pipeline.shapes.figure import (
     JOINTS,
     POSE_A,
@@ -21,6 +21,7 @@ from pipeline.shapes.figure import (
     make_figure,
     pose_figure,
 )
+from shapeflow_model import enclosed_volume
 
 
 @pytest.fixture(scope="module")

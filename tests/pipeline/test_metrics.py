@@ -13,7 +13,6 @@ from pipeline.metrics import (
     PAPER_TABLE1,
     MeshScores,
     chamfer_l1,
-    enclosed_volume,
     evaluate_mesh,
     inside_mesh,
     markdown_table,
@@ -25,6 +24,7 @@ from pipeline.metrics import (
     winding_number,
     worst_chamfer_l1,
 )
+from shapeflow_model import enclosed_volume
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from pipeline.errors import TrainingError
-from pipeline.metrics import enclosed_volume
 from pipeline.shapes.figure import built_in_pose_pair
+from shapeflow_model import enclosed_volume
 from shapeflow_model.config import ConfigError
 from shapeflow_model.pose import (
     PoseConfig,

@@ -7,9 +7,16 @@ import pytest
 import torch
 import trimesh
 
-from pipeline.correspondence import nearest_to_latent
 from pipeline.errors import TrainingError
-from shapeflow_model import FlowConfig, TrainConfig, chamfer, deform_points, load_model, train_deformation_space
+from shapeflow_model import (
+    FlowConfig,
+    TrainConfig,
+    chamfer,
+    deform_points,
+    load_model,
+    nearest_to_latent,
+    train_deformation_space,
+)
 from shapeflow_model.config import ConfigError
 from shapeflow_model.reconstruction import (
     Embedding,
