@@ -22,6 +22,7 @@ import torch
 from torch import Tensor, nn
 from torchdiffeq import odeint, odeint_adjoint
 
+from . import fused
 from .config import FlowConfig
 from .networks import SignNet, VelocityField
 
@@ -118,8 +119,14 @@ class Deformer(nn.Module):
         """Integrate dx/dt = h(x, z0 + t dz) * scale from t0 to t1 (scale (B, 1))."""
         cfg = self.cfg
         a, d = self.field.context(z0, dz)
-        func = _LegFunc(self.field, a, d, scale.unsqueeze(-1), min(t0, t1), max(t0, t1), self.nfe)
         dtype, dev = points.dtype, points.device
+        if fused.supports(cfg, points, torch.is_grad_enabled()):
+            grid = torch.linspace(t0, t1, cfg.steps + 1, dtype=dtype, device=dev)
+            self.nfe.forward += 4 * cfg.steps
+            if torch.is_grad_enabled():
+                self.nfe.backward += 4 * cfg.steps
+            return fused.solve_leg(self.field.net, points, a, d, scale.reshape(-1), grid)
+        func = _LegFunc(self.field, a, d, scale.unsqueeze(-1), min(t0, t1), max(t0, t1), self.nfe)
         if cfg.adaptive:
             t = torch.tensor([t0, t1], dtype=dtype, device=dev)
             # step_t = [t1]: the last step ends exactly at t1 instead of overshooting and interpolating.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from . import fused
 from .config import CHAMFER_KINDS, ConfigError
 
 # Largest (rows x N x M) distance block built at once (128 MiB of float32).
@@ -14,6 +15,8 @@ _MAX_BLOCK = 1 << 25
 @torch.no_grad()
 def nearest_indices(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     """Nearest-neighbour indices both ways: a (B, N, 3), b (B, M, 3) -> (B, N) into b, (B, M) into a."""
+    if a.shape[-1] == 3 and a.shape[1] and b.shape[1] and fused.nearest_supported(a, b):
+        return fused.nearest_both(a, b)
     rows = max(1, _MAX_BLOCK // max(1, a.shape[1] * b.shape[1]))
     ia, ib = [], []
     for lo in range(0, a.shape[0], rows):
