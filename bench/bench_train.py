@@ -9,6 +9,14 @@
         (1 pair, 1 step) and its per-step figures are scaled to 16 pairs (linear in points; labelled);
         --full runs it at the full batch (minutes per step on 2 cores).
 
+    python bench/bench_train.py compare [--rounds 6] [--threads 2] [--out bench/results/train_compare.md]
+        In ONE process, interleaved round by round: the project's light training step (Deformer.pair, the
+        Chamfer loss, backward, Adam: what train_deformation_space runs per step), the same step on the
+        torch path (fused engine off), a plain torchdiffeq step of the same configuration written from
+        scratch (MLP on [x, z] per point, odeint rk4 x 4 per leg, two legs, argmin-then-gather Chamfer,
+        Adam; as ../shared/bench/plain_step.py), and a 2048^3 matmul for the ceiling. Prints medians,
+        the ratio, GFLOP/s and % of the ceiling, and the s/step of train_deformation_space itself.
+
     python bench/bench_train.py quality [--data shapes.npz | --data module:function] [--minutes 5]
         Trains the light preset for N minutes and prints the held-out Chamfer ratio to the identity map
         over time. --data: an .npz of {shape_id: (N, 3) points}, or a callable returning such a dict;
@@ -22,6 +30,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import platform
 import sys
 import tempfile
@@ -401,6 +410,176 @@ def run_quality(args) -> str:
     return "\n".join(lines) + "\n"
 
 
+# ------------------------------------------------------------------------------------------ compare
+class _PlainMLP(torch.nn.Module):
+    """The plain baseline's network: nn.Linear layers on [x, z] per point (3 x 64 ELU, latent 32)."""
+
+    def __init__(self, latent: int = 32, width: int = 64):
+        super().__init__()
+        self.l0 = torch.nn.Linear(3 + latent, width)
+        self.l1 = torch.nn.Linear(width, width)
+        self.l2 = torch.nn.Linear(width, width)
+        self.out = torch.nn.Linear(width, 3)
+        self.act = torch.nn.ELU()
+
+    def forward(self, x, z):
+        h = self.act(self.l0(torch.cat((x, z[:, None, :].expand(-1, x.shape[1], -1)), -1)))
+        return self.out(self.act(self.l2(self.act(self.l1(h)))))
+
+
+class _PlainLeg(torch.nn.Module):
+    def __init__(self, net, z):
+        super().__init__()
+        self.net, self.z, self.scale = net, z, z.norm(dim=-1)[:, None, None]
+
+    def forward(self, t, x):
+        return self.net(x, (1 - t) * self.z) * self.scale
+
+
+def _plain_chamfer(a, b):
+    with torch.no_grad():
+        d = (a * a).sum(-1)[:, :, None] + (b * b).sum(-1)[:, None, :] - 2 * a @ b.transpose(1, 2)
+        ia, ib = d.argmin(2), d.argmin(1)
+    ga = torch.gather(b, 1, ia[..., None].expand(-1, -1, 3))
+    gb = torch.gather(a, 1, ib[..., None].expand(-1, -1, 3))
+    return ((a - ga) ** 2).sum(-1).mean(-1) + ((b - gb) ** 2).sum(-1).mean(-1)
+
+
+def run_compare(args) -> str:
+    from torchdiffeq import odeint
+
+    from shapeflow_model import fused
+
+    pairs, n_pts, n_shapes = 8, 512, 32
+    rows_per_step = 2 * pairs
+    cfg = FlowConfig.preset("light")
+    g = torch.Generator().manual_seed(0)
+    shapes = torch.rand(n_shapes, 4096, 3, generator=g) - 0.5
+
+    def batch():
+        i = torch.randint(n_shapes, (pairs,), generator=g)
+        j = (i + 1 + torch.randint(n_shapes - 1, (pairs,), generator=g)) % n_shapes
+        rows = torch.cat((i, j))
+        idx = torch.randint(4096, (rows_per_step, n_pts), generator=g)
+        xs = torch.gather(shapes[rows], 1, idx[..., None].expand(-1, -1, 3))
+        return rows, xs, torch.cat((xs[pairs:], xs[:pairs]))
+
+    plain = _PlainMLP(cfg.latent_size, cfg.widths[0])
+    plain_lat = torch.nn.Parameter(torch.randn(n_shapes, cfg.latent_size, generator=g) * 0.1)
+    plain_opt = torch.optim.Adam([{"params": plain.parameters(), "lr": 1e-3}, {"params": [plain_lat], "lr": 1e-2}])
+    grid_f, grid_b = torch.linspace(0, 1, cfg.steps + 1), torch.linspace(1, 0, cfg.steps + 1)
+
+    def plain_step():
+        rows, xs, tg = batch()
+        zs = plain_lat[rows]
+        zd = torch.cat((zs[pairs:], zs[:pairs]))
+        plain_opt.zero_grad(set_to_none=True)
+        y = odeint(_PlainLeg(plain, zs), xs, grid_f, method="rk4")[-1]
+        y = odeint(_PlainLeg(plain, zd), y, grid_b, method="rk4")[-1]
+        loss = 2 * _plain_chamfer(y, tg).mean()
+        loss.backward()
+        plain_opt.step()
+
+    model = Deformer(cfg, generator=torch.Generator().manual_seed(1))
+    lat = torch.nn.Parameter(torch.randn(n_shapes, cfg.latent_size, generator=g) * 0.1)
+    opt = torch.optim.Adam([{"params": model.parameters(), "lr": 1e-3}, {"params": [lat], "lr": 1e-2}])
+
+    def project_step():
+        rows, xs, tg = batch()
+        zs = lat[rows]
+        zd = torch.cat((zs[pairs:], zs[:pairs]))
+        opt.zero_grad(set_to_none=True)
+        loss = 2.0 * chamfer(model.pair(xs, zs, zd), tg, "squared").mean()
+        loss.backward()
+        opt.step()
+
+    def torch_path_step():
+        with fused.disabled():
+            project_step()
+
+    def timed(f, n):
+        out = []
+        for _ in range(n):
+            t = time.perf_counter()
+            f()
+            out.append(time.perf_counter() - t)
+        return out
+
+    with tempfile.TemporaryDirectory() as cache:  # the engine's first-use build, timed from a cold cache
+        old = os.environ.get("SHAPEFLOW_CACHE_DIR")
+        os.environ["SHAPEFLOW_CACHE_DIR"] = cache
+        t = time.perf_counter()
+        fused._build(fused._compiler())
+        build_s = time.perf_counter() - t
+        if old is None:
+            del os.environ["SHAPEFLOW_CACHE_DIR"]
+        else:
+            os.environ["SHAPEFLOW_CACHE_DIR"] = old
+    engine = fused.library() is not None
+    for f in (plain_step, project_step, torch_path_step):
+        f()  # warm-up: allocations, lazy imports
+    P, Q, T, G = [], [], [], []
+    for r in range(args.rounds):
+        G.append(matmul_ceiling(torch.device("cpu")))
+        P += timed(plain_step, 3)
+        Q += timed(project_step, 3)
+        T += timed(torch_path_step, 3)
+        print(f"round {r + 1}/{args.rounds}: plain {np.median(P):.3f}  project {np.median(Q):.3f}  "
+              f"torch path {np.median(T):.3f} s/step", flush=True)  # fmt: skip
+    p, q, tp, ceil = float(np.median(P)), float(np.median(Q)), float(np.median(T)), max(G)
+    # the network's useful products only (x part of layer 0, hidden, output): forward + 2 x for backward
+    flops = 2 * (3 * 64 + 64 * 64 * 2 + 64 * 3) * rows_per_step * n_pts * (8 * cfg.steps) * 3
+
+    # train_deformation_space itself (no validation, no checkpoint between): its own per-step time
+    step_times = []
+    with tempfile.TemporaryDirectory() as out_dir:
+        data = {f"s{k}": shapes[k].numpy() for k in range(n_shapes)}
+        last = [time.perf_counter()]
+
+        def progress(step, loss, val):
+            now = time.perf_counter()
+            step_times.append(now - last[0])
+            last[0] = now
+
+        tc = TrainConfig.preset("light", steps=args.train_steps, val_fraction=0.0, checkpoint_every=10**6)
+        train_deformation_space(data, tc, cfg, out_dir, resume=False, progress=progress)
+    train_s = float(np.median(step_times[1:]))
+
+    def row(name, sec):
+        gf = flops / sec / 1e9
+        return f"| {name} | {sec:.3f} | {p / sec:.2f} | {gf:.1f} | {100 * gf / ceil:.0f}% |"
+
+    lines = [
+        "# Training step: the project against a plain torchdiffeq step (bench/bench_train.py compare)",
+        "",
+        f"`python bench/bench_train.py compare --rounds {args.rounds} --threads {torch.get_num_threads()}` on "
+        f"{platform.machine()} ({os.cpu_count()} cores), torch {torch.__version__}, threads "
+        f"{torch.get_num_threads()}, {time.strftime('%Y-%m-%d')}.",
+        "",
+        f"- one step: {pairs} pairs both ways = {rows_per_step} trajectories x {n_pts} points, light preset "
+        f"(3 x 64 ELU on [x, z], latent 32), rk4 x {cfg.steps} per leg, two legs (to the hub and from it), "
+        "squared Chamfer by argmin-then-gather, backward, Adam",
+        "- plain torchdiffeq: nn.Linear MLP on the concatenated [x, z], `odeint(..., method='rk4')` per leg "
+        "(as ../shared/bench/plain_step.py); project: `Deformer.pair` + `chamfer` (what "
+        "`train_deformation_space` runs), on the fused CPU engine"
+        + ("" if engine else " (NOT AVAILABLE on this machine: the torch path ran)")
+        + "; project, torch path: the same with the engine off (`SHAPEFLOW_FUSED=0`)",
+        f"- medians of {3 * args.rounds} steps each, interleaved round by round in one process; ceiling: best "
+        f"2048^3 float32 matmul of the rounds, **{ceil:.0f} GFLOP/s**",
+        "- GFLOP/s counts the network's useful products (x part of the first layer, hidden and output layers; "
+        "backward = 2 x forward); the fused engine also recomputes each tile's forward pass in the backward pass",
+        f"- engine build on first use (C compiler, cached afterwards): {build_s:.1f} s",
+        "",
+        "| step | s / step | speed-up over plain | GFLOP/s | % of matmul ceiling |",
+        "|---|---:|---:|---:|---:|",
+        row("plain torchdiffeq", p),
+        row("project, torch path", tp),
+        row("**project (fused engine)**", q),
+        row(f"train_deformation_space, per step (median of {len(step_times) - 1})", train_s),
+    ]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="mode", required=True)
@@ -409,6 +588,11 @@ def main(argv: list[str] | None = None) -> None:
     sp.add_argument("--steps", type=int, default=3, help="timed steps per light configuration")
     sp.add_argument("--out", default=str(Path(__file__).parent / "results" / "train.md"))
     sp.add_argument("--threads", type=int)
+    sc = sub.add_parser("compare")
+    sc.add_argument("--rounds", type=int, default=6)
+    sc.add_argument("--train-steps", type=int, default=40, help="steps of the train_deformation_space timing")
+    sc.add_argument("--out", default=str(Path(__file__).parent / "results" / "train_compare.md"))
+    sc.add_argument("--threads", type=int)
     sq = sub.add_parser("quality")
     sq.add_argument("--data", help=".npz of {id: (N, 3)} or module:callable returning such a dict")
     sq.add_argument("--minutes", type=float, default=5.0)
@@ -422,7 +606,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    text = run_speed(args) if args.mode == "speed" else run_quality(args)
+    text = {"speed": run_speed, "compare": run_compare, "quality": run_quality}[args.mode](args)
     print()
     print(text)
     if args.out:

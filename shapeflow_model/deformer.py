@@ -115,25 +115,27 @@ class Deformer(nn.Module):
                 )
 
     # ------------------------------------------------------------------------------------------ solve
-    def _solve(self, points: Tensor, z0: Tensor, dz: Tensor, scale: Tensor, t0: float, t1: float) -> Tensor:
-        """Integrate dx/dt = h(x, z0 + t dz) * scale from t0 to t1 (scale (B, 1))."""
+    def _solve(
+        self, points: Tensor, z0: Tensor, dz: Tensor, scale: Tensor, t0: float, t1: float, grid: Tensor | None = None
+    ) -> Tensor:
+        """Integrate dx/dt = h(x, z0 + t dz) * scale (scale (B, 1)) from t0 to t1.
+
+        Returns x(t1) (B, N, 3); with `grid` (times from t0 to t1, fixed-step solvers: one step per
+        interval) the states at every grid time instead, (G, B, N, 3)."""
         cfg = self.cfg
         a, d = self.field.context(z0, dz)
         dtype, dev = points.dtype, points.device
-        if fused.supports(cfg, points, torch.is_grad_enabled()):
-            grid = torch.linspace(t0, t1, cfg.steps + 1, dtype=dtype, device=dev)
-            self.nfe.forward += 4 * cfg.steps
-            if torch.is_grad_enabled():
-                self.nfe.backward += 4 * cfg.steps
-            return fused.solve_leg(self.field.net, points, a, d, scale.reshape(-1), grid)
+        fixed = grid if grid is not None else torch.linspace(t0, t1, cfg.steps + 1, dtype=dtype, device=dev)
+        if not cfg.adaptive and fused.supports(cfg, points, torch.is_grad_enabled()):
+            return self._solve_fused(points, a, d, scale.reshape(-1), fixed, every=grid is not None)
         func = _LegFunc(self.field, a, d, scale.unsqueeze(-1), min(t0, t1), max(t0, t1), self.nfe)
         if cfg.adaptive:
-            t = torch.tensor([t0, t1], dtype=dtype, device=dev)
+            t = grid if grid is not None else torch.tensor([t0, t1], dtype=dtype, device=dev)
             # step_t = [t1]: the last step ends exactly at t1 instead of overshooting and interpolating.
             options = {"step_t": torch.tensor([t1], dtype=dtype, device=dev)}
             kw = dict(rtol=cfg.rtol, atol=cfg.atol, method=cfg.solver, options=options)
         else:
-            t = torch.linspace(t0, t1, cfg.steps + 1, dtype=dtype, device=dev)  # the grid itself
+            t = fixed  # the grid itself
             kw = dict(method=cfg.solver)
         if cfg.adjoint and torch.is_grad_enabled():
             # The latent context (a, d, scale) is handed over as adjoint parameters, and the parameters
@@ -145,14 +147,33 @@ class Deformer(nn.Module):
             ys = odeint_adjoint(func, points, t, adjoint_params=tuple(params), **kw)
         else:
             ys = odeint(func, points, t, **kw)
-        return ys[-1]
+        return ys if grid is not None else ys[-1]
+
+    def _solve_fused(self, points: Tensor, a: Tensor, d: Tensor, scale: Tensor, grid: Tensor, every: bool) -> Tensor:
+        """The fused CPU engine (fused.py): the whole grid in one call, or one call per interval when every
+        grid time's state is wanted (the same arithmetic: a fixed-step solver steps interval by interval)."""
+        grad = torch.is_grad_enabled()
+        if not every:
+            self.nfe.forward += 4 * (len(grid) - 1)
+            self.nfe.backward += 4 * (len(grid) - 1) if grad else 0
+            return fused.solve_leg(self.field.net, points, a, d, scale, grid)
+        states = [points]
+        for k in range(len(grid) - 1):
+            self.nfe.forward += 4
+            self.nfe.backward += 4 if grad else 0
+            states.append(fused.solve_leg(self.field.net, states[-1], a, d, scale, grid[k : k + 2]))
+        return torch.stack(states)
 
     def _hub_scale(self, z: Tensor) -> Tensor:
-        norm = torch.linalg.vector_norm(z, dim=-1, keepdim=True)
         if self.sign is None:
-            return norm
-        # Direct mode's to-hub leg is the direct path from z to 0: s(-z/|z|) |z|.
-        return self.sign(-z / norm.clamp_min(torch.finfo(z.dtype).tiny)) * norm
+            return torch.linalg.vector_norm(z, dim=-1, keepdim=True)
+        # Direct mode's to-hub leg is the direct path from z to 0.
+        return self._direct_scale(-z)
+
+    def _direct_scale(self, dz: Tensor) -> Tensor:
+        """s(u) |dz| with u = dz / |dz|: the velocity scale of a direct solve along dz (B, c) -> (B, 1)."""
+        norm = torch.linalg.vector_norm(dz, dim=-1, keepdim=True)
+        return self.sign(dz / norm.clamp_min(torch.finfo(dz.dtype).tiny)) * norm
 
     def to_hub(self, points: Tensor, z: Tensor, t_end: float = 1.0) -> Tensor:
         """Phi_i0: deform shape rows to the hub (latent 0). points (B, N, 3), z (B, c) -> (B, N, 3).
@@ -178,12 +199,20 @@ class Deformer(nn.Module):
             out = self.from_hub(self.to_hub(points, z_src), z_dst)
         else:
             dz = z_dst - z_src
-            norm = torch.linalg.vector_norm(dz, dim=-1, keepdim=True)
-            u = dz / norm.clamp_min(torch.finfo(dz.dtype).tiny)
-            out = self._solve(points, z_src, dz, self.sign(u) * norm, 0.0, 1.0)
+            out = self._solve(points, z_src, dz, self._direct_scale(dz), 0.0, 1.0)
         if bool(same.any()):
             out = torch.where(same[:, None, None], points, out)
         return out
+
+    def trajectory(self, points: Tensor, z_src: Tensor, z_dst: Tensor, grid: Tensor) -> Tensor:
+        """Direct mode: the states of the solve from z_src to z_dst at every time of `grid` (0 .. 1, one
+        solver step per interval for fixed-step solvers): (B, N, 3) -> (G, B, N, 3). By consistency the state
+        at time a is the deformation to the latent z_src + a (z_dst - z_src)."""
+        self._check(points, z_src, z_dst)
+        if self.sign is None:
+            raise ValueError("trajectory needs pair_mode='direct' (a hub pair is two solves with a kink between)")
+        dz = z_dst - z_src
+        return self._solve(points, z_src, dz, self._direct_scale(dz), float(grid[0]), float(grid[-1]), grid)
 
     def velocity(self, points: Tensor, z: Tensor) -> Tensor:
         """h(x, z) itself (no leg scaling): (B, N, 3), (B, c) -> (B, N, 3)."""

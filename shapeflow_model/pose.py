@@ -27,7 +27,6 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 from torch import Tensor
-from torchdiffeq import odeint
 
 from .config import SMOOTH_ACTIVATIONS, ConfigError, FlowConfig
 from .deformer import Deformer, resolve_device
@@ -169,23 +168,6 @@ def check_frames(frames: np.ndarray, faces: np.ndarray, name: str = "key frames"
     return v, f
 
 
-def _trajectory(model: Deformer, x: Tensor, z_src: Tensor, z_dst: Tensor, grid: Tensor) -> Tensor:
-    """States of the direct solve from z_src to z_dst at every time of `grid`: (G, B, N, 3).
-
-    The same ODE as `Deformer.pair` in direct mode (dx/dt = h(x, z_src + t dz) s(u) |dz|), kept at every
-    grid time: by consistency the state at time a is the deformation to latent z_src + a dz.
-    """
-    dz = z_dst - z_src
-    norm = torch.linalg.vector_norm(dz, dim=-1, keepdim=True)
-    scale = (model.sign(dz / norm.clamp_min(torch.finfo(dz.dtype).tiny)) * norm).unsqueeze(-1)
-    a, d = model.field.context(z_src, dz)
-
-    def rhs(t: Tensor, state: Tensor) -> Tensor:
-        return model.field(state, a + t * d) * scale
-
-    return odeint(rhs, x, grid, method="rk4")
-
-
 def _grid(n_frames: int, steps_per_frame: int, device, dtype) -> tuple[Tensor, Tensor]:
     """Time grid with `steps_per_frame` RK4 steps between frames, and the grid index of each frame."""
     n = (n_frames - 1) * steps_per_frame
@@ -266,7 +248,7 @@ def train_pose_flow(
             e = edges[eid].to(dev)
             parts += [src[:, e[:, 0]], src[:, e[:, 1]]]
         state = torch.cat(parts, dim=1)
-        traj = _trajectory(model, state, z_src, z_dst, grid)[frame_idx.to(dev)]  # (F, 2S, N, 3)
+        traj = model.trajectory(state, z_src, z_dst, grid)[frame_idx.to(dev)]  # (F, 2S, N, 3)
         k = len(vid)
         forward = traj[:, :n_seg, :k]
         backward = traj.flip(0)[:, n_seg:, :k]  # the backward solve reaches z_a at time 1 - a
@@ -330,7 +312,7 @@ def interpolate(
     grid, idx = _grid(frames_per_segment, steps_per_frame, x.device, x.dtype)
     idx = idx.to(x.device)
     traj = torch.cat(
-        [_trajectory(model, src[:, lo : lo + chunk], z_src, z_dst, grid)[idx] for lo in range(0, src.shape[1], chunk)],
+        [model.trajectory(src[:, lo : lo + chunk], z_src, z_dst, grid)[idx] for lo in range(0, src.shape[1], chunk)],
         dim=2,
     )  # (E, 2S, V, 3)
     fw, bw = traj[:, :n_seg], traj.flip(0)[:, n_seg:]

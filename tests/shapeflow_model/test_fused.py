@@ -1,0 +1,171 @@
+"""The fused CPU engine (shapeflow_model/fused.py + _fused/fused_flow.c) against the torch path it replaces."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from shapeflow_model import Deformer, FlowConfig, chamfer, fused
+from shapeflow_model.losses import nearest_indices
+
+pytestmark = pytest.mark.skipif(fused.library() is None, reason="no C compiler: the fused engine is not built")
+
+
+def _grads(model: Deformer, x: torch.Tensor, zs: torch.Tensor, zd: torch.Tensor, weights: torch.Tensor):
+    x = x.clone().requires_grad_(True)
+    zs = zs.clone().requires_grad_(True)
+    zd = zd.clone().requires_grad_(True)
+    out = model.pair(x, zs, zd)
+    params = [p for p in model.parameters()]
+    grads = torch.autograd.grad((out * weights).sum(), [x, zs, zd, *params])
+    return out.detach(), grads
+
+
+def _compare(cfg: FlowConfig, b: int = 5, n: int = 37, seed: int = 0) -> None:
+    torch.manual_seed(seed)
+    model = Deformer(cfg, generator=torch.Generator().manual_seed(seed))
+    x = torch.rand(b, n, 3) - 0.5
+    zs, zd = torch.randn(b, cfg.latent_size) * 0.4, torch.randn(b, cfg.latent_size) * 0.4
+    w = torch.randn(b, n, 3)
+    assert fused.supports(cfg, x, grad=True)
+    out_f, g_f = _grads(model, x, zs, zd, w)
+    with fused.disabled():
+        assert not fused.supports(cfg, x, grad=True)
+        out_t, g_t = _grads(model, x, zs, zd, w)
+    assert (out_f - out_t).abs().max() < 2e-6
+    for gf, gt in zip(g_f, g_t, strict=True):
+        assert (gf - gt).abs().max() <= 2e-5 * max(1.0, float(gt.abs().max()))
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {},  # the light preset: 3 x 64 ELU, latent fed to the first layer only
+        {"skip_input": True},  # x and z fed to every hidden layer (IM-NET)
+        {"widths": (32, 16), "activation": "relu", "latent_size": 8},  # widths below one 64-float block
+        {"widths": (96, 48), "activation": "leakyrelu", "steps": 3},
+        {"pair_mode": "direct"},  # one solve with the sign network's scale
+    ],
+)
+def test_fused_leg_matches_torchdiffeq_rk4_values_and_gradients(overrides):
+    # 37 points: two full tiles of 16 and a padded one, whose padding must contribute nothing.
+    _compare(FlowConfig.preset("light", **overrides))
+
+
+def test_constant_field_moves_every_point_by_scale_times_velocity():
+    # w_o = 0: h(x, z) = b_o everywhere, so RK4 is exact: Phi_i0(x) = x + |z| b_o.
+    model = Deformer(FlowConfig.preset("light"))
+    with torch.no_grad():
+        model.field.net.w_o.zero_()
+        model.field.net.b_o.copy_(torch.tensor([0.5, -0.25, 1.0]))
+    x = torch.rand(3, 20, 3)
+    z = torch.randn(3, 32)
+    out = model.to_hub(x, z)
+    expected = x + z.norm(dim=-1)[:, None, None] * torch.tensor([0.5, -0.25, 1.0])
+    assert (out - expected).abs().max() < 1e-6
+    back = model.from_hub(out, z)
+    assert (back - x).abs().max() < 1e-6
+
+
+def test_results_do_not_depend_on_the_thread_split():
+    model = Deformer(FlowConfig.preset("light"))
+    x = torch.rand(8, 100, 3)
+    z = torch.randn(8, 32)
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = model.to_hub(x, z)
+        torch.set_num_threads(2)
+        two = model.to_hub(x, z)
+    finally:
+        torch.set_num_threads(old)
+    assert torch.equal(one, two)  # every point's trajectory is computed alone: bitwise the same
+
+
+def test_unsupported_configurations_use_the_torch_path():
+    x = torch.zeros(1, 4, 3)
+    light = FlowConfig.preset("light")
+    for cfg in (
+        light.replace(divergence_free=True),
+        light.replace(symmetry_plane="yz"),
+        light.replace(solver="dopri5"),
+        light.replace(activation="softplus"),
+        light.replace(widths=(64, 40)),
+    ):
+        assert not fused.supports(cfg, x, grad=True)
+    assert not fused.supports(light.replace(adjoint=True), x, grad=True)
+    assert fused.supports(light.replace(adjoint=True), x, grad=False)  # no gradients: nothing to adjoin
+    assert not fused.supports(light, x.double(), grad=True)
+
+
+def _brute_nearest(a: torch.Tensor, b: torch.Tensor):
+    d = ((a[:, :, None, :].double() - b[:, None, :, :].double()) ** 2).sum(-1)
+    return d.argmin(2), d.argmin(1)
+
+
+@pytest.mark.parametrize("shape", [(4, 512, 512), (3, 37, 101), (1, 1, 5), (2, 300, 17)])
+def test_nearest_indices_match_brute_force(shape):
+    b, n, m = shape
+    g = torch.Generator().manual_seed(n + m)
+    a, c = torch.rand(b, n, 3, generator=g), torch.rand(b, m, 3, generator=g)
+    ia, ic = nearest_indices(a, c)
+    ra, rc = _brute_nearest(a, c)
+
+    def dist(p, q, idx):
+        return ((p - torch.gather(q, 1, idx[..., None].expand(-1, -1, 3))) ** 2).sum(-1)
+
+    # The same nearest distance everywhere (indices may differ only between points at equal distance).
+    assert torch.allclose(dist(a, c, ia), dist(a, c, ra), atol=1e-6)
+    assert torch.allclose(dist(c, a, ic), dist(c, a, rc), atol=1e-6)
+
+
+def test_nearest_ties_go_to_the_first_index_like_argmin():
+    a = torch.zeros(1, 1, 3)
+    b = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0], [-1.0, 0, 0]]])  # all at distance 1
+    ia, ib = nearest_indices(a, b)
+    assert ia.tolist() == [[0]] and ib.tolist() == [[0, 0, 0]]
+
+
+def test_chamfer_is_the_same_on_both_paths():
+    g = torch.Generator().manual_seed(3)
+    a, b = torch.rand(6, 200, 3, generator=g), torch.rand(6, 150, 3, generator=g)
+    fast = chamfer(a, b, "l1")
+    with fused.disabled():
+        slow = chamfer(a, b, "l1")
+    assert torch.allclose(fast, slow, atol=1e-6)
+
+
+def test_without_a_compiler_the_engine_falls_back_with_a_warning(tmp_path):
+    code = (
+        "import warnings, torch\n"
+        "from shapeflow_model import Deformer, FlowConfig, fused\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always')\n"
+        "    ok = fused.supports(FlowConfig.preset('light'), torch.zeros(1, 1, 3), True)\n"
+        "print(ok, any('torch path' in str(x.message) for x in w))\n"
+        "m = Deformer(FlowConfig.preset('light'))\n"
+        "print(tuple(m.to_hub(torch.zeros(1, 5, 3), torch.ones(1, 32)).shape))\n"
+    )
+    env = {**os.environ, "CC": "/nonexistent/cc", "PATH": "/nonexistent", "SHAPEFLOW_CACHE_DIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:2] == ["False True", "(1, 5, 3)"]
+
+
+def test_trajectory_states_match_on_both_paths_and_end_where_pair_does():
+    cfg = FlowConfig.preset("light", pair_mode="direct", latent_size=1, widths=(32, 16))
+    model = Deformer(cfg, generator=torch.Generator().manual_seed(2))
+    x = torch.rand(2, 30, 3)
+    zs, zd = torch.tensor([[-1.0], [0.5]]), torch.tensor([[0.5], [-1.0]])
+    grid = torch.linspace(0.0, 1.0, cfg.steps + 1)
+    fast = model.trajectory(x, zs, zd, grid)
+    with fused.disabled():
+        slow = model.trajectory(x, zs, zd, grid)
+    assert fast.shape == (cfg.steps + 1, 2, 30, 3)
+    assert torch.equal(fast[0], x)
+    assert (fast - slow).abs().max() < 2e-6
+    assert (fast[-1] - model.pair(x, zs, zd)).abs().max() < 1e-6
