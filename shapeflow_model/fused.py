@@ -63,14 +63,26 @@ def _compiler() -> str | None:
     return shutil.which(cc) or shutil.which("gcc") or shutil.which("clang")
 
 
-def _build(cc: str) -> Path:
+def _cpu_signature() -> str:
+    """What -march=native compiles for: the CPU model and feature flags (a cache shared by machines with
+    different CPUs must not hand one of them code it cannot run)."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor()
+    keep = [ln for ln in lines if ln.split(":")[0].strip() in ("model name", "flags", "Features", "CPU part")]
+    return "\n".join(sorted(set(keep)))
+
+
+def _build(cc: str, rebuild: bool = False) -> Path:
     """Compile the engine into the cache (atomic rename, so concurrent processes never load half a file)."""
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
     arch = ["-march=native"] if platform.machine() in ("x86_64", "AMD64", "i686") else ["-mcpu=native"]
     src = SOURCE.read_bytes()
-    key = hashlib.sha256(src + repr((_FLAGS, arch, version, platform.machine())).encode()).hexdigest()[:16]
+    ident = repr((_FLAGS, arch, version, platform.machine(), _cpu_signature()))
+    key = hashlib.sha256(src + ident.encode()).hexdigest()[:16]
     out = cache_dir() / f"fused_flow-{key}.so"
-    if out.is_file():
+    if out.is_file() and not rebuild:
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=out.parent)
@@ -100,7 +112,10 @@ def library() -> ctypes.CDLL | None:
                 cc = _compiler()
                 if cc is None:
                     raise RuntimeError("no C compiler found (set $CC)")
-                lib = ctypes.CDLL(str(_build(cc)))
+                try:
+                    lib = ctypes.CDLL(str(_build(cc)))
+                except OSError:  # a damaged file in the cache: build it again, once
+                    lib = ctypes.CDLL(str(_build(cc, rebuild=True)))
                 p, i = ctypes.c_void_p, ctypes.c_int
                 lib.leg_forward.argtypes = [p, p, i, i, p, p, p, p, p, p, i, i, i]
                 lib.leg_backward.argtypes = [p, p, i, i, p, p, p, p, p, p, p, i, p, p, p, p, i, i]

@@ -169,3 +169,15 @@ def test_trajectory_states_match_on_both_paths_and_end_where_pair_does():
     assert torch.equal(fast[0], x)
     assert (fast - slow).abs().max() < 2e-6
     assert (fast[-1] - model.pair(x, zs, zd)).abs().max() < 1e-6
+
+
+def test_a_damaged_cached_engine_is_rebuilt(tmp_path):
+    env = {**os.environ, "SHAPEFLOW_CACHE_DIR": str(tmp_path)}
+    code = "from shapeflow_model import fused; print(fused.library() is not None)"
+    first = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert first.stdout.strip() == "True", first.stderr
+    (built,) = tmp_path.glob("fused_flow-*.so")
+    built.write_bytes(b"not a shared library")
+    again = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert again.stdout.strip() == "True" and "torch path" not in again.stderr
+    assert built.read_bytes()[:4] == b"\x7fELF"
