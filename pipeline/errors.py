@@ -21,7 +21,7 @@ __all__ = [
 ]
 
 
-class CatalogError(ShapeFlowError):
+class CatalogError(ConfigError):
     """A malformed data_catalog.yaml, or an entry that points at something missing or unsafe."""
 
 

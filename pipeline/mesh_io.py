@@ -1,9 +1,9 @@
-"""Reading meshes and their part labels from files, with a clear error for every bad file.
+"""A catalog's mesh files and their part labels, with a clear error for every bad file.
 
 ``load_mesh_file`` returns a ``RawShape`` (vertices, triangles, optional per-face labels) or raises
-``InvalidMeshError(path, reason)``. OBJ files are read by a small parser of our own, which keeps
-the file's vertex and face order (per-vertex and per-face label files refer to it) and knows
-which polygon every triangle came from; the other formats go through trimesh with processing off.
+``InvalidMeshError(path, reason)``. The file itself is read by ``pipeline.readers`` (the reader registry);
+this module checks what a pipeline shape needs (finite, indices in range, a face budget) and reads the
+labels beside it (per-face ``.seg`` or per-vertex ``.json``), which refer to the file's own order.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InvalidMeshError
+from pipeline.readers import DEFAULT_MAX_BYTES, MESH_SUFFIXES, read_mesh
 
 __all__ = [
     "RawShape",
@@ -26,11 +27,8 @@ __all__ = [
     "read_face_labels",
 ]
 
-MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
 LABEL_SUFFIXES = (".seg", ".json")
 DEFAULT_MAX_FACES = 5_000_000
-# Files larger than this are refused before reading (a 5M-face OBJ is ~250 MB).
-DEFAULT_MAX_BYTES = 2_000_000_000
 
 
 @dataclass
@@ -52,95 +50,6 @@ def find_label_file(mesh_path: Path) -> Path | None:
         if candidate.is_file():
             return candidate
     return None
-
-
-# --------------------------------------------------------------------------------------------
-# OBJ
-# --------------------------------------------------------------------------------------------
-
-
-def _read_obj(path: Path, text: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Vertices, fan-triangulated faces and the polygon index of every triangle."""
-    verts: list[list[float]] = []
-    tris: list[tuple[int, int, int]] = []
-    poly_of_tri: list[int] = []
-    n_poly = 0
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        parts = line.split()
-        if not parts:
-            continue
-        tag = parts[0]
-        if tag == "v":
-            if len(parts) < 4:
-                raise InvalidMeshError(str(path), f"line {lineno}: vertex with fewer than 3 coordinates")
-            try:
-                verts.append([float(parts[1]), float(parts[2]), float(parts[3])])
-            except ValueError:
-                raise InvalidMeshError(
-                    str(path), f"line {lineno}: vertex coordinates are not numbers"
-                ) from None
-        elif tag == "f":
-            try:
-                idx = [int(tok.split("/", 1)[0]) for tok in parts[1:]]
-            except ValueError:
-                raise InvalidMeshError(str(path), f"line {lineno}: face indices are not integers") from None
-            nv = len(verts)
-            resolved = []
-            for i in idx:
-                # OBJ indices are 1-based; negative ones count back from the last vertex read.
-                j = i - 1 if i > 0 else nv + i
-                if i == 0 or j < 0:
-                    raise InvalidMeshError(str(path), f"line {lineno}: face index {i} out of range")
-                resolved.append(j)
-            if len(resolved) < 3:
-                continue
-            for k in range(1, len(resolved) - 1):
-                tris.append((resolved[0], resolved[k], resolved[k + 1]))
-                poly_of_tri.append(n_poly)
-            n_poly += 1
-    v = np.asarray(verts, dtype=np.float64).reshape(-1, 3)
-    f = np.asarray(tris, dtype=np.int64).reshape(-1, 3)
-    return v, f, np.asarray(poly_of_tri, dtype=np.int64)
-
-
-# --------------------------------------------------------------------------------------------
-# Other formats through trimesh
-# --------------------------------------------------------------------------------------------
-
-
-def _read_with_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
-
-    src = str(path)
-    try:
-        loaded = trimesh.load(src, file_type=path.suffix.lower().lstrip("."), process=False)
-    except Exception as exc:  # trimesh raises anything from ValueError to struct.error on bad bytes
-        raise InvalidMeshError(
-            src, f"cannot be read as {path.suffix.lower()}: {type(exc).__name__}: {exc}"
-        ) from exc
-    if isinstance(loaded, trimesh.Trimesh):
-        return np.asarray(loaded.vertices, dtype=np.float64), np.asarray(loaded.faces, dtype=np.int64)
-    if isinstance(loaded, trimesh.Scene):
-        vs, fs, offset, other = [], [], 0, []
-        # Walk the scene graph so that instanced geometry appears once per instance, in place.
-        for node in loaded.graph.nodes_geometry:
-            transform, geom_name = loaded.graph[node]
-            geom = loaded.geometry.get(geom_name)
-            if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
-                other.append(type(geom).__name__)
-                continue
-            v = np.asarray(geom.vertices, dtype=np.float64)
-            v = v @ transform[:3, :3].T + transform[:3, 3]
-            vs.append(v)
-            fs.append(np.asarray(geom.faces, dtype=np.int64) + offset)
-            offset += len(v)
-        if not vs:
-            what = f" (only {', '.join(sorted(set(other)))})" if other else ""
-            raise InvalidMeshError(src, f"contains no triangle mesh{what}")
-        return np.concatenate(vs), np.concatenate(fs)
-    if isinstance(loaded, trimesh.PointCloud):
-        raise InvalidMeshError(src, f"is a point cloud ({len(loaded.vertices)} points, no faces), not a mesh")
-    raise InvalidMeshError(src, f"is not a triangle mesh (read as {type(loaded).__name__})")
 
 
 # --------------------------------------------------------------------------------------------
@@ -265,33 +174,8 @@ def load_mesh_file(
     """
     path = Path(path)
     src = str(path)
-    suffix = path.suffix.lower()
-    if suffix not in MESH_SUFFIXES:
-        raise InvalidMeshError(src, f"unknown mesh format {suffix!r}; supported: {', '.join(MESH_SUFFIXES)}")
-    try:
-        size = path.stat().st_size
-    except OSError as exc:
-        raise InvalidMeshError(src, f"cannot be read: {exc}") from exc
-    if size == 0:
-        raise InvalidMeshError(src, "file is empty")
-    if size > max_bytes:
-        raise InvalidMeshError(src, f"file is too large ({size} bytes > limit {max_bytes})")
-
-    polygon_of_face = None
-    if suffix == ".obj":
-        try:
-            text = path.read_bytes().decode("utf-8", errors="replace")
-        except OSError as exc:
-            raise InvalidMeshError(src, f"cannot be read: {exc}") from exc
-        vertices, faces, polygon_of_face = _read_obj(path, text)
-        if len(faces) == 0:
-            what = f"{len(vertices)} vertices and no faces" if len(vertices) else "no vertices and no faces"
-            raise InvalidMeshError(src, f"contains no triangles ({what}): not an OBJ mesh")
-    else:
-        vertices, faces = _read_with_trimesh(path)
-
-    if len(faces) == 0:
-        raise InvalidMeshError(src, "contains no triangles")
+    geom = read_mesh(path, max_bytes=max_bytes)
+    vertices, faces, polygon_of_face = geom.vertices, geom.faces, geom.polygon_of_face
     if len(faces) > max_faces:
         raise InvalidMeshError(src, f"mesh is too large ({len(faces)} faces > limit {max_faces})")
     bad = ~np.isfinite(vertices).all(axis=1)
@@ -306,7 +190,7 @@ def load_mesh_file(
     face_labels = None
     if label_path is not None:
         face_labels = read_face_labels(label_path, faces, len(vertices), label_names, polygon_of_face)
-    metadata = {"format": suffix.lstrip("."), "file_bytes": int(size)}
+    metadata = {"format": path.suffix.lower().lstrip("."), "file_bytes": int(path.stat().st_size)}
     if label_path is not None:
         metadata["label_file"] = str(label_path)
     return RawShape(source=src, vertices=vertices, faces=faces, face_labels=face_labels, metadata=metadata)

@@ -23,6 +23,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import InvalidMeshError
+from pipeline.readers import read_mesh
 
 # Bones, parents first: (bone, joint at its head that a pose rotates, parent bone).
 _BONES = (
@@ -342,21 +343,11 @@ def built_in_pose_pair(n_faces_target: int = 4000) -> tuple[np.ndarray, np.ndarr
 
 
 def _load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    path = Path(path)
-    if not path.is_file():
-        raise InvalidMeshError(str(path), "file not found")
-    try:
-        # process=False keeps the file's vertex order (merging or reordering would break correspondence).
-        mesh = trimesh.load(path, force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many types for bad files; re-raise as one, file named
-        raise InvalidMeshError(str(path), f"cannot read mesh: {exc}") from exc
-    v = np.asarray(getattr(mesh, "vertices", np.empty((0, 3))), dtype=np.float64)
-    f = np.asarray(getattr(mesh, "faces", np.empty((0, 3))), dtype=np.int64)
-    if len(v) == 0 or len(f) == 0:
-        raise InvalidMeshError(str(path), "mesh is empty (no vertices or faces)")
-    if not np.isfinite(v).all():
+    # The readers keep the file's vertex order (merging or reordering would break correspondence).
+    geom = read_mesh(path)
+    if not np.isfinite(geom.vertices).all():
         raise InvalidMeshError(str(path), "mesh has non-finite vertex coordinates")
-    return v, f
+    return geom.vertices, geom.faces
 
 
 def load_pose_sequence(paths: list[str | Path]) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,7 @@ import trimesh
 
 from pipeline import assets as A
 from pipeline.errors import InvalidMeshError
-from pipeline.metrics import sample_surface
+from pipeline.geometry import sample_surface
 
 
 @pytest.fixture
@@ -69,12 +69,7 @@ def test_ply_round_trip_exact(tmp_path, sphere):
     dist = np.random.default_rng(1).random(len(v))
     path = A.write_asset_ply(
         tmp_path / "a.ply",
-        v,
-        f,
-        canonical,
-        labels,
-        index,
-        dist,
+        A.AnnotatedMesh(v, f, canonical, labels, index, dist),
         comments=["template chair_1", "target\nchair_2"],
     )
     back = A.read_asset_ply(path)
@@ -102,7 +97,7 @@ def test_ply_round_trip_exact(tmp_path, sphere):
         "target_distance",
     ]
     # Without distances the property is absent; nothing is left behind but the file.
-    A.write_asset_ply(tmp_path / "b.ply", v, f, canonical, labels, index)
+    A.write_asset_ply(tmp_path / "b.ply", A.AnnotatedMesh(v, f, canonical, labels, index))
     assert "target_distance" not in A.read_asset_ply(tmp_path / "b.ply")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.ply", "b.ply"]
 
@@ -110,7 +105,7 @@ def test_ply_round_trip_exact(tmp_path, sphere):
 def test_ply_opens_in_a_standard_reader(tmp_path, sphere):
     v, f = sphere
     canonical, labels, index = _annotations(len(v))
-    path = A.write_asset_ply(tmp_path / "a.ply", v, f, canonical, labels, index)
+    path = A.write_asset_ply(tmp_path / "a.ply", A.AnnotatedMesh(v, f, canonical, labels, index))
     m = trimesh.load(path, process=False)
     assert m.vertices.shape == v.shape and m.faces.shape == f.shape
     np.testing.assert_allclose(m.vertices, v, atol=1e-7)
@@ -126,11 +121,11 @@ def test_ply_errors_name_the_file(tmp_path, sphere):
     with pytest.raises(InvalidMeshError, match="bad.ply"):
         A.read_asset_ply(bad)
     with pytest.raises(InvalidMeshError, match="x.ply: labels"):
-        A.write_asset_ply(tmp_path / "x.ply", v, f, canonical, labels[:-1], index)
+        A.write_asset_ply(tmp_path / "x.ply", A.AnnotatedMesh(v, f, canonical, labels[:-1], index))
     with pytest.raises(InvalidMeshError, match="out of range"):
-        A.write_asset_ply(tmp_path / "x.ply", v, f + len(v), canonical, labels, index)
+        A.write_asset_ply(tmp_path / "x.ply", A.AnnotatedMesh(v, f + len(v), canonical, labels, index))
     truncated = tmp_path / "t.ply"
-    A.write_asset_ply(truncated, v, f, canonical, labels, index)
+    A.write_asset_ply(truncated, A.AnnotatedMesh(v, f, canonical, labels, index))
     truncated.write_bytes(truncated.read_bytes()[:-10])
     with pytest.raises(InvalidMeshError, match="truncated"):
         A.read_asset_ply(truncated)
@@ -145,11 +140,7 @@ def test_glb_round_trip_through_trimesh(tmp_path, sphere):
     canonical, labels, index = _annotations(len(v))
     path = A.write_asset_glb(
         tmp_path / "a.glb",
-        v,
-        f,
-        canonical,
-        labels,
-        index,
+        A.AnnotatedMesh(v, f, canonical, labels, index),
         metadata={"template": "chair_1", "target": "chair_2"},
     )
     back = A.read_asset_glb(path)
@@ -166,7 +157,7 @@ def test_glb_container_is_well_formed(tmp_path, sphere):
     v, f = sphere
     canonical, labels, index = _annotations(len(v))
     raw = A.write_asset_glb(
-        tmp_path / "a.glb", v, f, canonical, labels, index, metadata={"template": "t"}
+        tmp_path / "a.glb", A.AnnotatedMesh(v, f, canonical, labels, index), metadata={"template": "t"}
     ).read_bytes()
     magic, version, length = struct.unpack_from("<4sII", raw, 0)
     assert (magic, version, length) == (b"glTF", 2, len(raw))
@@ -192,7 +183,7 @@ def test_glb_refuses_indices_float32_cannot_hold(tmp_path, sphere):
     canonical, labels, index = _annotations(len(v))
     index[3] = 1 << 24
     with pytest.raises(InvalidMeshError, match="2\\^24"):
-        A.write_asset_glb(tmp_path / "a.glb", v, f, canonical, labels, index)
+        A.write_asset_glb(tmp_path / "a.glb", A.AnnotatedMesh(v, f, canonical, labels, index))
     assert not list(tmp_path.iterdir())
 
 
@@ -322,7 +313,7 @@ def test_split_vertices_are_welded_for_adjacency(sphere):
 
 def test_unmoved_closed_mesh_is_perfect(sphere):
     v, f = sphere
-    target, _ = sample_surface(v, f, 3000, seed=7)
+    target = sample_surface(v, f, 3000, 7).points
     q = A.asset_quality(v, f, v, target, n_samples=3000, seed=7, check_rest=True)
     assert q["chamfer_l1"] == 0.0  # the same samples as the target's
     assert q["volume_ratio"] == 1.0
@@ -334,7 +325,8 @@ def test_unmoved_closed_mesh_is_perfect(sphere):
 
 def test_normal_consistency_when_target_normals_given(sphere):
     v, f = sphere
-    target, normals = sample_surface(v, f, 4000, seed=1)
+    s = sample_surface(v, f, 4000, 1)
+    target, normals = s.points, s.normals
     q = A.asset_quality(v, f, v, target, normals, n_samples=4000, seed=1)
     assert q["normal_consistency"] == pytest.approx(1.0)
 

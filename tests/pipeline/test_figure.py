@@ -9,7 +9,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import InvalidMeshError
-from pipeline.metrics import sample_surface, winding_number
+from pipeline.geometry import sample_surface, winding_number
 from pipeline.shapes.figure import (
     JOINTS,
     POSE_A,
@@ -113,7 +113,8 @@ def test_posed_limbs_do_not_pass_through_the_body(pair, which):
     # put many of them inside.
     va, vb, f = pair
     v = va if which == "a" else vb
-    p, n = sample_surface(v, f, 10_000, seed=0)
+    s = sample_surface(v, f, 10_000, 0)
+    p, n = s.points, s.normals
     assert (winding_number(v, f, p + 0.003 * n) > 0.5).mean() < 0.002
     assert (winding_number(v, f, p - 0.003 * n) < 0.5).mean() < 0.002
 

@@ -159,7 +159,7 @@ def test_hostile_files_raise_invalid_mesh_error_naming_the_file(tmp_path, name):
 
 
 def test_missing_file_and_face_limit(tmp_path):
-    with pytest.raises(InvalidMeshError, match="cannot be read") as info:
+    with pytest.raises(InvalidMeshError, match="file not found") as info:
         load_mesh_file(tmp_path / "absent.obj")
     assert "absent.obj" in info.value.source
     with pytest.raises(InvalidMeshError, match="too large"):

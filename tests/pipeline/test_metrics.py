@@ -9,21 +9,26 @@ import pytest
 import trimesh
 
 from pipeline.errors import InvalidMeshError
+from pipeline.geometry import inside_mesh, winding_number
+from pipeline.geometry import sample_surface as _sample
 from pipeline.metrics import (
     PAPER_TABLE1,
     MeshScores,
     chamfer_l1,
     evaluate_mesh,
-    inside_mesh,
     markdown_table,
     normal_consistency,
     point_metrics,
-    sample_surface,
     summarise,
     volumetric_iou,
-    winding_number,
     worst_chamfer_l1,
 )
+
+
+def sample_surface(vertices, faces, n, seed=0, source="mesh"):
+    """(points, normals) of the one surface sampler (pipeline.geometry)."""
+    s = _sample(vertices, faces, n, seed, source=source)
+    return s.points, s.normals
 from shapeflow_model import enclosed_volume
 
 
@@ -198,11 +203,11 @@ def test_inside_torus_matches_analytic_answer():
     assert inside[np.hypot(pts[:, 0], pts[:, 1]) < big - small].sum() == 0  # the hole is outside
 
 
-def test_fast_winding_number_agrees_with_brute_force():
+def test_fast_winding_number_agrees_with_the_exact_sum():
     m = trimesh.creation.torus(0.3, 0.1, major_sections=48, minor_sections=24)
     pts = np.random.default_rng(2).uniform(-0.45, 0.45, (1500, 3))
-    fast = winding_number(m.vertices, m.faces, pts, leaf_size=8, point_chunk=500)
-    exact = winding_number(m.vertices, m.faces, pts, beta=np.inf)
+    fast = winding_number(m.vertices, m.faces, pts, exact=False)
+    exact = winding_number(m.vertices, m.faces, pts, exact=True)
     np.testing.assert_allclose(exact, np.round(exact), atol=1e-9)  # a closed mesh: integers
     assert np.abs(fast - exact).max() < 0.05
     np.testing.assert_array_equal(fast > 0.5, exact > 0.5)
@@ -218,20 +223,18 @@ def test_winding_number_orientation_and_holes(sphere):
     np.testing.assert_array_equal(holed, [True, True, False])
 
 
-def test_inside_test_agrees_with_libigl_on_the_figure():
-    # Preprocessing labels ground-truth occupancy with libigl's fast winding number; evaluation labels
-    # predictions with ours. They must agree away from the surface (and here they agree everywhere).
-    igl = pytest.importorskip("igl")
+def test_inside_test_on_the_figure_is_exact_away_from_the_surface():
+    # Evaluation labels predictions with the same inside test preprocessing labels ground truth with.
     from pipeline.shapes.figure import built_in_pose_pair
 
     _, vb, f = built_in_pose_pair()
     rng = np.random.default_rng(4)
     surf, _ = sample_surface(vb, f, 5000, seed=0)
     pts = np.concatenate([rng.uniform(-0.55, 0.55, (15_000, 3)), surf + rng.normal(0, 0.01, surf.shape)])
-    ours = winding_number(vb, f, pts)
-    theirs = igl.fast_winding_number(vb, f.astype(np.int64), pts)
-    assert np.abs(ours - theirs).max() < 0.06
-    np.testing.assert_array_equal(ours > 0.5, theirs > 0.5)
+    fast = winding_number(vb, f, pts, exact=False)
+    exact = winding_number(vb, f, pts, exact=True)
+    assert np.abs(fast - exact).max() < 0.06
+    np.testing.assert_array_equal(fast > 0.5, exact > 0.5)
 
 
 def test_nested_spheres_have_analytic_iou():

@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 import trimesh
 
+from pipeline.assets import canonical_colors
 from pipeline.errors import ShapeFlowError
 from pipeline.report import (
     ReportData,
     ReportLimits,
-    coords_to_rgb,
     pca_2d,
     render_colored_points_png,
     render_report_html,
@@ -37,8 +37,16 @@ CHROMIUM = Path(os.environ.get("SHAPEFLOW_CHROMIUM", "/usr/bin/chromium"))
 # Synthetic data
 
 
+def coords_to_rgb(coords, lo=None, hi=None):
+    """RGBA colours of points by position in their bounding box (or [lo, hi]): the one colour map."""
+    coords = np.asarray(coords, dtype=np.float64)
+    lo = coords.min(axis=0) if lo is None else lo
+    hi = coords.max(axis=0) if hi is None else hi
+    return canonical_colors(coords, lo, hi)
+
+
 def _colored(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    mesh.visual.vertex_colors = np.c_[coords_to_rgb(mesh.vertices), np.full(len(mesh.vertices), 255)]
+    mesh.visual.vertex_colors = coords_to_rgb(mesh.vertices)
     return mesh
 
 
@@ -70,7 +78,7 @@ def _full_data(tmp: Path) -> ReportData:
     meshes["box"].export(glb)
     assets.append({"name": "box (glb)", "path": glb})
     cloud = np.random.default_rng(5).normal(size=(2000, 3)) * [1.0, 0.5, 0.3]
-    trimesh.PointCloud(cloud, colors=np.c_[coords_to_rgb(cloud), np.full(2000, 255)]).export(
+    trimesh.PointCloud(cloud, colors=coords_to_rgb(cloud)).export(
         tmp / "cloud.ply"
     )
     assets.append({"name": "cloud", "path": tmp / "cloud.ply"})
@@ -149,11 +157,11 @@ def test_pca_2d_keeps_planar_latents_exactly_and_the_hub_at_the_origin():
     assert pca_2d(np.ones((3, 1))).shape == (3, 2)
 
 
-def test_coords_to_rgb_maps_the_bounding_box_corners_to_black_and_white():
+def test_the_colour_map_maps_the_box_corners_to_black_and_white():
     pts = np.array([[0.0, 0.0, 0.0], [2.0, 1.0, 4.0], [1.0, 0.5, 2.0]])
     rgb = coords_to_rgb(pts)
     assert rgb.dtype == np.uint8
-    np.testing.assert_array_equal(rgb, [[0, 0, 0], [255, 255, 255], [128, 128, 128]])
+    np.testing.assert_array_equal(rgb[:, :3], [[0, 0, 0], [255, 255, 255], [128, 128, 128]])
 
 
 def test_render_colored_points_png_draws_the_given_colours(tmp_path):
@@ -226,7 +234,7 @@ def test_assets_round_trip_exactly_and_big_ones_are_capped(tmp_path):
     # Simplified vertices stay on the unit sphere and keep colours of nearby original vertices.
     np.testing.assert_allclose(np.linalg.norm(pos, axis=1), 1.0, atol=0.1)
     cols = _decode(sphere["colors"], "u1").reshape(-1, 3).astype(int)
-    assert np.abs(cols - coords_to_rgb(pos, lo=-np.ones(3), hi=np.ones(3))).max() < 60
+    assert np.abs(cols - coords_to_rgb(pos, lo=-np.ones(3), hi=np.ones(3))[:, :3]).max() < 60
     assert "not shown: box (glb), cloud, arrays." in render_report_html(data, ReportLimits(max_assets=3))
     arrays = embedded["arrays"]  # given as arrays without colours: the default grey
     np.testing.assert_array_equal(_decode(arrays["positions"], "<f4").reshape(-1, 3), _tetra().vertices * 2)

@@ -1,13 +1,9 @@
-"""Pure mesh geometry: validation, repair to watertight, normalisation, simplification, sampling.
+"""Repair: validate and clean a raw mesh, then make it a closed, consistently wound 2-manifold.
 
-Every function takes plain arrays (vertices (V, 3) float64, faces (F, 3) int64, optional per-face
-labels (F,) int32 with -1 = unlabelled) and returns the same kind of arrays; nothing here reads
-files or knows about stores, Prefect or Dask. Functions that can fail on bad input take a
-``source`` string (the file or shape id) and raise ``InvalidMeshError(source, reason)``.
-
-Conventions: the inside test is the generalised winding number (libigl's fast approximation,
-robust on meshes that are only nearly closed), inside = winding number > 0.5; the unit cube is
-the Occupancy Networks one (bounding box centred at the origin, longest side 1).
+The watertight ladder keeps a mesh that is already closed, else repairs it with pymeshlab, else remeshes
+the 0.5 level set of its generalised winding number with manifold3d; overlapping closed parts are
+unioned. Functions that can fail on bad input take a ``source`` string (the file or shape id) and raise
+``InvalidMeshError(source, reason)``.
 """
 
 from __future__ import annotations
@@ -16,202 +12,26 @@ import sys
 import threading
 from dataclasses import dataclass, field
 
-import igl
 import manifold3d
 import numpy as np
-from scipy import sparse
-from scipy.sparse import csgraph
 
 from pipeline.errors import InvalidMeshError
-
-__all__ = [
-    "MeshTopology",
-    "WatertightResult",
-    "SimplifyResult",
-    "SurfaceSamples",
-    "OccupancySamples",
-    "mesh_topology",
-    "is_watertight_manifold",
-    "face_areas",
-    "face_normals",
-    "mesh_volume",
-    "clean_mesh",
-    "orient_outward",
-    "make_watertight",
-    "WATERTIGHT_METHODS",
-    "normalise_to_unit_cube",
-    "simplify_mesh",
-    "winding_number",
-    "inside_mesh",
-    "closest_faces",
-    "transfer_face_labels",
-    "sample_surface",
-    "sample_occupancy",
-]
+from pipeline.geometry.measures import (
+    MeshTopology,
+    as_mesh_arrays,
+    closest_faces,
+    face_areas,
+    face_components,
+    mesh_topology,
+    mesh_volume,
+    transfer_face_labels,
+    winding_number,
+)
+from pipeline.geometry.sampling import sample_surface
 
 # Relative to the bounding-box diagonal: vertices on open edges closer than this are one vertex,
 # faces with an area below (this * diagonal)^2 are degenerate.
 MERGE_TOLERANCE = 1e-7
-
-
-# --------------------------------------------------------------------------------------------
-# Basic measures
-# --------------------------------------------------------------------------------------------
-
-
-def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area of each triangle, (F,), in squared input units."""
-    tri = vertices[faces]
-    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-
-
-def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Unit normal of each triangle (right-hand rule on the vertex order), (F, 3).
-
-    Zero-area triangles get a zero vector rather than NaN.
-    """
-    tri = vertices[faces]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
-
-
-def mesh_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Signed enclosed volume (divergence theorem); positive for a closed, outward-facing mesh."""
-    tri = vertices[faces]
-    # Centre first so that the result does not lose precision far from the origin.
-    tri = tri - vertices.mean(axis=0)
-    return float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
-
-
-# --------------------------------------------------------------------------------------------
-# Topology
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class MeshTopology:
-    """Combinatorial facts about a triangle mesh."""
-
-    n_vertices: int  # referenced vertices
-    n_edges: int  # distinct undirected edges
-    n_faces: int
-    watertight: bool  # every undirected edge has exactly two faces
-    winding_consistent: bool  # watertight and the two faces of every edge traverse it oppositely
-    manifold_vertices: bool  # watertight and every vertex has a single fan of faces (no bow ties)
-    n_components: int  # connected through shared edges
-    euler: int  # V - E + F
-    genus: int | None  # total genus sum over components, for closed manifold meshes only
-
-    @property
-    def closed_manifold(self) -> bool:
-        """Watertight, consistently wound, manifold at every vertex."""
-        return self.watertight and self.winding_consistent and self.manifold_vertices
-
-
-def mesh_topology(faces: np.ndarray) -> MeshTopology:
-    """Topology of a triangle mesh given its faces (F, 3); unreferenced vertices are ignored."""
-    faces = np.asarray(faces, dtype=np.int64)
-    n_faces = len(faces)
-    if n_faces == 0:
-        return MeshTopology(0, 0, 0, False, False, False, 0, 0, None)
-    used = np.unique(faces)
-    # Half-edge h = 3 f + k goes from faces[f, k] to faces[f, (k + 1) % 3].
-    start = faces.reshape(-1)
-    end = faces[:, [1, 2, 0]].reshape(-1)
-    lo, hi = np.minimum(start, end), np.maximum(start, end)
-    key = lo * (int(used.max()) + 1) + hi
-    order = np.argsort(key, kind="stable")
-    skey = key[order]
-    uniq, first, counts = np.unique(skey, return_index=True, return_counts=True)
-    n_edges = len(uniq)
-    watertight = bool(np.all(counts == 2))
-    euler = len(used) - n_edges + n_faces
-
-    winding_consistent = False
-    manifold_vertices = False
-    if watertight:
-        h1, h2 = order[first], order[first + 1]
-        # Opposite traversal of a shared edge = consistent orientation.
-        winding_consistent = bool(np.all(start[h1] == end[h2]))
-        face_graph = sparse.coo_matrix((np.ones(len(h1)), (h1 // 3, h2 // 3)), shape=(n_faces, n_faces))
-        n_components = csgraph.connected_components(face_graph, directed=False)[0]
-        # Corners c = 3 f + k (face f at vertex faces[f, k]). Across each edge, join the corners of
-        # the two faces that sit at the same vertex: a vertex is manifold iff its corners form one
-        # connected fan.
-        s1, e1 = h1, (h1 // 3) * 3 + (h1 % 3 + 1) % 3
-        s2, e2 = h2, (h2 // 3) * 3 + (h2 % 3 + 1) % 3
-        same = start[s1] == start[s2]
-        a = np.concatenate([s1, e1])
-        b = np.concatenate([np.where(same, s2, e2), np.where(same, e2, s2)])
-        corner_graph = sparse.coo_matrix((np.ones(len(a)), (a, b)), shape=(3 * n_faces, 3 * n_faces))
-        _, comp = csgraph.connected_components(corner_graph, directed=False)
-        fans = np.unique(np.stack([start, comp], axis=1), axis=0)
-        manifold_vertices = len(fans) == len(used)
-    else:
-        # Components through shared edges, counting every pair of faces on an edge.
-        sfaces = order // 3
-        same_edge = skey[1:] == skey[:-1]
-        rows, cols = sfaces[1:][same_edge], sfaces[:-1][same_edge]
-        face_graph = sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_faces, n_faces))
-        n_components = csgraph.connected_components(face_graph, directed=False)[0]
-
-    genus = None
-    if watertight and manifold_vertices:
-        genus = int((2 * n_components - euler) // 2)
-    return MeshTopology(
-        n_vertices=len(used),
-        n_edges=n_edges,
-        n_faces=n_faces,
-        watertight=watertight,
-        winding_consistent=winding_consistent,
-        manifold_vertices=manifold_vertices,
-        n_components=int(n_components),
-        euler=int(euler),
-        genus=genus,
-    )
-
-
-def is_watertight_manifold(faces: np.ndarray) -> bool:
-    """True for a closed, consistently wound, vertex-manifold triangle mesh."""
-    return mesh_topology(faces).closed_manifold
-
-
-def _face_components(faces: np.ndarray) -> np.ndarray:
-    """Component id per face, faces joined through shared vertices, (F,)."""
-    n_faces = len(faces)
-    n_vertices = int(faces.max()) + 1
-    rows = np.repeat(np.arange(n_faces), 3)
-    incidence = sparse.coo_matrix(
-        (np.ones(3 * n_faces), (rows, faces.reshape(-1))), shape=(n_faces, n_vertices)
-    ).tocsr()
-    return csgraph.connected_components(incidence @ incidence.T, directed=False)[1]
-
-
-# --------------------------------------------------------------------------------------------
-# Validation and cleaning
-# --------------------------------------------------------------------------------------------
-
-
-def _as_arrays(vertices, faces, face_labels, source):
-    v = np.asarray(vertices)
-    f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
-        raise InvalidMeshError(source, f"no usable vertices (vertex array of shape {v.shape})")
-    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
-        raise InvalidMeshError(source, f"no triangles (face array of shape {f.shape})")
-    if not np.issubdtype(f.dtype, np.integer):
-        raise InvalidMeshError(source, f"face indices are not integers (dtype {f.dtype})")
-    v = v.astype(np.float64, copy=False)
-    f = f.astype(np.int64, copy=False)
-    if face_labels is None:
-        labels = np.full(len(f), -1, dtype=np.int32)
-    else:
-        labels = np.asarray(face_labels)
-        if labels.shape != (len(f),):
-            raise InvalidMeshError(source, f"{labels.shape} face labels for {len(f)} faces")
-        labels = labels.astype(np.int32, copy=False)
-    return v, f, labels
 
 
 def _open_edge_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -243,7 +63,7 @@ def clean_mesh(
 
     Returns (vertices (V', 3) float64, faces (F', 3) int64, labels (F',) int32, stats dict).
     """
-    v, f, labels = _as_arrays(vertices, faces, face_labels, source)
+    v, f, labels = as_mesh_arrays(vertices, faces, face_labels, source)
     bad = ~np.isfinite(v).all(axis=1)
     if bad.any():
         raise InvalidMeshError(
@@ -305,92 +125,6 @@ def clean_mesh(
     return v, f, labels, stats
 
 
-# --------------------------------------------------------------------------------------------
-# Inside test, closest faces, label transfer
-# --------------------------------------------------------------------------------------------
-
-
-# Below this many faces the exact winding number (a sum over all faces, in C++) beats the
-# hierarchical approximation on 100k points (measured: 0.18 s vs 0.38 s at 500 faces).
-EXACT_WINDING_MAX_FACES = 1000
-
-
-def winding_number(
-    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, exact: bool | None = None
-) -> np.ndarray:
-    """Generalised winding number of the mesh at each point, (P,) float64.
-
-    ~1 inside a closed outward-facing mesh, ~0 outside, ~0.5 across holes. ``exact=None``: exact
-    for small meshes, libigl's fast (Barnes-Hut) approximation above ``EXACT_WINDING_MAX_FACES``
-    faces (error well below 0.5 away from the surface). Points exactly ON the surface get an
-    arbitrary value from the exact sum; the approximation gives them a smooth ~0.5.
-    """
-    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-    if len(points) == 0:
-        return np.zeros(0)
-    v = np.ascontiguousarray(vertices, dtype=np.float64)
-    f = np.ascontiguousarray(faces, dtype=np.int64)
-    if exact or (exact is None and len(f) <= EXACT_WINDING_MAX_FACES):
-        return np.asarray(igl.winding_number(v, f, points), dtype=np.float64)
-    return igl.fast_winding_number(v, f, points)
-
-
-def inside_mesh(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Inside test (winding number > 0.5) for each point, (P,) bool."""
-    return winding_number(vertices, faces, points) > 0.5
-
-
-def closest_faces(
-    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Exact distance from each point to the mesh and the index of the closest face.
-
-    Returns (distances (P,) float64, face indices (P,) int64).
-    """
-    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-    if len(points) == 0:
-        return np.zeros(0), np.zeros(0, dtype=np.int64)
-    sq, idx, _ = igl.point_mesh_squared_distance(
-        points, np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64)
-    )
-    return np.sqrt(np.maximum(sq, 0.0)), np.asarray(idx, dtype=np.int64)
-
-
-# Barycentric points inside a face that vote for its label: the centroid (counted twice, so it
-# breaks ties) and one point towards each corner.
-_VOTE_BARY = np.array(
-    [[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]]
-)
-_VOTE_WEIGHT = np.array([2.0, 1.0, 1.0, 1.0])
-
-
-def transfer_face_labels(
-    src_vertices: np.ndarray,
-    src_faces: np.ndarray,
-    src_labels: np.ndarray,
-    dst_vertices: np.ndarray,
-    dst_faces: np.ndarray,
-) -> np.ndarray:
-    """Label each face of a new mesh by the labels of the nearest faces of an old one.
-
-    Four points of each new face (centroid and three towards its corners) look up the exact
-    closest old face; the label with most votes wins (the centroid breaks ties). Works for any
-    pair of meshes describing the same surface: repaired, remeshed or simplified. Returns (F_dst,) int32.
-    """
-    src_labels = np.asarray(src_labels, dtype=np.int32)
-    if len(dst_faces) == 0:
-        return np.zeros(0, dtype=np.int32)
-    uniq = np.unique(src_labels)
-    if len(uniq) == 1:
-        return np.full(len(dst_faces), uniq[0], dtype=np.int32)
-    tri = np.asarray(dst_vertices, dtype=np.float64)[dst_faces]
-    pts = np.einsum("kj,fjd->fkd", _VOTE_BARY, tri).reshape(-1, 3)
-    _, idx = closest_faces(src_vertices, src_faces, pts)
-    votes_label = np.searchsorted(uniq, src_labels[idx]).reshape(len(dst_faces), len(_VOTE_BARY))
-    tally = np.zeros((len(dst_faces), len(uniq)))
-    np.add.at(tally, (np.arange(len(dst_faces))[:, None], votes_label), _VOTE_WEIGHT[None, :])
-    return uniq[np.argmax(tally, axis=1)].astype(np.int32)
-
 
 # --------------------------------------------------------------------------------------------
 # Watertight repair
@@ -403,7 +137,7 @@ def orient_outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     A component with negative volume is flipped unless it lies inside another component (a
     cavity, which must face inwards). Returns (faces (F, 3), number of components flipped).
     """
-    comp = _face_components(faces)
+    comp = face_components(faces)
     n_comp = comp.max() + 1
     faces = faces.copy()
     if n_comp == 1:
@@ -547,7 +281,7 @@ def _union_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     """Boolean union of overlapping closed components (ShapeNet-style models built from
     interpenetrating parts), removing the internal surfaces. None when there is nothing to union
     or manifold3d refuses the input."""
-    comp = _face_components(faces)
+    comp = face_components(faces)
     n_comp = int(comp.max()) + 1
     if n_comp < 2 or n_comp > 5000:
         return None
@@ -594,7 +328,7 @@ def _finish(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray] | Non
         return None
     if not mesh_topology(f).closed_manifold:
         return None
-    comp = _face_components(f)
+    comp = face_components(f)
     if comp.max() > 0:
         extent = float(np.ptp(v[f.reshape(-1)], axis=0).max())
         vols = np.array([mesh_volume(v, f[comp == c]) for c in range(comp.max() + 1)])
@@ -615,7 +349,7 @@ def _finish(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray] | Non
 def _drop_specks(v: np.ndarray, f: np.ndarray, rel_volume: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
     """Remove closed components whose volume is below ``rel_volume`` of the whole (level-set
     specks around noisy or open parts)."""
-    comp = _face_components(f)
+    comp = face_components(f)
     if comp.max() == 0:
         return v, f
     vols = np.array([mesh_volume(v, f[comp == c]) for c in range(comp.max() + 1)])
@@ -664,7 +398,7 @@ def make_watertight(
     unknown = set(methods) - set(WATERTIGHT_METHODS)
     if unknown:
         raise ValueError(f"unknown watertight methods {sorted(unknown)}; valid: {WATERTIGHT_METHODS}")
-    v, f, labels = _as_arrays(vertices, faces, face_labels, source)
+    v, f, labels = as_mesh_arrays(vertices, faces, face_labels, source)
     topo = mesh_topology(f)
     stats: dict = {"input_topology": _topo_dict(topo), "tried": []}
     candidate, method = None, None
@@ -738,171 +472,3 @@ def _topo_dict(t: MeshTopology) -> dict:
     }
 
 
-# --------------------------------------------------------------------------------------------
-# Normalisation
-# --------------------------------------------------------------------------------------------
-
-
-def normalise_to_unit_cube(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Centre the bounding box at the origin and scale its longest side to 1 (OccNet convention).
-
-    Returns (normalised vertices (V, 3) float64, center (3,) float64, scale) with
-    ``normalised = (vertices - center) * scale``; invert with ``vertices = normalised / scale + center``.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    lo, hi = v.min(axis=0), v.max(axis=0)
-    extent = float((hi - lo).max())
-    if not extent > 0:
-        raise ValueError("cannot normalise a mesh of zero extent")
-    center = (lo + hi) / 2.0
-    scale = 1.0 / extent
-    return (v - center) * scale, center, scale
-
-
-# --------------------------------------------------------------------------------------------
-# Simplification
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass
-class SimplifyResult:
-    """A simplified closed mesh (or the input, when simplifying would break it)."""
-
-    vertices: np.ndarray  # (V, 3) float64
-    faces: np.ndarray  # (F, 3) int64
-    face_labels: np.ndarray  # (F,) int32
-    stats: dict = field(default_factory=dict)
-
-
-def simplify_mesh(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    face_labels: np.ndarray | None,
-    target_faces: int,
-    source: str = "mesh",
-    max_volume_change: float = 0.1,
-) -> SimplifyResult:
-    """Quadric decimation (fast-simplification) of a closed mesh to about ``target_faces`` faces.
-
-    The result must stay closed, consistently wound and manifold (after a pymeshlab repair if
-    needed), in no more pieces than the input, with a volume within ``max_volume_change``
-    (relative) of the input; otherwise milder
-    targets (2x, 4x, ...) are tried,
-    and in the end the input is kept unsimplified (``stats["simplified"]`` is False and
-    ``stats["reason"]`` says why). Labels go to the new faces from the nearest input faces.
-    """
-    import fast_simplification
-
-    v, f, labels = _as_arrays(vertices, faces, face_labels, source)
-    stats: dict = {"input_faces": len(f), "target_faces": int(target_faces), "attempts": []}
-    if len(f) <= target_faces:
-        stats.update(simplified=False, reason="already within the face budget", faces=len(f))
-        return SimplifyResult(v, f, labels, stats)
-    vol0 = mesh_volume(v, f)
-    topo0 = mesh_topology(f)
-    genus0, n_components0 = topo0.genus, topo0.n_components
-    target = int(target_faces)
-    while target < len(f):
-        pv, pf = fast_simplification.simplify(v, f.astype(np.int32), target_count=target)
-        attempt = {"target": target, "faces": len(pf)}
-        stats["attempts"].append(attempt)
-        done = _finish(pv, pf)
-        if done is None:
-            # Quadric collapses can fold faces onto each other; a light repair often fixes it.
-            try:
-                done = _finish(*_pymeshlab_repair(np.asarray(pv, dtype=np.float64), np.asarray(pf)))
-            except Exception:  # pymeshlab's own errors: treat as a failed attempt
-                done = None
-            attempt["repaired"] = done is not None
-        if done is None:
-            attempt["rejected"] = "not closed and manifold"
-        else:
-            nv, nf = done
-            change = abs(mesh_volume(nv, nf) - vol0) / vol0
-            attempt["volume_change"] = round(float(change), 5)
-            t = mesh_topology(nf)
-            if change > max_volume_change:
-                attempt["rejected"] = "volume changed too much"
-            elif t.n_components > n_components0:
-                attempt["rejected"] = "split into more components"
-            else:
-                stats.update(simplified=True, faces=len(nf), genus_before=genus0, genus_after=t.genus)
-                return SimplifyResult(nv, nf, transfer_face_labels(v, f, labels, nv, nf), stats)
-        target *= 2
-    stats.update(simplified=False, reason="every attempt broke the mesh; kept unsimplified", faces=len(f))
-    return SimplifyResult(v, f, labels, stats)
-
-
-# --------------------------------------------------------------------------------------------
-# Sampling
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass
-class SurfaceSamples:
-    points: np.ndarray  # (N, 3) float64, on the surface
-    normals: np.ndarray  # (N, 3) float64, unit normal of the face each point lies on
-    labels: np.ndarray  # (N,) int32, label of that face (-1 when the mesh has none)
-    face_index: np.ndarray  # (N,) int64
-
-
-def sample_surface(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    n: int,
-    rng: np.random.Generator,
-    face_labels: np.ndarray | None = None,
-) -> SurfaceSamples:
-    """Area-weighted uniform points on the surface with their face normals and labels."""
-    v = np.asarray(vertices, dtype=np.float64)
-    areas = face_areas(v, faces)
-    total = areas.sum()
-    if not total > 0:
-        raise ValueError("cannot sample a surface of zero area")
-    cdf = np.cumsum(areas) / total
-    idx = np.minimum(np.searchsorted(cdf, rng.random(n), side="right"), len(faces) - 1)
-    # Uniform barycentric coordinates by reflecting the unit square onto the triangle.
-    u, w = rng.random(n), rng.random(n)
-    flip = u + w > 1
-    u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
-    tri = v[faces[idx]]
-    points = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + w[:, None] * (tri[:, 2] - tri[:, 0])
-    normals = face_normals(v, faces)[idx]
-    if face_labels is None:
-        labels = np.full(n, -1, dtype=np.int32)
-    else:
-        labels = np.asarray(face_labels, dtype=np.int32)[idx]
-    return SurfaceSamples(points, normals, labels, idx.astype(np.int64))
-
-
-@dataclass
-class OccupancySamples:
-    points: np.ndarray  # (N, 3) float64: first n_uniform uniform in the padded cube, then near-surface
-    occupancy: np.ndarray  # (N,) bool, True inside
-    n_uniform: int
-
-
-def sample_occupancy(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    n: int,
-    rng: np.random.Generator,
-    near_surface_fraction: float = 0.5,
-    near_surface_sigma: float = 0.01,
-    padding: float = 0.1,
-) -> OccupancySamples:
-    """Occupancy samples of a closed mesh in normalised coordinates.
-
-    ``n - round(n * near_surface_fraction)`` points uniform in the cube
-    [-0.5 - padding/2, 0.5 + padding/2]^3 come first (use them alone for IoU), then surface points
-    displaced by isotropic Gaussian noise of std ``near_surface_sigma``. Inside = winding number > 0.5.
-    """
-    n_near = int(round(n * near_surface_fraction))
-    n_uniform = n - n_near
-    half = 0.5 + padding / 2.0
-    uniform = rng.uniform(-half, half, size=(n_uniform, 3))
-    near = sample_surface(vertices, faces, n_near, rng).points + rng.normal(
-        0.0, near_surface_sigma, (n_near, 3)
-    )
-    points = np.concatenate([uniform, near])
-    return OccupancySamples(points, inside_mesh(vertices, faces, points), n_uniform)

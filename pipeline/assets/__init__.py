@@ -1,0 +1,33 @@
+"""The deformed asset library, by concern: the annotated files (PLY, GLB and their colours), the quality
+checks of a deformed mesh, and the library index (CSV + Parquet)."""
+
+from pipeline.assets.files import (
+    COLOR_HI,
+    COLOR_LO,
+    AnnotatedMesh,
+    canonical_colors,
+    read_asset_glb,
+    read_asset_ply,
+    write_asset_glb,
+    write_asset_ply,
+)
+from pipeline.assets.library import LIBRARY_COLUMNS, read_library_index, write_library_index
+from pipeline.assets.quality import asset_quality, self_intersecting_pairs, triangles_intersect, weld_ids
+
+__all__ = [
+    "COLOR_HI",
+    "COLOR_LO",
+    "LIBRARY_COLUMNS",
+    "AnnotatedMesh",
+    "asset_quality",
+    "canonical_colors",
+    "read_asset_glb",
+    "read_asset_ply",
+    "read_library_index",
+    "self_intersecting_pairs",
+    "triangles_intersect",
+    "weld_ids",
+    "write_asset_glb",
+    "write_asset_ply",
+    "write_library_index",
+]

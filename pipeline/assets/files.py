@@ -1,0 +1,396 @@
+"""Annotated asset meshes as files: PLY and GLB writers and readers, and the canonical-coordinate colours.
+
+An asset is a template's own mesh (its connectivity and details) moved into a target shape. Each vertex
+carries its canonical (hub) coordinates, also shown as its colour (RGB = normalised canonical xyz, as in
+the paper's figures, so that corresponding regions of different assets have the same colour), the part
+label transferred from the target, and the index of its corresponding vertex on the target.
+
+- PLY, binary little-endian, written here with numpy structured arrays (exact, and any reader that
+  ignores unknown properties, MeshLab and Blender included, opens it): per vertex x, y, z (float32),
+  red, green, blue, alpha (uchar), canonical_x, canonical_y, canonical_z (float32), label (int32),
+  target_vertex (int32) and optionally target_distance (float32); faces as ``list uchar int``.
+- GLB (glTF 2.0 binary), written here from the spec: POSITION, COLOR_0 (normalised RGBA bytes) and the
+  application-specific attributes _CANONICAL (VEC3 float), _LABEL and _TARGET_VERTEX (SCALAR float: the
+  spec forbids unsigned ints for custom attributes and has no 32-bit signed type; float32 holds every
+  integer below 2^24 exactly, and the writer refuses larger ones).
+
+Every write is atomic (``pipeline.files.atomic_write``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import InvalidMeshError
+from pipeline.files import atomic_write
+
+# The colour box: the unit cube of normalised shapes padded by 0.05 on each side, fixed so that colours
+# are comparable across shapes (a per-shape min/max box would give the same point different colours).
+COLOR_LO = -0.55
+COLOR_HI = 0.55
+
+# float32 represents every integer of magnitude below 2^24 exactly (the GLB integer attributes).
+_FLOAT32_EXACT_INT = 1 << 24
+
+
+def canonical_colors(
+    canonical: np.ndarray, lo: float | np.ndarray | None = None, hi: float | np.ndarray | None = None
+) -> np.ndarray:
+    """Vertex colours from canonical coordinates (N, 3) -> RGBA (N, 4) uint8.
+
+    RGB = (canonical - lo) / (hi - lo) x 255, rounded, clipped to [0, 255]; alpha 255. ``lo``/``hi``
+    (scalars or (3,)) default to the padded unit cube [-0.55, 0.55]^3. Non-finite coordinates map to 0.
+    """
+    c = np.asarray(canonical, dtype=np.float64)
+    if c.ndim != 2 or c.shape[1] != 3:
+        raise ValueError(f"canonical: expected (N, 3), got {c.shape}")
+    lo_ = np.broadcast_to(np.asarray(COLOR_LO if lo is None else lo, dtype=np.float64), (3,))
+    hi_ = np.broadcast_to(np.asarray(COLOR_HI if hi is None else hi, dtype=np.float64), (3,))
+    if not np.all(hi_ > lo_):
+        raise ValueError(f"colour box needs hi > lo, got lo={lo_}, hi={hi_}")
+    rgb = np.nan_to_num((c - lo_) / (hi_ - lo_) * 255.0, nan=0.0, posinf=255.0, neginf=0.0)
+    out = np.full((len(c), 4), 255, dtype=np.uint8)
+    out[:, :3] = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+    return out
+
+
+@dataclass
+class AnnotatedMesh:
+    """What an asset file holds: a mesh and, per vertex, its annotations."""
+
+    vertices: np.ndarray  # (V, 3)
+    faces: np.ndarray  # (F, 3) int
+    canonical: np.ndarray  # (V, 3) canonical (hub) coordinates
+    labels: np.ndarray  # (V,) int part label (-1 unlabelled)
+    target_vertex: np.ndarray  # (V,) int: the corresponding vertex of the target
+    target_distance: np.ndarray | None = None  # (V,) canonical-space distance of that match
+    colors: np.ndarray | None = None  # (V, 4) uint8; default canonical_colors(canonical)
+
+
+def _check_asset(mesh: AnnotatedMesh, source: str) -> tuple[np.ndarray, ...]:
+    """(vertices, faces, canonical, labels, target_vertex, rgba) checked; InvalidMeshError naming `source`."""
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.faces)
+    c = np.asarray(mesh.canonical, dtype=np.float64)
+    lab = np.asarray(mesh.labels)
+    idx = np.asarray(mesh.target_vertex)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        raise InvalidMeshError(source, f"expected vertices (V, 3), got {v.shape}")
+    n = len(v)
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+        raise InvalidMeshError(source, f"expected integer faces (F, 3), got {f.shape} {f.dtype}")
+    if f.size and (f.min() < 0 or f.max() >= n):
+        raise InvalidMeshError(source, f"face indices out of range for {n} vertices")
+    if not np.isfinite(v).all():
+        raise InvalidMeshError(source, "non-finite vertex coordinates")
+    if c.shape != (n, 3):
+        raise InvalidMeshError(source, f"canonical shape {c.shape} does not match {n} vertices")
+    for name, a in (("labels", lab), ("target_vertex", idx)):
+        if a.shape != (n,) or not np.issubdtype(a.dtype, np.integer):
+            raise InvalidMeshError(source, f"{name}: expected ({n},) integers, got {a.shape} {a.dtype}")
+        if a.size and (a.min() < -(2**31) or a.max() >= 2**31):
+            raise InvalidMeshError(source, f"{name}: values do not fit in int32")
+    rgba = canonical_colors(c) if mesh.colors is None else np.asarray(mesh.colors, dtype=np.uint8)
+    if rgba.shape != (n, 4):
+        raise InvalidMeshError(source, f"colors: expected ({n}, 4) uint8, got {rgba.shape}")
+    return v, f.astype(np.int64), c, lab.astype(np.int64), idx.astype(np.int64), rgba
+
+
+# ---------------------------------------------------------------------------------------------------
+# PLY
+
+
+_PLY_TYPES = {
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+}
+
+
+def write_asset_ply(path: str | os.PathLike, mesh: AnnotatedMesh, comments: Sequence[str] = ()) -> Path:
+    """Write an annotated asset as a binary PLY (layout in the module docstring); returns the path.
+
+    Vertices and canonical coordinates are stored as float32, labels and target vertices as int32, target
+    distances as float32 when given. ``comments`` (e.g. template and target ids) go into the header.
+    """
+    path = Path(path)
+    v, f, c, lab, idx, rgba = _check_asset(mesh, str(path))
+    fields = [
+        ("x", "<f4"),
+        ("y", "<f4"),
+        ("z", "<f4"),
+        ("red", "u1"),
+        ("green", "u1"),
+        ("blue", "u1"),
+        ("alpha", "u1"),
+        ("canonical_x", "<f4"),
+        ("canonical_y", "<f4"),
+        ("canonical_z", "<f4"),
+        ("label", "<i4"),
+        ("target_vertex", "<i4"),
+    ]
+    if mesh.target_distance is not None:
+        dist = np.asarray(mesh.target_distance, dtype=np.float32)
+        if dist.shape != (len(v),):
+            raise InvalidMeshError(str(path), f"target_distance: expected ({len(v)},), got {dist.shape}")
+        fields.append(("target_distance", "<f4"))
+    vert = np.empty(len(v), dtype=fields)
+    for k, name in enumerate("xyz"):
+        vert[name] = v[:, k]
+        vert[f"canonical_{name}"] = c[:, k]
+    for k, name in enumerate(("red", "green", "blue", "alpha")):
+        vert[name] = rgba[:, k]
+    vert["label"] = lab
+    vert["target_vertex"] = idx
+    if mesh.target_distance is not None:
+        vert["target_distance"] = dist
+    face = np.empty(len(f), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    face["n"] = 3
+    face["v"] = f
+    ply_type = {"<f4": "float", "u1": "uchar", "<i4": "int"}
+    header = ["ply", "format binary_little_endian 1.0"]
+    # A newline inside a comment would end the header line early and corrupt the file.
+    header += [f"comment {' '.join(str(line).split())}" for line in comments]
+    header.append(f"element vertex {len(v)}")
+    header += [f"property {ply_type[t]} {name}" for name, t in fields]
+    header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
+    data = ("\n".join(header) + "\n").encode("ascii") + vert.tobytes() + face.tobytes()
+    atomic_write(path, data)
+    return path
+
+
+def _parse_ply_header(raw: bytes, source: str) -> tuple[str, list[str], list[dict], int]:
+    end = raw.find(b"end_header")
+    if not raw.startswith(b"ply") or end < 0:
+        raise InvalidMeshError(source, "not a PLY file (no 'ply' magic or no end_header)")
+    nl = raw.find(b"\n", end)
+    body_start = nl + 1 if nl >= 0 else len(raw)
+    fmt, comments, elements = "", [], []
+    for line in raw[:end].decode("ascii", errors="replace").splitlines()[1:]:
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "format":
+            fmt = parts[1]
+        elif parts[0] in ("comment", "obj_info"):
+            comments.append(line.split(None, 1)[1] if len(parts) > 1 else "")
+        elif parts[0] == "element":
+            elements.append({"name": parts[1], "count": int(parts[2]), "props": []})
+        elif parts[0] == "property":
+            if not elements:
+                raise InvalidMeshError(source, "PLY property before any element")
+            try:
+                if parts[1] == "list":
+                    elements[-1]["props"].append(
+                        (parts[4], "list", _PLY_TYPES[parts[2]], _PLY_TYPES[parts[3]])
+                    )
+                else:
+                    elements[-1]["props"].append((parts[2], _PLY_TYPES[parts[1]]))
+            except (KeyError, IndexError) as exc:
+                raise InvalidMeshError(source, f"unsupported PLY property line {line!r}") from exc
+    if fmt not in ("binary_little_endian", "binary_big_endian"):
+        raise InvalidMeshError(source, f"PLY format {fmt or '(none)'} not supported (binary only)")
+    return fmt, comments, elements, body_start
+
+
+def read_asset_ply(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a binary triangle PLY (those ``write_asset_ply`` writes, and others with scalar vertex
+    properties) back exactly.
+
+    Returns "vertices" (V, 3) and "faces" (F, 3) int64, "properties" (every vertex property by name, in
+    its stored dtype), "comments" (header comment lines), and when present "colors" (V, 4) uint8
+    (alpha 255 if absent), "canonical" (V, 3), "label" (V,) int64, "target_vertex" (V,) int64,
+    "target_distance" (V,).
+    """
+    source = str(path)
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise InvalidMeshError(source, f"cannot read: {exc}") from exc
+    fmt, comments, elements, offset = _parse_ply_header(raw, source)
+    order = "<" if fmt == "binary_little_endian" else ">"
+    out: dict[str, Any] = {"comments": comments}
+    for el in elements:
+        props = el["props"]
+        if any(p[1] == "list" for p in props):
+            if el["name"] != "face" or len(props) != 1:
+                raise InvalidMeshError(source, f"PLY element {el['name']!r}: list properties not supported")
+            _, _, count_t, item_t = props[0]
+            dtype = np.dtype([("n", order + count_t), ("v", order + item_t, (3,))])
+        else:
+            dtype = np.dtype([(name, order + t) for name, t in props])
+        size = dtype.itemsize * el["count"]
+        if offset + size > len(raw):
+            raise InvalidMeshError(source, f"PLY truncated in element {el['name']!r}")
+        arr = np.frombuffer(raw, dtype=dtype, count=el["count"], offset=offset)
+        offset += size
+        if el["name"] == "face":
+            if np.any(arr["n"] != 3):
+                raise InvalidMeshError(source, "only triangle faces are supported")
+            out["faces"] = arr["v"].astype(np.int64)
+        elif el["name"] == "vertex":
+            out["properties"] = {name: arr[name].copy() for name in arr.dtype.names}
+    props = out.get("properties")
+    if props is None or not {"x", "y", "z"} <= props.keys():
+        raise InvalidMeshError(source, "PLY has no vertex element with x, y, z")
+    out["vertices"] = np.stack([props[k] for k in "xyz"], axis=1)
+    out.setdefault("faces", np.zeros((0, 3), dtype=np.int64))
+    if {"red", "green", "blue"} <= props.keys():
+        alpha = props.get("alpha", np.full(len(props["x"]), 255, dtype=np.uint8))
+        out["colors"] = np.stack([props["red"], props["green"], props["blue"], alpha], axis=1).astype(
+            np.uint8
+        )
+    if {"canonical_x", "canonical_y", "canonical_z"} <= props.keys():
+        out["canonical"] = np.stack([props[f"canonical_{k}"] for k in "xyz"], axis=1)
+    for key in ("label", "target_vertex"):
+        if key in props:
+            out[key] = props[key].astype(np.int64)
+    if "target_distance" in props:
+        out["target_distance"] = props["target_distance"]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# GLB
+
+_GL_FLOAT, _GL_UNSIGNED_BYTE, _GL_UNSIGNED_INT = 5126, 5121, 5125
+_GL_ARRAY_BUFFER, _GL_ELEMENT_ARRAY_BUFFER = 34962, 34963
+
+
+def write_asset_glb(
+    path: str | os.PathLike, mesh: AnnotatedMesh, metadata: Mapping[str, Any] | None = None, name: str = "asset"
+) -> Path:
+    """Write an annotated asset as GLB (glTF 2.0 binary, attributes in the module docstring).
+
+    One mesh, one triangle primitive, vertices in the given order (no welding or reordering);
+    ``metadata`` (plain JSON, e.g. template and target ids) goes into the mesh's "extras". Labels and
+    target indices must be below 2^24 in magnitude (exact in float32). Returns the path.
+    """
+    path = Path(path)
+    v, f, c, lab, idx, rgba = _check_asset(mesh, str(path))
+    for key, a in (("labels", lab), ("target_vertex", idx)):
+        if a.size and np.abs(a).max() >= _FLOAT32_EXACT_INT:
+            raise InvalidMeshError(str(path), f"{key}: values of 2^24 or more are not exact in a GLB float")
+    pos = np.ascontiguousarray(v, dtype="<f4")
+    blobs: list[tuple[np.ndarray, int, str, int, bool]] = [
+        (pos, _GL_FLOAT, "VEC3", _GL_ARRAY_BUFFER, False),
+        (np.ascontiguousarray(rgba), _GL_UNSIGNED_BYTE, "VEC4", _GL_ARRAY_BUFFER, True),
+        (np.ascontiguousarray(c, dtype="<f4"), _GL_FLOAT, "VEC3", _GL_ARRAY_BUFFER, False),
+        (lab.astype("<f4"), _GL_FLOAT, "SCALAR", _GL_ARRAY_BUFFER, False),
+        (idx.astype("<f4"), _GL_FLOAT, "SCALAR", _GL_ARRAY_BUFFER, False),
+        (
+            np.ascontiguousarray(f.reshape(-1), dtype="<u4"),
+            _GL_UNSIGNED_INT,
+            "SCALAR",
+            _GL_ELEMENT_ARRAY_BUFFER,
+            False,
+        ),
+    ]
+    buffer = bytearray()
+    views, accessors = [], []
+    for arr, ctype, atype, target, normalized in blobs:
+        buffer += b"\0" * (-len(buffer) % 4)  # bufferViews of vertex attributes must be 4-byte aligned
+        views.append({"buffer": 0, "byteOffset": len(buffer), "byteLength": arr.nbytes, "target": target})
+        acc = {"bufferView": len(views) - 1, "componentType": ctype, "count": len(arr), "type": atype}
+        if normalized:
+            acc["normalized"] = True
+        accessors.append(acc)
+        buffer += arr.tobytes()
+    accessors[-1]["count"] = int(f.size)
+    # POSITION accessors must carry min and max (glTF 2.0, 3.6.2.4); computed on the stored float32.
+    accessors[0]["min"] = pos.min(axis=0).tolist() if len(pos) else [0.0] * 3
+    accessors[0]["max"] = pos.max(axis=0).tolist() if len(pos) else [0.0] * 3
+    buffer += b"\0" * (-len(buffer) % 4)
+    gltf_mesh: dict[str, Any] = {
+        "name": name,
+        "primitives": [
+            {
+                "attributes": {
+                    "POSITION": 0,
+                    "COLOR_0": 1,
+                    "_CANONICAL": 2,
+                    "_LABEL": 3,
+                    "_TARGET_VERTEX": 4,
+                },
+                "indices": 5,
+                "mode": 4,
+            }
+        ],
+    }
+    if metadata:
+        gltf_mesh["extras"] = dict(metadata)
+    gltf = {
+        "asset": {"version": "2.0", "generator": "shapeflow-pipeline"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0, "name": name}],
+        "meshes": [gltf_mesh],
+        "accessors": accessors,
+        "bufferViews": views,
+        "buffers": [{"byteLength": len(buffer)}],
+    }
+    js = json.dumps(gltf, separators=(",", ":")).encode("utf-8")
+    js += b" " * (-len(js) % 4)  # the JSON chunk is padded with spaces, the binary one with zeros
+    total = 12 + 8 + len(js) + 8 + len(buffer)
+    data = (
+        struct.pack("<4sII", b"glTF", 2, total)
+        + struct.pack("<I4s", len(js), b"JSON")
+        + js
+        + struct.pack("<I4s", len(buffer), b"BIN\0")
+        + bytes(buffer)
+    )
+    atomic_write(path, data)
+    return path
+
+
+def read_asset_glb(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Reopen an asset GLB with trimesh (an independent reader, as a user's tool would) -> "vertices"
+    (V, 3) float32, "faces" (F, 3) int64, "colors" (V, 4) uint8, "canonical" (V, 3), "label" (V,) int64,
+    "target_vertex" (V,) int64."""
+    import trimesh
+
+    source = str(path)
+    try:
+        loaded = trimesh.load(path, process=False, force="scene")
+    except Exception as exc:  # trimesh raises many types for a bad file; name the file either way
+        raise InvalidMeshError(source, f"cannot load GLB: {exc}") from exc
+    geoms = list(loaded.geometry.values())
+    if len(geoms) != 1:
+        raise InvalidMeshError(source, f"expected one mesh, found {len(geoms)}")
+    m = geoms[0]
+    attrs = m.vertex_attributes
+    missing = {"_CANONICAL", "_LABEL", "_TARGET_VERTEX"} - set(attrs)
+    if missing:
+        raise InvalidMeshError(source, f"missing vertex attributes {sorted(missing)}")
+    return {
+        "vertices": np.asarray(m.vertices, dtype=np.float32),
+        "faces": np.asarray(m.faces, dtype=np.int64),
+        "colors": np.asarray(m.visual.vertex_colors, dtype=np.uint8),
+        "canonical": np.asarray(attrs["_CANONICAL"], dtype=np.float32).reshape(-1, 3),
+        "label": np.rint(np.asarray(attrs["_LABEL"], dtype=np.float64).reshape(-1)).astype(np.int64),
+        "target_vertex": np.rint(np.asarray(attrs["_TARGET_VERTEX"], dtype=np.float64).reshape(-1)).astype(
+            np.int64
+        ),
+    }
+

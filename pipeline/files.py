@@ -1,0 +1,83 @@
+"""Files on disk: the one atomic-write helper, folder swaps, content hashes and cache keys.
+
+Every artifact the pipeline writes goes through `atomic_write` (or `atomic_path` for writers that want a
+file name, or `replace_dir` for a folder built aside): it lands under a temporary name in the same folder
+and is renamed into place, so a kill never leaves a half-written file that looks complete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+# Temporary names start with this (the store skips and cleans them; nothing else uses the prefix).
+TMP_PREFIX = ".tmp-"
+
+
+def temporary_name(path: Path, tag: str = "") -> Path:
+    """A fresh temporary path beside `path` (same folder, so that the final rename is atomic)."""
+    return path.with_name(f"{TMP_PREFIX}{tag}{path.name}-{uuid.uuid4().hex[:8]}")
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path to write to; on success it replaces `path`, on failure it is removed."""
+    final = Path(path)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_name(final)
+    try:
+        yield tmp
+        os.replace(tmp, final)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def atomic_write(path: str | os.PathLike, data: bytes | str) -> Path:
+    """Write bytes (or UTF-8 text) to `path` atomically; returns the path."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data.encode("utf-8") if isinstance(data, str) else data)
+    return Path(path)
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> Path:
+    """`obj` as indented JSON (paths and other objects as strings), atomically."""
+    return atomic_write(path, json.dumps(obj, indent=1, default=str))
+
+
+def read_json(path: str | os.PathLike) -> Any | None:
+    """The JSON document at `path`, or None when it is missing or unreadable (then it is recomputed)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def replace_dir(new: Path, final: Path) -> None:
+    """Put folder `new` in the place of `final` (the old one is renamed aside first, then removed)."""
+    trash = None
+    if final.exists():
+        trash = temporary_name(final, "old-")
+        os.rename(final, trash)
+    os.rename(new, final)
+    if trash is not None:
+        shutil.rmtree(trash, ignore_errors=True)
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def content_key(*parts: Any) -> str:
+    """sha256 of the JSON form of `parts` (dicts sorted): the cache key of anything derived from them."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
