@@ -28,8 +28,8 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from flows.interpolate import plot_volume_curves, write_frames  # noqa: E402
 from pipeline.shapes.figure import built_in_pose_pair  # noqa: E402
+from pipeline.stages.interpolate import plot_volume_curves, write_frames  # noqa: E402
 from shapeflow_model.pose import (  # noqa: E402
     VARIANTS,
     PoseConfig,

@@ -29,10 +29,10 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from flows.reconstruct import score_meshes, summary_table  # noqa: E402
-from pipeline.metrics import sample_surface  # noqa: E402
-from pipeline.preprocess import PreprocessConfig, preprocess_shape  # noqa: E402
+from pipeline.geometry import sample_surface  # noqa: E402
 from pipeline.shapes.procedural import generate_shape  # noqa: E402
+from pipeline.stages.preprocess import PreprocessConfig, preprocess_shape  # noqa: E402
+from pipeline.stages.reconstruct import score_meshes, summary_table  # noqa: E402
 from shapeflow_model import (  # noqa: E402
     FlowConfig,
     TrainConfig,
@@ -145,7 +145,8 @@ def main() -> None:
     t0 = time.perf_counter()
     for k, (sid, p) in enumerate(test.items()):
         n_uniform = int(p.stats["n_occupancy_uniform"])
-        pts, nrm = sample_surface(p.vertices, p.faces, 100_000, seed=k, source=sid)
+        surface = sample_surface(p.vertices, p.faces, 100_000, k, source=sid)
+        pts, nrm = surface.points, surface.normals
         gt = {
             "points": pts,
             "normals": nrm,

@@ -2,54 +2,45 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from typing import Any
 
+from flows.registry import PIPELINE, load_catalog, load_catalog_file
 from pipeline import store
-from pipeline.catalog import load_catalog_file
+from pipeline.records import read_manifest
 
 MAX_LISTED_FAILURES = 12
-STAGE_ORDER = ("preprocess", "train", "canonicalize", "correspond", "assets", "report")
 
 
 def catalog_status(catalog_file: str, name: str | None = None) -> list[dict[str, Any]]:
-    """[{catalog, store, exists, stages: [{stage, state, ready, last_run}], failures: [...], locked_by}]."""
-    catalogs = load_catalog_file(catalog_file)
-    if name is not None:
-        from pipeline.catalog import load_catalog
-
-        catalogs = {name: load_catalog(catalog_file, name)}
+    """[{catalog, store, exists, stages: [{stage, state, ready, gone, last_run}], failures: [...], locked_by}]."""
+    catalogs = [load_catalog(catalog_file, name)] if name is not None else load_catalog_file(catalog_file).values()
     out = []
-    for catalog in catalogs.values():
+    for catalog in catalogs:
+        lock = store.StoreLock(catalog.store_path)
         entry: dict[str, Any] = {
             "catalog": catalog.name,
             "store": str(catalog.store_path),
+            "exists": (catalog.store_path / "zarr.json").is_file(),
             "stages": [],
             "failures": [],
-            "locked_by": None,
+            "locked_by": lock._holder() if lock.path.exists() else None,
         }
-        lock = store.StoreLock(catalog.store_path)
-        entry["locked_by"] = lock._holder() if lock.path.exists() else None
-        try:
-            root = store.read_root_attrs(catalog.store_path)
-        except store.StoreError:
-            entry["exists"] = False
-            out.append(entry)
+        out.append(entry)
+        if not entry["exists"]:
             continue
-        entry["exists"] = True
-        for stage in STAGE_ORDER:
-            manifest = root.get(stage, {})
-            ready = manifest.get("ready", manifest.get("shapes", []))
+        for stage in PIPELINE:
+            manifest = read_manifest(catalog.store_path, stage)
             entry["stages"].append(
                 {
                     "stage": stage,
                     "state": "done" if manifest else "not run",
-                    "ready": len(ready),
-                    "last_run": manifest.get("last_run", "-"),
-                    "gone": len(manifest.get("gone", [])),
+                    "ready": len(manifest.ready) if manifest else 0,
+                    "last_run": manifest.last_run if manifest and manifest.last_run else "-",
+                    "gone": len(getattr(manifest, "gone", ())),
                 }
             )
-        entry["failures"] = store.list_failures(catalog.store_path)
-        out.append(entry)
+        entry["failures"] = [asdict(f) for f in store.list_failures(catalog.store_path)]
     return out
 
 

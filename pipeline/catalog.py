@@ -1,8 +1,12 @@
 """The one module that reads data_catalog.yaml.
 
 A catalog file names shape catalogs (where the shapes come from, their label names, stage options) and
-says where every artifact goes. Everything else in the project asks this module for paths; nothing else
-builds them. Malformed input raises CatalogError naming the entry and the key.
+says where every artifact goes (`pipeline.layout`). Everything else asks the parsed `Catalog` for paths
+and settings; nothing else builds them. A file is parsed once per process and content (a second load of
+the unchanged file returns the first parse), and every section is validated then: `sections` maps each
+stage section a catalog entry may hold to the config class that reads it (the stage registry passes
+them); any other key is refused. Malformed input raises CatalogError (a ConfigError) naming the entry
+and the key.
 
 File format (see data_catalog.yaml at the project root for the documented default)::
 
@@ -16,37 +20,35 @@ File format (see data_catalog.yaml at the project root for the documented defaul
         source: {kind: procedural, family: chair, count: 40, seed: 0}
         # or   {kind: directory, path: 01_raw/my_chairs, glob: "**/*.obj", labels: auto}
         label_names: [seat, back, leg, arm]   # optional for procedural (the family's names)
-        preprocess: {simplify_ratio: 0.1}     # optional PreprocessConfig overrides
-        train: {...}                          # optional, read by the train stage
+        preprocess: {simplify_ratio: 0.1}     # optional, one section per stage that has options
+        train: {...}
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import yaml
 
+from pipeline.config import load_section
 from pipeline.errors import CatalogError
-from pipeline.mesh_io import MESH_SUFFIXES, find_label_file
+from pipeline.layout import DEFAULT_LAYOUT, CatalogLayout
+from pipeline.mesh_io import find_label_file
+from pipeline.readers import MESH_SUFFIXES
 
 LABEL_MODES = ("auto", "none")
 SOURCE_KINDS = ("directory", "procedural")
+NO_SECTIONS: Mapping[str, type] = MappingProxyType({})
 
-DEFAULT_LAYOUT = {
-    "raw": "01_raw/{catalog}",
-    "store": "02_store/{catalog}.zarr",
-    "models": "03_models/{catalog}",
-    "assets": "04_assets/{catalog}",
-    "reports": "05_reports/{catalog}",
-}
-# Sections a catalog entry may hold for later stages; each stage validates its own section.
-STAGE_SECTIONS = ("preprocess", "train", "canonicalize", "correspond", "assets", "reconstruct")
 _TOP_KEYS = {"data_root", "layout", "catalogs"}
-_ENTRY_KEYS = {"source", "label_names", "description", *STAGE_SECTIONS}
+_ENTRY_KEYS = {"source", "label_names", "description"}
 _SOURCE_KEYS = {
     "directory": {"kind", "path", "glob", "labels"},
     "procedural": {"kind", "family", "count", "seed"},
@@ -107,17 +109,20 @@ class Catalog:
     name: str
     source: dict[str, Any]
     label_names: tuple[str, ...]
-    paths: dict[str, Path]
-    stage_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    layout: CatalogLayout
+    settings: Mapping[str, Any] = field(default_factory=dict)
     description: str = ""
+    file: str = ""
 
     @property
     def store_path(self) -> Path:
-        return self.paths["store"]
+        return self.layout.store
 
-    def options(self, stage: str) -> dict[str, Any]:
-        """The catalog's raw option dict for `stage` (validated by that stage's config class)."""
-        return dict(self.stage_options.get(stage, {}))
+    def config(self, section: str) -> Any:
+        """The validated config of a stage section (its defaults when the entry has none)."""
+        if section not in self.settings:
+            raise CatalogError(f"catalog {self.name!r} has no section {section!r}; known: {sorted(self.settings)}")
+        return self.settings[section]
 
     def list_shapes(self) -> list[ShapeEntry]:
         """Every shape of the catalog, sorted by id. Raises CatalogError for a missing folder or id clash."""
@@ -202,23 +207,36 @@ def _parse_source(raw: Any, where: str, data_root: Path) -> dict[str, Any]:
     return source
 
 
-def load_catalog_file(catalog_file: str | Path) -> dict[str, Catalog]:
-    """Parse and validate a whole catalog file. Returns {name: Catalog}."""
+def load_catalog_file(catalog_file: str | Path, sections: Mapping[str, type] = NO_SECTIONS) -> dict[str, Catalog]:
+    """Parse and validate a whole catalog file (every section by its config class). Returns {name: Catalog}."""
     catalog_file = Path(catalog_file)
     try:
-        document = yaml.safe_load(catalog_file.read_text())
+        raw = catalog_file.read_bytes()
     except FileNotFoundError as exc:
         raise CatalogError(f"catalog file {catalog_file} does not exist") from exc
-    except (OSError, yaml.YAMLError) as exc:
+    except OSError as exc:
+        raise CatalogError(f"catalog file {catalog_file} cannot be read: {exc}") from exc
+    key = tuple(sorted(sections.items()))
+    return dict(_parse(str(catalog_file), str(catalog_file.resolve()), raw, key))
+
+
+@functools.lru_cache(maxsize=16)
+def _parse(shown: str, resolved: str, raw: bytes, sections: tuple[tuple[str, type], ...]):
+    """The parse of one file content (cached: one parse per command however many stages ask)."""
+    catalog_file = Path(shown)
+    try:
+        document = yaml.safe_load(raw.decode("utf-8"))
+    except (UnicodeDecodeError, yaml.YAMLError) as exc:
         raise CatalogError(f"catalog file {catalog_file} cannot be read: {exc}") from exc
     document = _require_mapping(document, str(catalog_file))
     _check_keys(document, _TOP_KEYS, str(catalog_file))
 
-    data_root = (catalog_file.parent / str(document.get("data_root", "data"))).resolve()
+    data_root = (Path(resolved).parent / str(document.get("data_root", "data"))).resolve()
     layout = dict(DEFAULT_LAYOUT)
     custom_layout = _require_mapping(document.get("layout", {}), f"{catalog_file}: layout")
     _check_keys(custom_layout, set(DEFAULT_LAYOUT), f"{catalog_file}: layout")
     layout.update({key: str(value) for key, value in custom_layout.items()})
+    section_classes = dict(sections)
 
     entries = _require_mapping(document.get("catalogs"), f"{catalog_file}: catalogs")
     if not entries:
@@ -229,7 +247,7 @@ def load_catalog_file(catalog_file: str | Path) -> dict[str, Catalog]:
         if not isinstance(name, str) or _SAFE_ID.search(name):
             raise CatalogError(f"{where}: a name may hold only letters, digits, '_', '.' and '-'")
         entry = _require_mapping(raw_entry, where)
-        _check_keys(entry, _ENTRY_KEYS, where)
+        _check_keys(entry, _ENTRY_KEYS | set(section_classes), where)
         if "source" not in entry:
             raise CatalogError(f"{where}: a 'source' is required")
         source = _parse_source(entry["source"], where, data_root)
@@ -242,10 +260,11 @@ def load_catalog_file(catalog_file: str | Path) -> dict[str, Catalog]:
             raise CatalogError(f"{where}.label_names: expected a list of names")
         if len(set(label_names)) != len(label_names):
             raise CatalogError(f"{where}.label_names: names repeat: {label_names}")
-        stage_options = {}
-        for stage in STAGE_SECTIONS:
-            stage_options[stage] = dict(_require_mapping(entry.get(stage, {}) or {}, f"{where}.{stage}"))
-        paths = {
+        settings = {
+            section: load_section(cls, entry.get(section), f"{where}.{section}")
+            for section, cls in section_classes.items()
+        }
+        folders = {
             key: _inside(data_root / pattern.format(catalog=name), data_root, f"{where} (layout {key})")
             for key, pattern in layout.items()
         }
@@ -253,16 +272,17 @@ def load_catalog_file(catalog_file: str | Path) -> dict[str, Catalog]:
             name=name,
             source=source,
             label_names=tuple(label_names),
-            paths=paths,
-            stage_options=stage_options,
+            layout=CatalogLayout(**folders),
+            settings=MappingProxyType(settings),
             description=str(entry.get("description", "")),
+            file=shown,
         )
-    return catalogs
+    return tuple(catalogs.items())
 
 
-def load_catalog(catalog_file: str | Path, name: str) -> Catalog:
+def load_catalog(catalog_file: str | Path, name: str, sections: Mapping[str, type] = NO_SECTIONS) -> Catalog:
     """The catalog called `name`; CatalogError listing the defined names if there is none."""
-    catalogs = load_catalog_file(catalog_file)
+    catalogs = load_catalog_file(catalog_file, sections)
     if name not in catalogs:
         raise CatalogError(f"{catalog_file}: no catalog named {name!r}; defined: {sorted(catalogs)}")
     return catalogs[name]

@@ -84,3 +84,10 @@ def config_dict(config: Any) -> dict[str, Any]:
         for f in dataclasses.fields(config)
         if f.init
     }
+
+
+def load_section(cls: type[C], data: Mapping[str, Any] | None, where: str) -> C:
+    """A catalog section's config: `cls.from_section(data, where)` for a class that composes several
+    configs in one flat section, else `load_config`."""
+    custom = getattr(cls, "from_section", None)
+    return custom(data or {}, where) if custom else load_config(cls, data, where)

@@ -24,6 +24,7 @@ import shutil
 import socket
 import time
 import uuid
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,9 +32,21 @@ import numpy as np
 import zarr
 
 from pipeline.errors import StoreError
+from pipeline.files import TMP_PREFIX, replace_dir
 
 STAGE_GROUPS = ("shapes", "canonical", "correspondence", "assets", "failures")
-_TMP_PREFIX = ".tmp-"
+
+
+@dataclass(frozen=True)
+class FailureRecord:
+    """An item that failed a stage: the file or id it came from and why; kept until the item succeeds."""
+
+    stage: str
+    shape_id: str  # the item's id (a shape, or an asset's template__to__target)
+    source: str
+    reason: str
+    key: str  # the item's cache key when it failed: the same key is not retried unless asked
+    time: str = ""
 
 
 def init_store(store_path: Path) -> None:
@@ -55,20 +68,14 @@ def write_record(
     _require_store(store_path)
     group_dir = Path(store_path) / group
     final_dir = group_dir / name
-    tmp_name = f"{_TMP_PREFIX}{name}-{uuid.uuid4().hex[:8]}"
+    tmp_name = f"{TMP_PREFIX}{name}-{uuid.uuid4().hex[:8]}"
     record = zarr.open_group(store_path, mode="r+").require_group(group).create_group(tmp_name)
     for key, value in arrays.items():
         value = np.ascontiguousarray(value)
         chunks = value.shape if value.size else None
         record.create_array(key, data=value, chunks=chunks if chunks else "auto")
     record.attrs.update(json.loads(json.dumps(attrs)))  # plain JSON types only, fail here if not
-    trash = None
-    if final_dir.exists():
-        trash = group_dir / f"{_TMP_PREFIX}old-{name}-{uuid.uuid4().hex[:8]}"
-        os.rename(final_dir, trash)
-    os.rename(group_dir / tmp_name, final_dir)
-    if trash is not None:
-        shutil.rmtree(trash, ignore_errors=True)
+    replace_dir(group_dir / tmp_name, final_dir)
 
 
 def read_record(store_path: Path, group: str, name: str, keys: list[str] | None = None):
@@ -94,7 +101,7 @@ def list_records(store_path: Path, group: str) -> dict[str, dict[str, Any]]:
     records = {}
     for child in sorted(group_dir.iterdir()):
         meta = child / "zarr.json"
-        if child.name.startswith(_TMP_PREFIX) or not meta.is_file():
+        if child.name.startswith(TMP_PREFIX) or not meta.is_file():
             continue
         try:
             records[child.name] = json.loads(meta.read_text()).get("attributes", {})
@@ -114,7 +121,7 @@ def clean_temporaries(store_path: Path) -> int:
         group_dir = Path(store_path) / group
         if group_dir.is_dir():
             for child in group_dir.iterdir():
-                if child.name.startswith(_TMP_PREFIX):
+                if child.name.startswith(TMP_PREFIX):
                     shutil.rmtree(child, ignore_errors=True)
                     removed += 1
     return removed
@@ -124,16 +131,21 @@ def failure_name(stage: str, shape_id: str) -> str:
     return f"{stage}__{shape_id}"
 
 
-def write_failure(store_path: Path, stage: str, shape_id: str, source: str, reason: str, key: str) -> None:
-    """Record that `shape_id` failed `stage`, with the file and the reason (kept until it succeeds)."""
-    attrs = {"stage": stage, "shape_id": shape_id, "source": source, "reason": reason, "key": key,
-             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-    write_record(store_path, "failures", failure_name(stage, shape_id), {}, attrs)
+def write_failure(store_path: Path, failure: FailureRecord) -> None:
+    """Record that an item failed a stage, with the file and the reason (kept until it succeeds)."""
+    failure = FailureRecord(**{**asdict(failure), "time": failure.time or time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    write_record(store_path, "failures", failure_name(failure.stage, failure.shape_id), {}, asdict(failure))
 
 
-def list_failures(store_path: Path, stage: str | None = None) -> list[dict[str, Any]]:
-    return [attrs for attrs in list_records(store_path, "failures").values()
-            if stage is None or attrs.get("stage") == stage]
+def list_failures(store_path: Path, stage: str | None = None) -> list[FailureRecord]:
+    """Every failure record (of one stage), sorted by stage and item."""
+    fields = set(FailureRecord.__dataclass_fields__)
+    failures = [
+        FailureRecord(**{k: v for k, v in attrs.items() if k in fields})
+        for attrs in list_records(store_path, "failures").values()
+        if stage is None or attrs.get("stage") == stage
+    ]
+    return sorted(failures, key=lambda f: (f.stage, f.shape_id))
 
 
 def read_root_attrs(store_path: Path) -> dict[str, Any]:

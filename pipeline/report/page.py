@@ -1,6 +1,6 @@
 """The HTML report page: one self-contained file with an interactive 3D viewer of the assets.
 
-`write_report(out_dir, data)` turns a plain `ReportData` into `out_dir/report.html`. Everything the page
+`write_report(path, data)` turns a plain `ReportData` into one HTML file. Everything the page
 needs is inlined (CSS, the three.js bundle from `report_assets/`, images as base64, meshes as JSON), so it
 opens from file:// and loads nothing from the network. Every section is optional: a section without data
 says so instead of breaking the page, and an unreadable image or mesh is named in the page, not raised.
@@ -32,13 +32,9 @@ REPORT_CSS = ASSETS_DIR / "report.css"
 _DEFAULT_RGB = (150, 156, 166)  # shown for meshes that carry no colours
 
 
-def write_report(out_dir: Path | str, data: ReportData, limits: ReportLimits | None = None) -> Path:
-    """Write `out_dir/report.html` (self-contained, atomic) for `data`; returns its path."""
-    limits = limits or ReportLimits()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    page = render_report_html(data, limits)
-    return atomic_write(out_dir / "report.html", page)
+def write_report(path: Path | str, data: ReportData, limits: ReportLimits | None = None) -> Path:
+    """Write the page for `data` to `path` (self-contained, atomically); returns the path."""
+    return atomic_write(path, render_report_html(data, limits or ReportLimits()))
 
 def render_report_html(data: ReportData, limits: ReportLimits | None = None) -> str:
     """The report page as one HTML string (what `write_report` writes)."""

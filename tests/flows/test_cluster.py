@@ -16,9 +16,9 @@ import time
 import pytest
 
 from flows.pipeline import pipeline_flow
+from flows.registry import load_catalog
 from flows.runtime import WORKER_ENV
 from pipeline import store
-from pipeline.catalog import load_catalog
 from pipeline.store import StoreLock
 from tests.flows.test_deployment import BIN, start_background, stop_and_assert_gone, write_tiny_catalog
 
@@ -108,9 +108,10 @@ def test_pipeline_runs_on_an_existing_cluster(tmp_path, external_cluster):
     catalog = load_catalog(catalog_file, "tiny")
     assert len(store.read_manifest(catalog.store_path, "canonicalize")["ready"]) == 5
     # the Dask stages ran on the two external workers: preprocess in 2 chunks (4 + 1 shapes) side by side,
-    # canonicalize in 1; no LocalCluster was started (its workers would not be in this scheduler's stream)
+    # canonicalize in 1, each a task of the one stage runner; no LocalCluster was started (its workers
+    # would not be in this scheduler's stream)
     assert all(r["status"] == "OK" for r in records)
-    assert {key_split(r["key"]) for r in records} == {"preprocess_chunk", "canonicalize_chunk"}
+    assert [key_split(r["key"]) for r in records] == ["stage_chunk"] * 3
     assert {r["worker"] for r in records} == set(workers.values())
     assert all(p.poll() is None for p in processes)  # the cluster outlives the run: it is the user's
 

@@ -20,9 +20,9 @@ from pathlib import Path
 import pytest
 import yaml
 
+from flows.registry import load_catalog
 from flows.runtime import stop_process
 from pipeline import store
-from pipeline.catalog import load_catalog
 
 pytestmark = [pytest.mark.server, pytest.mark.slow]
 
@@ -227,8 +227,8 @@ def test_deploy_worker_and_run_on_a_tiny_catalog(tmp_path, prefect_server):
     assert store.read_manifest(catalog.store_path, "train")["checkpoint"]
     assert set(store.read_manifest(catalog.store_path, "canonicalize")["ready"]) == shapes
     assert set(store.list_records(catalog.store_path, "canonical")) == shapes
-    assert (catalog.paths["reports"] / "report.html").is_file()
-    (run_record,) = (catalog.paths["reports"] / "runs").glob("*.json")
+    assert (catalog.layout.report_page).is_file()
+    (run_record,) = catalog.layout.runs.glob("*.json")
     record = json.loads(run_record.read_text())
     assert record["stages"] == ["preprocess", "train", "canonicalize", "correspond", "assets", "report"]
     assert all(record["did_work"].values())

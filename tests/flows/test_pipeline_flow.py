@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from flows.pipeline import pipeline_flow
+from flows.registry import load_catalog
 from pipeline import store
 from pipeline.assets import read_asset_glb, read_asset_ply, read_library_index
-from pipeline.catalog import load_catalog
 from tests.flows.catalogs import TINY_TRAIN, write_chair, write_folder_catalog
 
 pytestmark = [pytest.mark.server, pytest.mark.slow]
@@ -44,7 +44,7 @@ def test_every_stage_ran_and_reported(first_run):
     summaries = run_["summaries"]
     assert summaries["train"]["trained"] and summaries["canonicalize"]["processed"] == N_CHAIRS
     assert summaries["report"]["written"]
-    assert (first_run["catalog"].paths["reports"] / "report.html").is_file()
+    assert (first_run["catalog"].layout.report_page).is_file()
 
 
 def test_canonical_coordinates_come_back_to_the_original(first_run):
@@ -87,7 +87,7 @@ def test_correspondence_maps_are_valid_and_a_template_maps_to_itself(first_run):
 
 def test_asset_files_reopen_and_the_index_lists_every_asset(first_run):
     catalog = first_run["catalog"]
-    rows = read_library_index(catalog.paths["assets"] / "library.csv")
+    rows = read_library_index(catalog.layout.library_index)
     assert len(rows) == N_CHAIRS * TOP_K
     assert {r["target"] for r in rows} == {f"chair{i}" for i in range(N_CHAIRS)}
     row = rows[0]
@@ -116,13 +116,13 @@ def test_rerun_is_a_no_op_then_new_shapes_are_embedded_and_removed_ones_leave(fi
     assert not train["trained"] and train["embedded"] == ["newchair"]
     assert grown["summaries"]["preprocess"]["processed"] == 1
     assert grown["summaries"]["canonicalize"]["processed"] == 1
-    rows = read_library_index(catalog.paths["assets"] / "library.csv")
+    rows = read_library_index(catalog.layout.library_index)
     assert len(rows) == (N_CHAIRS + 1) * TOP_K and "newchair" in {r["target"] for r in rows}
 
     (folder / "chair2.ply").unlink()
     shrunk = run(catalog_file, dask_cluster)
     assert shrunk["summaries"]["preprocess"]["gone"] == ["chair2"]
     assert "chair2" not in store.read_manifest(catalog.store_path, "train")["shapes"]
-    rows = read_library_index(catalog.paths["assets"] / "library.csv")
+    rows = read_library_index(catalog.layout.library_index)
     assert len(rows) == N_CHAIRS * TOP_K
     assert all("chair2" not in (r["template"], r["target"]) for r in rows)

@@ -8,9 +8,9 @@ import trimesh
 import yaml
 
 from flows.preprocess import preprocess_flow
+from flows.registry import load_catalog
 from flows.runtime import dask_task_runner
 from pipeline import store
-from pipeline.catalog import load_catalog
 from pipeline.shapes.procedural import LABEL_NAMES
 from tests.flows.catalogs import SMALL_PREPROCESS as SMALL
 from tests.flows.catalogs import write_folder_catalog as write_chairs

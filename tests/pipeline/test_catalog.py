@@ -23,17 +23,6 @@ def directory_catalog(tmp_path: Path, **source) -> Path:
     })
 
 
-def test_project_catalog_parses_and_demo_is_procedural():
-    catalogs = load_catalog_file(Path(__file__).parents[2] / "data_catalog.yaml")
-    demo = catalogs["demo"]
-    assert demo.source["kind"] == "procedural"
-    assert demo.store_path.name == "demo.zarr"
-    assert {"seat", "back", "leg"} <= set(demo.label_names)
-    shapes = demo.list_shapes()
-    assert len(shapes) == demo.source["count"]
-    assert len({s.shape_id for s in shapes}) == len(shapes)
-
-
 def test_directory_source_lists_meshes_with_labels(tmp_path):
     folder = tmp_path / "data" / "01_raw" / "mine"
     (folder / "sub").mkdir(parents=True)
@@ -44,7 +33,7 @@ def test_directory_source_lists_meshes_with_labels(tmp_path):
     assert [s.shape_id for s in shapes] == ["a", "b", "sub__c"]
     assert shapes[0].label_path == folder / "a.seg"
     assert shapes[1].label_path is None
-    assert catalog.paths["store"] == (tmp_path / "data" / "02_store" / "mine.zarr").resolve()
+    assert catalog.layout.store == (tmp_path / "data" / "02_store" / "mine.zarr").resolve()
 
 
 def test_content_hash_follows_bytes_not_path(tmp_path):

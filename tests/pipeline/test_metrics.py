@@ -23,13 +23,13 @@ from pipeline.metrics import (
     volumetric_iou,
     worst_chamfer_l1,
 )
+from shapeflow_model import enclosed_volume
 
 
 def sample_surface(vertices, faces, n, seed=0, source="mesh"):
     """(points, normals) of the one surface sampler (pipeline.geometry)."""
     s = _sample(vertices, faces, n, seed, source=source)
     return s.points, s.normals
-from shapeflow_model import enclosed_volume
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""The whole preprocess stage on one shape (pipeline/preprocess.py)."""
+"""The whole preprocess stage on one shape (pipeline/stages/preprocess.py)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import pytest
 import trimesh
 
 from pipeline import geometry as geo
-from pipeline.errors import CatalogError, InvalidMeshError
+from pipeline.errors import ConfigError, InvalidMeshError
 from pipeline.mesh_io import RawShape
-from pipeline.preprocess import PRESETS, PreprocessConfig, ProcessedShape, preprocess_shape
 from pipeline.shapes.procedural import LABEL_NAMES, generate_shape
+from pipeline.stages.preprocess import PRESETS, PreprocessConfig, ProcessedShape, preprocess_shape
 
 
 @pytest.fixture(scope="module")
@@ -141,10 +141,10 @@ def test_too_many_faces_is_refused():
 def test_config_from_dict_fingerprint_and_presets():
     cfg = PreprocessConfig.from_dict({"simplify_ratio": 0.2, "n_surface": 1000})
     assert cfg.simplify_ratio == 0.2 and cfg.n_surface == 1000
-    with pytest.raises(CatalogError, match="n_surfaces") as info:
+    with pytest.raises(ConfigError, match="n_surfaces") as info:
         PreprocessConfig.from_dict({"n_surfaces": 10})
     assert "n_surface" in str(info.value) and "simplify_ratio" in str(info.value)
-    with pytest.raises(CatalogError, match="simplify_ratio"):
+    with pytest.raises(ConfigError, match="simplify_ratio"):
         PreprocessConfig(simplify_ratio=0.0)
     assert PreprocessConfig().fingerprint() == PreprocessConfig().fingerprint()
     assert PreprocessConfig().fingerprint() != PreprocessConfig(seed=1).fingerprint()
@@ -155,9 +155,9 @@ def test_config_from_dict_fingerprint_and_presets():
         PreprocessConfig.from_dict({"padding": 0}).fingerprint()
         == PreprocessConfig(padding=0.0).fingerprint()
     )
-    with pytest.raises(CatalogError, match="n_surface must be an integer"):
+    with pytest.raises(ConfigError, match="n_surface must be an integer"):
         PreprocessConfig.from_dict({"n_surface": "many"})
-    with pytest.raises(CatalogError, match="union_overlaps"):
+    with pytest.raises(ConfigError, match="union_overlaps"):
         PreprocessConfig.from_dict({"union_overlaps": "yes"})
-    with pytest.raises(CatalogError, match="quick"):
+    with pytest.raises(ConfigError, match="quick"):
         PreprocessConfig.preset("nope")

@@ -192,7 +192,7 @@ def test_report_limits_from_dict_rejects_unknown_keys():
 
 
 def test_empty_report_says_so_for_every_section(tmp_path):
-    path = write_report(tmp_path / "out", ReportData())
+    path = write_report(tmp_path / "out" / "report.html", ReportData())
     page = path.read_text()
     for text in [
         "No run information",
@@ -471,7 +471,7 @@ def _canvas_screenshot(browser: _DevTools, session: str, out: Path):
 
 
 def test_report_renders_in_headless_chromium(browser, tmp_path):
-    html_path = write_report(tmp_path / "report", _full_data(tmp_path))
+    html_path = write_report(tmp_path / "report" / "report.html", _full_data(tmp_path))
     session, start = _open(browser, html_path)
     browser.wait_for(session, "window.viewerReady === true")
 
@@ -502,7 +502,7 @@ def test_report_renders_in_headless_chromium(browser, tmp_path):
 
 
 def test_empty_report_renders_in_headless_chromium(browser, tmp_path):
-    html_path = write_report(tmp_path / "report", ReportData(title="nothing yet"))
+    html_path = write_report(tmp_path / "report" / "report.html", ReportData(title="nothing yet"))
     session, start = _open(browser, html_path)
     assert browser.evaluate(session, "document.title") == "nothing yet"
     assert browser.evaluate(session, "document.querySelectorAll('p.empty').length") == 8

@@ -51,10 +51,10 @@ def test_attrs_must_be_json(store_path):
 
 
 def test_failures_are_recorded_per_stage(store_path):
-    store.write_failure(store_path, "preprocess", "a", "/x/a.obj", "empty mesh", "k")
-    store.write_failure(store_path, "train", "b", "b", "diverged", "k")
+    store.write_failure(store_path, store.FailureRecord("preprocess", "a", "/x/a.obj", "empty mesh", "k"))
+    store.write_failure(store_path, store.FailureRecord("train", "b", "b", "diverged", "k"))
     (failure,) = store.list_failures(store_path, "preprocess")
-    assert failure["source"] == "/x/a.obj" and failure["reason"] == "empty mesh"
+    assert failure.source == "/x/a.obj" and failure.reason == "empty mesh" and failure.time
     assert len(store.list_failures(store_path)) == 2
 
 

@@ -1,4 +1,4 @@
-"""The reconstruct flow's input handling and tables (no Prefect server: plain functions)."""
+"""The reconstruct stage's input handling and tables (plain functions, no Prefect)."""
 
 from __future__ import annotations
 
@@ -6,9 +6,15 @@ import numpy as np
 import pytest
 import trimesh
 
-from flows.reconstruct import load_point_folder, normalise_points, read_point_cloud, summary_table
 from pipeline.errors import InvalidMeshError
+from pipeline.geometry import normalise_to_unit_cube
 from pipeline.metrics import MeshScores
+from pipeline.readers import read_points
+from pipeline.stages.reconstruct import MIN_POINTS, load_point_folder, summary_table
+
+
+def read_point_cloud(path):
+    return read_points(path, MIN_POINTS)
 
 
 def cloud(n: int = 50, seed: int = 0) -> np.ndarray:
@@ -31,7 +37,8 @@ def test_a_bad_file_is_recorded_and_the_others_go_on(tmp_path):
     np.savetxt(tmp_path / "few.xyz", cloud(3))
     (tmp_path / "empty.xyz").write_text("")
     (tmp_path / "notes.txt").write_text("not a point cloud: ignored")
-    points, sources, failures = load_point_folder(tmp_path)
+    inputs = load_point_folder(tmp_path, normalize=False)
+    points, sources, failures = inputs.observations, inputs.sources, inputs.failures
     assert list(points) == ["good"] and sources["good"].endswith("good.npy")
     reasons = {f["observation"]: f["reason"] for f in failures}
     assert set(reasons) == {"garbage", "nan", "few", "empty"}
@@ -44,13 +51,14 @@ def test_a_bad_file_is_recorded_and_the_others_go_on(tmp_path):
 def test_clashing_stems_keep_their_suffix(tmp_path):
     np.save(tmp_path / "a.npy", cloud(seed=1))
     np.savetxt(tmp_path / "a.xyz", cloud(seed=2))
-    points, _, failures = load_point_folder(tmp_path)
-    assert sorted(points) == ["a_npy", "a_xyz"] and not failures
+    inputs = load_point_folder(tmp_path)
+    assert sorted(inputs.observations) == ["a_npy", "a_xyz"] and not inputs.failures
+    assert set(inputs.transforms) == {"a_npy", "a_xyz"}  # normalised to the unit cube, transform kept
 
 
 def test_normalisation_fits_the_unit_cube_and_inverts():
     pts = cloud() * np.array([3.0, 1.0, 0.5]) + 7.0
-    normed, center, scale = normalise_points(pts)
+    normed, center, scale = normalise_to_unit_cube(pts)
     assert np.ptp(normed, axis=0).max() == pytest.approx(1.0) and np.abs(normed).max() <= 0.5 + 1e-6
     np.testing.assert_allclose(normed / scale + center, pts, atol=1e-5)
 

@@ -1,51 +1,41 @@
-"""The preprocess stage for one shape: raw mesh -> watertight, normalised, simplified mesh + samples.
+"""Stage `preprocess`: every shape of a catalog, raw mesh -> watertight, normalised, simplified mesh + samples.
 
-``preprocess_shape(raw, cfg)`` runs, in order: validate/clean, make watertight, normalise to the
-unit cube, simplify, sample the surface, sample occupancy. It is pure (arrays in, arrays out),
-deterministic for ``cfg.seed``, and raises ``InvalidMeshError(raw.source, reason)`` for any input
-it cannot turn into a closed mesh.
+The pure function is ``preprocess_shape(raw, cfg)``: validate/clean, make watertight, normalise to the
+unit cube, simplify, sample the surface, sample occupancy (arrays in, arrays out, deterministic for
+``cfg.seed``); it raises ``InvalidMeshError(raw.source, reason)`` for any input it cannot turn into a
+closed mesh. Every stored array describes the simplified mesh: surface samples, their normals and
+labels, and the occupancy labels all come from it, so that one ProcessedShape is one consistent shape.
 
-Every stored array describes the simplified mesh: surface samples, their normals and labels,
-and the occupancy labels all come from it, so that one ProcessedShape is one consistent shape.
+Around it, the stage over a catalog: a shape's cache key is the sha256 of its source file(s) (or
+generator parameters) plus the config and code version, stored inside the shape's record
+(`store/shapes/<id>`), so that a rerun redoes only shapes whose key changed.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from pipeline import geometry as geo
-from pipeline.errors import CatalogError, InvalidMeshError, ShapeFlowError
-from pipeline.mesh_io import RawShape
+from pipeline import store
+from pipeline.catalog import Catalog, ShapeEntry
+from pipeline.config import config_dict, load_config
+from pipeline.errors import ConfigError, InvalidMeshError, ShapeFlowError
+from pipeline.mesh_io import RawShape, load_mesh_file
+from pipeline.records import PreprocessManifest
+from pipeline.shapes.procedural import GENERATOR_VERSION, generate_shape
+from pipeline.stages.base import Item, ItemStage, StageRun, now
 
-__all__ = ["PreprocessConfig", "ProcessedShape", "PRESETS", "PREPROCESS_VERSION", "preprocess_shape"]
-
-# Bump when the algorithm's output changes for the same config: it enters the fingerprint.
+STAGE = "preprocess"
+# Bump when the algorithm's output changes for the same config: it enters every shape's key.
 PREPROCESS_VERSION = "1"
-
-
-# The type of each PreprocessConfig field, checked on construction (values come from YAML).
-_FIELD_KINDS = {
-    "simplify_ratio": "float",
-    "target_faces": "int|None",
-    "min_faces": "int",
-    "n_surface": "int",
-    "n_occupancy": "int",
-    "near_surface_fraction": "float",
-    "near_surface_sigma": "float",
-    "padding": "float",
-    "max_input_faces": "int",
-    "remesh_resolution": "int",
-    "union_overlaps": "bool",
-    "max_volume_change": "float",
-    "seed": "int",
-}
 
 
 @dataclass(frozen=True)
@@ -81,22 +71,6 @@ class PreprocessConfig:
 
     def __post_init__(self) -> None:
         problems = []
-        # Types first (YAML gives ints for whole floats; coerce them so that equal configs have
-        # equal fingerprints).
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            kind = _FIELD_KINDS[f.name]
-            if kind == "float" and isinstance(value, int) and not isinstance(value, bool):
-                object.__setattr__(self, f.name, float(value))
-            elif kind == "float" and not isinstance(value, float):
-                problems.append(f"{f.name} must be a number, got {value!r}")
-            elif kind in ("int", "int|None") and (isinstance(value, bool) or not isinstance(value, int)):
-                if not (kind == "int|None" and value is None):
-                    problems.append(f"{f.name} must be an integer, got {value!r}")
-            elif kind == "bool" and not isinstance(value, bool):
-                problems.append(f"{f.name} must be true or false, got {value!r}")
-        if problems:
-            raise CatalogError("invalid preprocess config: " + "; ".join(problems))
         if not 0.0 < self.simplify_ratio <= 1.0:
             problems.append(f"simplify_ratio must be in (0, 1], got {self.simplify_ratio}")
         if self.target_faces is not None and self.target_faces < 4:
@@ -113,26 +87,22 @@ class PreprocessConfig:
         if self.seed < 0:
             problems.append(f"seed must be >= 0, got {self.seed}")
         if problems:
-            raise CatalogError("invalid preprocess config: " + "; ".join(problems))
+            raise ConfigError("invalid preprocess config: " + "; ".join(problems))
 
     @classmethod
     def from_dict(cls, d: dict) -> PreprocessConfig:
-        """Build from a mapping (e.g. a catalog's YAML); unknown keys raise CatalogError."""
-        valid = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(d) - set(valid))
-        if unknown:
-            raise CatalogError(f"unknown preprocess config keys {unknown}; valid keys: {valid}")
-        return cls(**d)
+        """Build from a mapping (e.g. a catalog's YAML); see `pipeline.config.load_config`."""
+        return load_config(cls, d, "preprocess config")
 
     @classmethod
     def preset(cls, name: str) -> PreprocessConfig:
         """A named preset (see PRESETS)."""
         if name not in PRESETS:
-            raise CatalogError(f"unknown preprocess preset {name!r}; valid presets: {sorted(PRESETS)}")
+            raise ConfigError(f"unknown preprocess preset {name!r}; valid presets: {sorted(PRESETS)}")
         return PRESETS[name]
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        return config_dict(self)
 
     def fingerprint(self) -> str:
         """Stable hash of every field and of the algorithm version (part of cache keys)."""
@@ -265,3 +235,90 @@ def _jsonable(obj):
     if isinstance(obj, np.generic):
         return obj.item()
     return obj
+
+
+# ---------------------------------------------------------------------------------------------------
+# The stage over a catalog
+
+
+def shape_key(entry: ShapeEntry, cfg: PreprocessConfig, label_names: tuple[str, ...]) -> str:
+    generator = GENERATOR_VERSION if entry.procedural else ""
+    salt = f"{STAGE}/{PREPROCESS_VERSION}/{generator}/{cfg.fingerprint()}/{','.join(label_names)}"
+    return entry.content_hash(salt)
+
+
+def load_raw_shape(entry: ShapeEntry, label_names: tuple[str, ...]) -> RawShape:
+    if entry.procedural is not None:
+        return generate_shape(*entry.procedural)
+    return load_mesh_file(entry.mesh_path, entry.label_path, list(label_names) or None)
+
+
+def to_record(processed: ProcessedShape) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Split a ProcessedShape into its arrays and its JSON attrs."""
+    arrays, attrs = {}, {}
+    for item in fields(processed):
+        value = getattr(processed, item.name)
+        if isinstance(value, np.ndarray) and item.name != "center":
+            arrays[item.name] = value
+        else:
+            attrs[item.name] = value.tolist() if isinstance(value, np.ndarray) else value
+    return arrays, attrs
+
+
+@dataclass(frozen=True)
+class Context:
+    cfg: PreprocessConfig
+    label_names: tuple[str, ...]
+    store_path: Path
+
+
+def plan(catalog: Catalog) -> tuple[list[Item], list[str]]:
+    """Every shape of the catalog as an item with its key, and the ids of records no longer listed."""
+    cfg: PreprocessConfig = catalog.config(STAGE)
+    items = [
+        Item(entry.shape_id, shape_key(entry, cfg, catalog.label_names), entry.source, entry)
+        for entry in catalog.list_shapes()
+    ]
+    listed = {item.id for item in items}
+    gone = sorted(set(store.list_records(catalog.store_path, "shapes")) - listed)
+    return items, gone
+
+
+def _run(item: Item, ctx: Context) -> dict[str, Any]:
+    raw = load_raw_shape(item.data, ctx.label_names)
+    arrays, attrs = to_record(preprocess_shape(raw, ctx.cfg))
+    attrs.update(key=item.key, source=item.source, label_names=list(ctx.label_names), metadata=raw.metadata)
+    store.write_record(ctx.store_path, "shapes", item.id, arrays, attrs)
+    return {}
+
+
+def _prepare(ctx: Context) -> Context:
+    return ctx
+
+
+SHAPES = ItemStage(name=STAGE, group="shapes", prepare=_prepare, run=_run, chunk_size=4)
+
+
+def finish(catalog: Catalog, run: StageRun, gone: list[str], seconds: float) -> dict[str, Any]:
+    """Write the stage's manifest; returns its summary."""
+    summary = {
+        "catalog": catalog.name,
+        "store": str(catalog.store_path),
+        "listed": len(run.items),
+        **run.counts(),
+        "gone": gone,
+        "seconds": seconds,
+        "shape_seconds": [o.seconds for o in run.outcomes if o.ok],
+    }
+    PreprocessManifest(
+        ready=tuple(run.ready),
+        keys=run.keys,
+        failed=tuple(sorted(f.shape_id for f in run.failures)),
+        gone=tuple(gone),
+        label_names=catalog.label_names,
+        config=config_dict(catalog.config(STAGE)),
+        last_run=now(),
+        processed=summary["processed"],
+        seconds=seconds,
+    ).write(catalog.store_path)
+    return summary

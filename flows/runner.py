@@ -1,0 +1,86 @@
+"""The one stage runner: list the work, compare cache keys, chunk it onto Dask, guard each item, record
+failures, report progress. Every item stage runs through `run_stage`.
+
+The per-item work is `pipeline.stages.base.process_items` (plain Python, each item guarded), run here in
+one Prefect task per chunk on the flow's task runner (Dask). A chunk whose task dies (a crashed worker, a
+native abort) fails its items, recorded; the run goes on. This is the place for what every stage's run
+shares: a lock for every writer, checksums verified on read, per-item time and memory bounds, run-logger
+summaries and artifacts, starting Dask only when there is work.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+from prefect.futures import as_completed
+from tqdm import tqdm
+
+from pipeline.stages.base import (
+    Item,
+    ItemStage,
+    Outcome,
+    StageRun,
+    crashed,
+    finish_run,
+    process_items,
+    record_outcome,
+    todo_items,
+)
+
+
+@task(name="stage-chunk", cache_policy=NO_CACHE)
+def stage_chunk(stage: ItemStage, items: list[Item], context: Any) -> list[Outcome]:
+    """A chunk of a stage's items, each guarded (on a Dask worker)."""
+    return process_items(stage, items, context)
+
+
+def chunked(items: Sequence, size: int) -> list[list]:
+    size = max(1, int(size))
+    return [list(items[i : i + size]) for i in range(0, len(items), size)]
+
+
+def run_stage(
+    stage: ItemStage,
+    store_path: Path,
+    items: Sequence[Item],
+    context: Any,
+    *,
+    retry_failed: bool = False,
+    chunk_size: int | None = None,
+    show_progress: bool = True,
+    desc: str = "",
+) -> StageRun:
+    """Do every item of `items` whose record is not current; returns what came of it (see the module doc)."""
+    todo = todo_items(stage, store_path, items, retry_failed)
+    if todo and stage.check is not None:
+        stage.check(context)
+    submit = stage_chunk.with_options(name=f"{stage.name}-chunk").submit
+    futures = {submit(stage, chunk, context): chunk for chunk in chunked(todo, chunk_size or stage.chunk_size)}
+    by_id = {item.id: item for item in todo}
+    outcomes: list[Outcome] = []
+    bar = tqdm(total=len(todo), desc=desc or stage.name, unit=stage.unit, disable=not show_progress)
+    for future in as_completed(list(futures)):
+        try:
+            done = future.result()
+        except Exception as exc:  # noqa: BLE001 - isolate the chunk, keep the run going
+            done = crashed(futures[future], stage.name, exc)
+        for outcome in done:
+            record_outcome(stage, store_path, by_id[outcome.id], outcome)
+        outcomes.extend(done)
+        bar.update(len(done))
+        bar.set_postfix(failed=sum(not o.ok for o in outcomes))
+    bar.close()
+    return finish_run(stage, store_path, items, todo, outcomes)
+
+
+def describe_counts(stage: str, summary: dict[str, Any], total: int) -> list[str]:
+    """The CLI's lines for an item stage: counts, then each failure."""
+    lines = [
+        f"{stage} {summary['catalog']}: {total} items, {summary['processed']} computed, "
+        f"{summary['skipped']} up to date, {len(summary['failed'])} failed ({summary['seconds']:.1f} s)"
+    ]
+    return lines + [f"  FAILED {f['shape_id']}: {f['reason'].splitlines()[0][:300]}" for f in summary["failed"]]

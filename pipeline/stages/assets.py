@@ -1,0 +1,209 @@
+"""Stage `assets`: the deformed asset library.
+
+For each target shape, its top-k templates (nearest in latent space) are deformed into it: the template's
+own mesh (its style: connectivity, details) moved by Phi_template->target (the target's structure).
+`build_asset` (pure) gives the deformed mesh, every vertex annotated with its canonical coordinates (also
+as RGB colour), the part label transferred from the target and the index of its corresponding target
+vertex, and its quality figures. Each asset is written as PLY and GLB, its per-vertex maps go to the store
+(`assets/<asset_id>`), and an index of the library (CSV + Parquet) lists every asset. An asset's key is
+its (template, target, model) and the options that change its files (formats, quality samples), so that
+raising `top_k` builds only the new assets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline import store
+from pipeline.assets import AnnotatedMesh, asset_quality, write_asset_glb, write_asset_ply, write_library_index
+from pipeline.catalog import Catalog
+from pipeline.correspondence import nearest_correspondence, transfer_labels
+from pipeline.errors import ConfigError, StoreError
+from pipeline.files import content_key
+from pipeline.layout import CatalogLayout
+from pipeline.records import AssetsManifest, CanonicalManifest, ModelManifest, load_latent_table
+from pipeline.stages.base import Item, ItemStage, StageRun, now
+from pipeline.stages.correspond import CanonicalShape, load_canonical_shape
+
+STAGE = "assets"
+FORMATS = ("ply", "glb")
+
+
+@dataclass(frozen=True)
+class AssetsConfig:
+    """The catalog's `assets:` section."""
+
+    top_k: int = 3
+    """Templates deformed into each target (nearest in latent space first)."""
+    formats: tuple[str, ...] = FORMATS
+    """Mesh formats written per asset."""
+    quality_samples: int = 30_000
+    """Points sampled on the deformed mesh for its Chamfer-L1 to the target."""
+
+    def __post_init__(self) -> None:
+        bad = sorted(set(self.formats) - set(FORMATS))
+        if bad:
+            raise ConfigError(f"formats: unknown format(s) {bad}; valid are {sorted(FORMATS)}")
+        if self.top_k < 1:
+            raise ConfigError("top_k must be >= 1")
+
+
+def asset_id(template: str, target: str) -> str:
+    return f"{template}__to__{target}"
+
+
+@dataclass(frozen=True)
+class Asset:
+    """A template deformed into a target: the annotated mesh and its quality figures."""
+
+    mesh: AnnotatedMesh
+    quality: dict[str, Any]
+    label_agreement_with_template: float
+
+
+def build_asset(
+    model: Any,
+    latents: dict[str, np.ndarray],
+    template_id: str,
+    template: CanonicalShape,
+    target_id: str,
+    target: CanonicalShape,
+    quality_samples: int = 30_000,
+) -> Asset:
+    """Deform the template's mesh into the target and annotate it (see the module docstring)."""
+    from shapeflow_model import deform_points
+
+    name = asset_id(template_id, target_id)
+    deformed = deform_points(model, latents, template.vertices, template_id, target_id)
+    canonical = template.vertices_canonical  # Phi_t0(v): shared by the template and its deformation
+    index, distance = nearest_correspondence(canonical, target.vertices_canonical, name=name)
+    labels = transfer_labels(index, target.vertex_labels).astype(np.int32)
+    quality = asset_quality(
+        deformed,
+        template.faces,
+        template.vertices,
+        target.surface_points,
+        target.surface_normals,
+        n_samples=quality_samples,
+        name=name,
+    )
+    mesh = AnnotatedMesh(deformed, template.faces, canonical, labels, index, distance)
+    return Asset(mesh, quality, float((labels == template.vertex_labels).mean()))
+
+
+def index_row(aid: str, template: str, target: str, asset: Asset, files: dict[str, Path]) -> dict[str, Any]:
+    """The asset's row of the library index (LIBRARY_COLUMNS, then extras)."""
+    q = asset.quality
+    return {
+        "asset_id": aid,
+        "template": template,
+        "target": target,
+        **{k: q[k] for k in ("chamfer_l1", "volume_ratio", "degenerate_faces", "self_intersects", "n_vertices")},
+        "file_ply": str(files.get("ply", "")),
+        "file_glb": str(files.get("glb", "")),
+        "normal_consistency": q.get("normal_consistency"),
+        "label_agreement_with_template": asset.label_agreement_with_template,
+    }
+
+
+@dataclass(frozen=True)
+class Context:
+    layout: CatalogLayout
+    checkpoint: str
+    latent_table: str
+    cfg: AssetsConfig
+
+
+def plan(catalog: Catalog, model: ModelManifest) -> tuple[list[Item], Context]:
+    """Every (template, target) pair the library wants now, keyed by what changes it."""
+    from shapeflow_model import nearest_in_latent
+
+    cfg: AssetsConfig = catalog.config(STAGE)
+    canonical = CanonicalManifest.read(catalog.store_path)
+    canonical_keys = canonical.keys if canonical else {}
+    shape_ids = sorted(sid for sid in model.shapes if sid in canonical_keys)
+    if len(shape_ids) < 2:
+        raise StoreError(f"catalog {catalog.name!r}: assets need at least 2 canonical shapes")
+    latents = model.latents()
+    active = {sid: latents[sid] for sid in shape_ids}
+    files_key = {"formats": list(cfg.formats), "quality_samples": cfg.quality_samples}
+    items = []
+    for target in shape_ids:
+        for template in nearest_in_latent(active, target, cfg.top_k):
+            key = content_key(STAGE, canonical_keys[template], canonical_keys[target], model.checkpoint_sha, files_key)
+            aid = asset_id(template, target)
+            items.append(Item(aid, key, aid, (template, target)))
+    return items, Context(catalog.layout, model.checkpoint, model.latent_table, cfg)
+
+
+def _prepare(ctx: Context) -> dict[str, Any]:
+    from shapeflow_model import load_model
+
+    model, _, _ = load_model(ctx.checkpoint)
+    return {"ctx": ctx, "model": model, "latents": load_latent_table(Path(ctx.latent_table)), "shapes": {}}
+
+
+def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
+    ctx: Context = state["ctx"]
+    shapes = state["shapes"]
+    template_id, target_id = item.data
+    for sid in item.data:
+        if sid not in shapes:
+            shapes[sid] = load_canonical_shape(ctx.layout.store, sid)
+    asset = build_asset(
+        state["model"], state["latents"], template_id, shapes[template_id], target_id, shapes[target_id],
+        ctx.cfg.quality_samples,
+    )  # fmt: skip
+    files = {}
+    if "ply" in ctx.cfg.formats:
+        comments = [f"template {template_id}", f"target {target_id}"]
+        files["ply"] = write_asset_ply(ctx.layout.asset_file(target_id, item.id, "ply"), asset.mesh, comments)
+    if "glb" in ctx.cfg.formats:
+        meta = {"template": template_id, "target": target_id, "checkpoint": ctx.checkpoint}
+        files["glb"] = write_asset_glb(ctx.layout.asset_file(target_id, item.id, "glb"), asset.mesh, meta, item.id)
+    row = index_row(item.id, template_id, target_id, asset, files)
+    m = asset.mesh
+    arrays = {
+        "vertices": m.vertices,
+        "canonical": m.canonical,
+        "labels": m.labels,
+        "target_vertex": m.target_vertex,
+        "target_distance": m.target_distance,
+    }
+    store.write_record(ctx.layout.store, "assets", item.id, arrays, {"key": item.key, "row": row})
+    return {}
+
+
+PAIRS = ItemStage(name=STAGE, group="assets", prepare=_prepare, run=_run, chunk_size=6, unit="asset")
+
+
+def finish(catalog: Catalog, run: StageRun, seconds: float) -> dict[str, Any]:
+    """Write the library index and the stage's manifest; returns its summary."""
+    layout = catalog.layout
+    rows = [run.records[aid]["row"] for aid in run.ready]
+    index_files = write_library_index(layout.library_index, rows) if rows else []
+    summary = {
+        "catalog": catalog.name,
+        "assets": len(run.items),
+        **run.counts(),
+        "index": [str(p) for p in index_files],
+        "folder": str(layout.assets),
+        "self_intersecting": sum(bool(r["self_intersects"]) for r in rows),
+        "mean_chamfer_l1": float(np.mean([r["chamfer_l1"] for r in rows])) if rows else None,
+        "seconds": seconds,
+    }
+    AssetsManifest(
+        ready=tuple(sorted(run.ready)),
+        keys=run.keys,
+        index=tuple(summary["index"]),
+        mean_chamfer_l1=summary["mean_chamfer_l1"],
+        self_intersecting=summary["self_intersecting"],
+        last_run=now(),
+        processed=summary["processed"],
+        seconds=seconds,
+    ).write(catalog.store_path)
+    return summary

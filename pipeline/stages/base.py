@@ -1,0 +1,177 @@
+"""What every item stage shares: work items with cache keys, the per-item guard, and a run's outcome.
+
+A stage that works item by item (preprocess, canonicalize, correspond, assets) is an `ItemStage`: how to
+prepare a chunk (load what its items share, e.g. the model, once), how to do one item (read its inputs,
+call the stage's pure function, write its record), and optionally how to do several at once (one batched
+solve). This module is the plain-Python half of the stage runner (`flows.runner.run_stage` is the other,
+which chunks the work onto Dask and shows progress):
+
+- `todo_items`: the items whose record is missing or carries another cache key (an item that failed
+  with the same key is not retried unless asked);
+- `process_items`: one chunk, each item guarded: a failure is that item's outcome and the others go on;
+  a batch that fails is redone one item at a time, so that a bad item fails alone;
+- `record_outcome` / `finish_run`: failure records kept or cleared, and what is ready afterwards.
+Tests call them directly, with no Prefect or Dask.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline import store
+from pipeline.errors import ShapeFlowError
+from pipeline.store import FailureRecord
+
+
+@dataclass(frozen=True)
+class Item:
+    """One unit of a stage's work: a shape, an asset, an observation."""
+
+    id: str  # the name of its record in the stage's store group
+    key: str  # its cache key: what changes its output, and nothing else
+    source: str = ""  # what a failure names (a file, or the id)
+    data: Any = None  # its own small inputs (a catalog entry, a template/target pair)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What came of one item: ok, or failed with the reason; `info` is a small JSON summary."""
+
+    id: str
+    ok: bool
+    seconds: float = 0.0
+    reason: str = ""
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ItemStage:
+    """How a stage does its items (module-level functions, so that Dask pickles them by reference)."""
+
+    name: str  # failures are filed under it
+    group: str | None  # the store group with one record per item; None: outcomes are the results
+    prepare: Callable[[Any], Any]  # context -> what a chunk's items share (loaded once per chunk)
+    run: Callable[[Item, Any], dict[str, Any]]  # one item: writes its record, returns a small summary
+    run_batch: Callable[[list[Item], Any], list[dict[str, Any]]] | None = None  # several at once
+    check: Callable[[Any], None] | None = None  # once in the flow before any work (a model that loads)
+    chunk_size: int = 4  # items per Dask task: tasks should take seconds (STACK.md)
+    unit: str = "shape"
+
+
+def failure_reason(exc: BaseException) -> str:
+    """One line for a failure record: our errors speak for themselves, others get their type."""
+    return str(exc) if isinstance(exc, ShapeFlowError) else f"{type(exc).__name__}: {exc}"
+
+
+def todo_items(stage: ItemStage, store_path: Path, items: Sequence[Item], retry_failed: bool = False) -> list[Item]:
+    """The items that need work: no current record under their key, and not known to fail with it."""
+    done = store.list_records(store_path, stage.group) if stage.group else {}
+    failed = {f.shape_id: f.key for f in store.list_failures(store_path, stage.name)}
+    return [
+        item
+        for item in items
+        if (stage.group is None or done.get(item.id, {}).get("key") != item.key)
+        and (retry_failed or failed.get(item.id) != item.key)
+    ]
+
+
+def _guarded(run: Callable[[Item, Any], dict], item: Item, state: Any) -> Outcome:
+    started = time.perf_counter()
+    try:
+        info = run(item, state)
+    except Exception as exc:  # noqa: BLE001 - one bad item must never stop the others
+        return Outcome(item.id, False, time.perf_counter() - started, failure_reason(exc))
+    return Outcome(item.id, True, time.perf_counter() - started, info=info or {})
+
+
+def process_items(stage: ItemStage, items: Sequence[Item], context: Any) -> list[Outcome]:
+    """Do a chunk of items, each guarded (see the module docstring); never raises for an item."""
+    items = list(items)
+    started = time.perf_counter()
+    try:
+        state = stage.prepare(context)
+    except Exception as exc:  # noqa: BLE001 - what the chunk shares is broken: every item says so
+        reason = f"{stage.name}: {failure_reason(exc)}"
+        return [Outcome(item.id, False, 0.0, reason) for item in items]
+    if stage.run_batch is not None and len(items) > 1:
+        try:
+            infos = stage.run_batch(items, state)
+        except Exception:  # noqa: BLE001, S110 - a bad item spoils a shared solve: redo them one by one
+            pass
+        else:
+            each = (time.perf_counter() - started) / len(items)
+            return [Outcome(item.id, True, each, info=info) for item, info in zip(items, infos, strict=True)]
+    return [_guarded(stage.run, item, state) for item in items]
+
+
+def crashed(items: Sequence[Item], stage: str, exc: BaseException) -> list[Outcome]:
+    """Outcomes of a chunk whose task itself died (a worker crash, a native abort): every item failed."""
+    reason = f"{stage} task failed (worker crash or error outside the per-item guard): {failure_reason(exc)}"
+    return [Outcome(item.id, False, 0.0, reason) for item in items]
+
+
+def record_outcome(stage: ItemStage, store_path: Path, item: Item, outcome: Outcome) -> None:
+    """Keep the store's failure records true: an item that succeeded loses its old one, a failure gets one."""
+    if outcome.ok:
+        store.remove_record(store_path, "failures", store.failure_name(stage.name, item.id))
+    else:
+        failure = FailureRecord(stage.name, item.id, item.source or item.id, outcome.reason, item.key)
+        store.write_failure(store_path, failure)
+
+
+@dataclass
+class StageRun:
+    """The outcome of one run of an item stage over its current items."""
+
+    stage: str
+    items: list[Item]
+    todo: list[Item]
+    outcomes: list[Outcome]
+    records: dict[str, dict[str, Any]]  # attrs of the stage group's records after the run
+    failures: list[FailureRecord]  # failure records of the current items
+    stored: bool = True  # the stage keeps a record per item (else its outcomes are its results)
+
+    @property
+    def ready(self) -> list[str]:
+        """Items whose record is current (for a stage without records: those that succeeded now)."""
+        if not self.stored:
+            return [o.id for o in self.outcomes if o.ok]
+        return [item.id for item in self.items if self.records.get(item.id, {}).get("key") == item.key]
+
+    @property
+    def keys(self) -> dict[str, str]:
+        ready = set(self.ready)
+        return {item.id: item.key for item in self.items if item.id in ready}
+
+    def counts(self) -> dict[str, Any]:
+        """The figures every stage summary carries."""
+        return {
+            "attempted": len(self.outcomes),
+            "processed": sum(o.ok for o in self.outcomes),
+            "skipped": len(self.items) - len(self.todo),
+            "failed": [asdict(f) for f in self.failures],
+            "did_work": bool(self.outcomes),
+        }
+
+
+def finish_run(
+    stage: ItemStage, store_path: Path, items: Sequence[Item], todo: Sequence[Item], outcomes: Sequence[Outcome]
+) -> StageRun:
+    ids = {item.id for item in items}
+    return StageRun(
+        stage=stage.name,
+        items=list(items),
+        todo=list(todo),
+        outcomes=list(outcomes),
+        records=store.list_records(store_path, stage.group) if stage.group else {},
+        failures=[f for f in store.list_failures(store_path, stage.name) if f.shape_id in ids],
+        stored=stage.group is not None,
+    )
+
+
+def now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")

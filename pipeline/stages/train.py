@@ -1,0 +1,197 @@
+"""Stage `train`: a catalog's hub-and-spoke deformation space and its latent table.
+
+The model is keyed by its configs and the preprocess keys of the shapes it was trained on. When shapes
+are added or changed after training they are embedded into the existing space (encoder-free: only their
+latents are optimised) instead of retraining, unless a retrain is asked for, no reusable model exists, or
+more than `retrain_share` of the catalog is new; removed shapes leave the latent table. `plan_training`
+decides (pure), `train_space` and `embed_new` do the work (shapeflow_model), `record_model` writes the
+latent table and the manifest that every later stage reads.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from pipeline import store
+from pipeline.errors import CheckpointError, ConfigError
+from pipeline.files import content_key, file_sha256
+from pipeline.layout import CatalogLayout
+from pipeline.records import ModelManifest, ShapeInfo, latent_key, save_latent_table
+from pipeline.stages.base import now
+from shapeflow_model import FlowConfig, TrainConfig
+
+if TYPE_CHECKING:
+    from shapeflow_model import TrainResult
+
+STAGE = "train"
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """The catalog's `train:` section: a model preset and overrides of its configs."""
+
+    preset: str = "light"
+    """Model preset: light (the CPU default) or paper (the paper's sizes, for a GPU)."""
+    flow: dict[str, Any] = field(default_factory=dict)
+    """FlowConfig overrides of the preset (shapeflow_model.config)."""
+    train: dict[str, Any] = field(default_factory=dict)
+    """TrainConfig overrides of the preset."""
+    retrain_share: float = 0.25
+    """Retrain instead of embedding when more than this share of the catalog is new or changed."""
+    embed_iterations: int = 30
+    """Adam steps that embed each new shape into an existing space."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.retrain_share <= 1.0:
+            raise ConfigError(f"retrain_share must be in [0, 1], got {self.retrain_share}")
+        if self.embed_iterations < 1:
+            raise ConfigError(f"embed_iterations must be >= 1, got {self.embed_iterations}")
+        self.configs()  # an unknown preset or override key is refused now, not after preprocessing
+
+    def configs(self, preset: str | None = None, steps: int | None = None) -> tuple[TrainConfig, FlowConfig]:
+        """(TrainConfig, FlowConfig) of `preset` (default: the section's) with the section's overrides."""
+        preset = preset or self.preset
+        train_cfg = TrainConfig.preset(preset, **self.train)
+        if steps is not None:
+            train_cfg = train_cfg.replace(steps=int(steps))
+        return train_cfg, FlowConfig.preset(preset, **self.flow)
+
+
+def config_key(train_cfg: TrainConfig, flow_cfg: FlowConfig) -> str:
+    return content_key(train_cfg.identity_dict(), flow_cfg.to_dict())
+
+
+def model_reusable(previous: ModelManifest | None, key: str) -> bool:
+    """Whether the current model was trained with these configs and its checkpoint is intact."""
+    if previous is None or previous.config_key != key:
+        return False
+    checkpoint = Path(previous.checkpoint)
+    return checkpoint.is_file() and file_sha256(checkpoint) == previous.checkpoint_sha
+
+
+@dataclass(frozen=True)
+class TrainPlan:
+    """What the stage does this run: "train", "embed" (new shapes into the existing space) or "none"."""
+
+    action: str
+    reason: str
+    ready: list[str]
+    changed: list[str]  # ready shapes the current model does not hold under their preprocess key
+    removed: list[str]  # shapes the model holds that are no longer ready
+
+
+def plan_training(
+    ready: list[str],
+    preprocess_keys: dict[str, str],
+    previous: ModelManifest | None,
+    reusable: bool,
+    retrain: bool,
+    retrain_share: float,
+) -> TrainPlan:
+    known = previous.shapes if previous else {}
+    changed = [sid for sid in ready if sid not in known or known[sid].preprocess_key != preprocess_keys[sid]]
+    removed = sorted(set(known) - set(ready))
+    share_new = len(changed) / len(ready) if ready else 0.0
+    if retrain:
+        return TrainPlan("train", "retrain requested", ready, changed, removed)
+    if not reusable:
+        return TrainPlan("train", "no reusable model for this config and step count", ready, changed, removed)
+    if share_new > retrain_share:
+        return TrainPlan("train", f"{share_new:.0%} of the catalog is new", ready, changed, removed)
+    if changed or removed:
+        return TrainPlan("embed", "new or removed shapes", ready, changed, removed)
+    return TrainPlan("none", "up to date: nothing to do", ready, changed, removed)
+
+
+def load_surface_points(store_path: Path, shape_ids: list[str]) -> dict[str, np.ndarray]:
+    return {
+        sid: store.read_record(store_path, "shapes", sid, ["surface_points"])[0]["surface_points"] for sid in shape_ids
+    }
+
+
+def train_space(
+    points: dict[str, np.ndarray],
+    train_cfg: TrainConfig,
+    flow_cfg: FlowConfig,
+    run_dir: Path,
+    resume: bool = True,
+    progress: Callable[[int, float, float | None], None] | None = None,
+) -> TrainResult:
+    """Train the deformation space of `points` ({shape_id: surface points (N, 3)}) in `run_dir`."""
+    from shapeflow_model import train_deformation_space
+
+    try:
+        return train_deformation_space(points, train_cfg, flow_cfg, run_dir, resume=resume, progress=progress)
+    except CheckpointError as exc:
+        raise CheckpointError(f"{exc}\n(cannot resume training: pass --retrain to start this run afresh)") from exc
+
+
+def embed_new(
+    checkpoint: str,
+    latents: dict[str, np.ndarray],
+    references: dict[str, np.ndarray],
+    new_points: dict[str, np.ndarray],
+    iterations: int,
+) -> dict[str, np.ndarray]:
+    """Latents of `new_points` in the trained space, fitted against the `references` (training shapes)."""
+    import torch
+
+    from shapeflow_model import embed_shapes, load_model
+
+    model, _, _ = load_model(checkpoint)
+    ref_latents = {sid: torch.as_tensor(latents[sid]) for sid in references}
+    # Start each new latent at its nearest training shape's: 30 iterations from N(0, 1e-4) do not travel
+    # far enough (held-out chairs: 0.59 vs 0.72 x the identity Chamfer, bench/results/train_quality.md).
+    result = embed_shapes(
+        model, ref_latents, references, new_points, iterations=iterations, score=False, init="nearest"
+    )
+    return {sid: vector.detach().cpu().numpy().astype(np.float32) for sid, vector in result.latents.items()}
+
+
+def trained_history(result: TrainResult) -> dict[str, Any]:
+    return {
+        "loss_history": result.loss_history,
+        "val_history": result.val_history,
+        "best": result.best,
+        "train_ids": result.train_ids,
+        "val_ids": result.val_ids,
+        "seconds": result.seconds,
+        "steps": result.steps_done,
+        "resumed_from": result.resumed_from,
+    }
+
+
+def record_model(
+    layout: CatalogLayout,
+    checkpoint: str,
+    latents: dict[str, np.ndarray],
+    origins: dict[str, str],
+    preprocess_keys: dict[str, str],
+    key: str,
+    preset: str,
+    history: dict[str, Any],
+) -> ModelManifest:
+    """Write the latent table and the model manifest (the contract of every later stage)."""
+    table = layout.latent_table(content_key(sorted(latents), checkpoint))
+    table_sha = save_latent_table(table, latents)
+    manifest = ModelManifest(
+        ready=tuple(sorted(latents)),
+        checkpoint=str(checkpoint),
+        checkpoint_sha=file_sha256(checkpoint),
+        config_key=key,
+        preset=preset,
+        latent_table=str(table),
+        latent_table_sha=table_sha,
+        shapes={
+            sid: ShapeInfo(preprocess_keys[sid], origins[sid], latent_key(latents[sid])) for sid in sorted(latents)
+        },
+        history=history,
+        last_run=now(),
+    )
+    manifest.write(layout.store)
+    return manifest
