@@ -10,7 +10,6 @@ from __future__ import annotations
 import time
 from typing import Any
 
-import numpy as np
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from tqdm import tqdm
@@ -85,7 +84,7 @@ def train_flow(
         data_key = content_key(key, sorted((sid, pkeys[sid]) for sid in ready))
         result = train_task(catalog, train_cfg, flow_cfg, ready, data_key, not retrain, show_progress)
         checkpoint = str(result.best_checkpoint)
-        latents = {sid: np.asarray(v, np.float32) for sid, v in result.latents.items()}
+        latents = dict(result.latents)
         origins = {sid: "train" if sid in result.train_ids else "validation" for sid in latents}
         history = train.trained_history(result)
         summary.update(trained=True, best=result.best, train_seconds=result.seconds, steps=result.steps_done,

@@ -6,7 +6,8 @@ import os
 
 import pytest
 
-from flows.runtime import apply_quiet_env, start_prefect_server, stop_process
+from flows.runtime import apply_quiet_env
+from flows.server import start_prefect_server, stop_process
 
 apply_quiet_env()
 
@@ -36,3 +37,91 @@ def dask_cluster(prefect_server):
 
     with local_cluster(n_workers=2) as address:
         yield address
+
+
+@pytest.fixture(scope="module")
+def torch_one_thread():
+    """Tiny networks gain nothing from a second thread, and on a busy shared machine every parallel region
+    can stall for a scheduler slice (measured: 10x slower); restored afterwards."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+TINY_SECTIONS = {
+    "preprocess": {"n_surface": 1024, "n_occupancy": 2048},
+    "train": {"train": {"steps": 4, "batch_pairs": 2, "points_per_shape": 128, "val_every": 0, "val_fraction": 0.0,
+                        "checkpoint_every": 4}},
+    "correspond": {"n_templates": 2, "sms_pairs": 4, "sms_points": 256},
+    "assets": {"top_k": 2, "formats": ["ply"], "quality_samples": 500},
+}  # fmt: skip
+
+
+def write_tiny_catalog(folder, count: int = 4, **sections):
+    """A procedural catalog `tiny` of `count` chairs with tiny stage settings; returns the catalog file."""
+    import yaml
+
+    source = {"kind": "procedural", "family": "chair", "count": count, "seed": 0}
+    entry = {"source": source, **TINY_SECTIONS, **sections}
+    path = folder / "data_catalog.yaml"
+    path.write_text(yaml.safe_dump({"data_root": "data", "catalogs": {"tiny": entry}}))
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_space(tmp_path_factory):
+    """Four chairs preprocessed, a deformation space trained on them (a few steps) and every shape
+    canonicalised, in this process through the stages' own functions (no Prefect, no Dask). Tests that
+    change it copy its data root first (`copy_space`)."""
+    import torch
+
+    from flows.registry import load_catalog
+    from pipeline import store
+    from pipeline.records import ModelManifest
+    from pipeline.stages import canonicalize, preprocess, train
+    from pipeline.stages.base import run_items
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("tiny_space")
+    catalog = load_catalog(write_tiny_catalog(root), "tiny")
+    store.init_store(catalog.store_path)
+    items, gone = preprocess.plan(catalog)
+    context = preprocess.Context(catalog.config("preprocess"), catalog.label_names, catalog.store_path)
+    preprocess.finish(catalog, run_items(preprocess.SHAPES, catalog.store_path, items, context), gone, 0.0)
+    ids = [item.id for item in items]
+    train_cfg, flow_cfg = catalog.config("train").configs()
+    points = train.load_surface_points(catalog.store_path, ids)
+    result = train.train_space(points, train_cfg, flow_cfg, catalog.layout.model_run("tiny" * 4), resume=False)
+    keys = {item.id: item.key for item in items}
+    train.record_model(catalog.layout, str(result.best_checkpoint), result.latents, {sid: "train" for sid in ids},
+                       keys, train.config_key(train_cfg, flow_cfg), "light", train.trained_history(result))  # fmt: skip
+    model = ModelManifest.current(catalog.store_path, "tiny")
+    context = canonicalize.Context(catalog.store_path, model.checkpoint, model.latent_table, 4096)
+    run = run_items(canonicalize.SHAPES, catalog.store_path, canonicalize.plan(model), context)
+    canonicalize.finish("tiny", catalog.store_path, model, run, 0.0)
+    torch.set_num_threads(threads)
+    return root
+
+
+@pytest.fixture
+def copy_space(tiny_space, tmp_path):
+    """A private copy of `tiny_space`; returns its catalog (paths inside the copy)."""
+    import shutil
+
+    from flows.registry import load_catalog
+    from pipeline.records import ModelManifest
+
+    shutil.copytree(tiny_space, tmp_path / "space")
+    catalog = load_catalog(tmp_path / "space" / "data_catalog.yaml", "tiny")
+    # The model manifest names its files by absolute path: point it at the copy's.
+    model = ModelManifest.current(catalog.store_path, "tiny")
+    moved = {k: str(v).replace(str(tiny_space), str(tmp_path / "space")) for k, v in
+             {"checkpoint": model.checkpoint, "latent_table": model.latent_table}.items()}  # fmt: skip
+    import dataclasses
+
+    dataclasses.replace(model, **moved).write(catalog.store_path)
+    return catalog

@@ -175,3 +175,16 @@ def finish_run(
 
 def now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+def run_items(
+    stage: ItemStage, store_path: Path, items: Sequence[Item], context: Any, retry_failed: bool = False
+) -> StageRun:
+    """A whole stage run in this process, in one chunk: what `flows.runner.run_stage` does on Dask."""
+    todo = todo_items(stage, store_path, items, retry_failed)
+    if todo and stage.check is not None:
+        stage.check(context)
+    outcomes = process_items(stage, todo, context) if todo else []
+    for item, outcome in zip(todo, outcomes, strict=True):
+        record_outcome(stage, store_path, item, outcome)
+    return finish_run(stage, store_path, items, todo, outcomes)

@@ -177,6 +177,7 @@ def record_model(
     history: dict[str, Any],
 ) -> ModelManifest:
     """Write the latent table and the model manifest (the contract of every later stage)."""
+    latents = {sid: np.asarray(v, np.float32) for sid, v in latents.items()}
     table = layout.latent_table(content_key(sorted(latents), checkpoint))
     table_sha = save_latent_table(table, latents)
     manifest = ModelManifest(

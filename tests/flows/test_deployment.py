@@ -21,7 +21,7 @@ import pytest
 import yaml
 
 from flows.registry import load_catalog
-from flows.runtime import stop_process
+from flows.server import stop_process
 from pipeline import store
 
 pytestmark = [pytest.mark.server, pytest.mark.slow]

@@ -91,3 +91,37 @@ def test_missing_folder_unknown_name_and_bad_yaml(tmp_path):
         load_catalog_file(bad)
     with pytest.raises(CatalogError, match="does not exist"):
         load_catalog_file(tmp_path / "absent.yaml")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Stage sections: validated when the catalog is read, unknown ones refused; one parse per content
+
+
+def procedural(**entry) -> dict:
+    return {"catalogs": {"x": {"source": {"kind": "procedural", "family": "chair", "count": 2}, **entry}}}
+
+
+def test_sections_are_validated_on_load_and_unknown_ones_refused(tmp_path):
+    from pipeline.errors import ConfigError
+    from pipeline.stages.assets import AssetsConfig
+
+    sections = {"assets": AssetsConfig}
+    catalog = load_catalog(write_catalog(tmp_path, procedural(assets={"top_k": 4})), "x", sections)
+    assert catalog.config("assets") == AssetsConfig(top_k=4)
+    with pytest.raises(ConfigError, match=r"catalog 'x'\.assets: unknown key\(s\) \['top_kk'\]"):
+        load_catalog(write_catalog(tmp_path, procedural(assets={"top_kk": 4})), "x", sections)
+    with pytest.raises(ConfigError, match=r"catalog 'x'\.assets: top_k must be an integer"):
+        load_catalog(write_catalog(tmp_path, procedural(assets={"top_k": "four"})), "x", sections)
+    with pytest.raises(CatalogError, match=r"catalog 'x': unknown key\(s\) \['canonicalize'\]"):
+        load_catalog(write_catalog(tmp_path, procedural(canonicalize={"chunk_points": 8})), "x", sections)
+
+
+def test_a_file_is_parsed_once_per_content(tmp_path, monkeypatch):
+    calls = []
+    real = yaml.safe_load
+    monkeypatch.setattr(yaml, "safe_load", lambda text: calls.append(1) or real(text))
+    path = write_catalog(tmp_path, procedural(description="one"))
+    first = load_catalog(path, "x")
+    assert load_catalog(path, "x") is first and load_catalog_file(path)["x"] is first and len(calls) == 1
+    write_catalog(tmp_path, procedural(description="two"))
+    assert load_catalog(path, "x").description == "two" and len(calls) == 2

@@ -161,3 +161,30 @@ def test_config_from_dict_fingerprint_and_presets():
         PreprocessConfig.from_dict({"union_overlaps": "yes"})
     with pytest.raises(ConfigError, match="quick"):
         PreprocessConfig.preset("nope")
+
+
+# ---------------------------------------------------------------------------------------------------
+# The stage over a catalog, in this process (no Prefect)
+
+
+def test_stage_runs_in_memory_caches_by_content_and_isolates_a_bad_file(tmp_path):
+    from flows.registry import load_catalog
+    from pipeline import store
+    from pipeline.stages import preprocess
+    from pipeline.stages.base import run_items
+    from tests.flows.catalogs import write_folder_catalog
+
+    catalog_file, folder = write_folder_catalog(tmp_path, 2)
+    (folder / "broken.obj").write_text("v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n")
+    catalog = load_catalog(catalog_file, "chairs")
+    store.init_store(catalog.store_path)
+    context = preprocess.Context(catalog.config("preprocess"), catalog.label_names, catalog.store_path)
+    items, gone = preprocess.plan(catalog)
+    run = run_items(preprocess.SHAPES, catalog.store_path, items, context)
+    assert sorted(run.ready) == ["chair0", "chair1"] and not gone
+    (failure,) = run.failures
+    assert failure.shape_id == "broken" and "non-finite" in failure.reason and failure.source.endswith("broken.obj")
+    again = run_items(preprocess.SHAPES, catalog.store_path, preprocess.plan(catalog)[0], context)
+    assert not again.todo and again.counts()["skipped"] == 3  # the known failure is not retried either
+    summary = preprocess.finish(catalog, again, [], 0.0)
+    assert summary["listed"] == 3 and [f["shape_id"] for f in summary["failed"]] == ["broken"]

@@ -1,0 +1,53 @@
+"""The train stage: its decision (pure), training and embedding on a few shapes, the recorded model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.errors import ConfigError
+from pipeline.records import ModelManifest, ShapeInfo
+from pipeline.stages import train
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
+
+def _model(**keys) -> ModelManifest:
+    return ModelManifest(checkpoint="c", shapes={s: ShapeInfo(k, "train", "z") for s, k in keys.items()})
+
+
+def test_plan_training_trains_reuses_or_embeds():
+    keys = {"a": "1", "b": "2", "c": "3", "d": "4", "e": "5"}
+    fresh = train.plan_training(list(keys), keys, None, False, False, 0.25)
+    assert fresh.action == "train" and fresh.changed == list(keys)
+    known = _model(a="1", b="2", c="3", d="4", e="5")
+    assert train.plan_training(list(keys), keys, known, True, False, 0.25).action == "none"
+    assert train.plan_training(list(keys), keys, known, True, True, 0.25).reason == "retrain requested"
+    grown = train.plan_training([*keys, "f"], {**keys, "f": "6"}, known, True, False, 0.25)
+    assert grown.action == "embed" and grown.changed == ["f"]
+    shrunk = train.plan_training(["a", "b", "c", "d"], keys, known, True, False, 0.25)
+    assert shrunk.action == "embed" and shrunk.removed == ["e"] and not shrunk.changed
+    many_new = train.plan_training(list(keys), {**keys, "a": "x", "b": "y"}, known, True, False, 0.25)
+    assert many_new.action == "train" and many_new.reason == "40% of the catalog is new"
+
+
+def test_settings_refuse_a_bad_override_when_the_catalog_is_read():
+    with pytest.raises(ConfigError, match="stepz"):
+        train.TrainSettings(train={"stepz": 3})
+    with pytest.raises(ConfigError, match="unknown preset 'huge'"):
+        train.TrainSettings(preset="huge")
+    train_cfg, flow_cfg = train.TrainSettings(train={"steps": 7}).configs(steps=9)
+    assert train_cfg.steps == 9 and flow_cfg.latent_size == 32
+
+
+def test_train_and_embed_in_memory(tmp_path, tiny_space):
+    from flows.registry import load_catalog
+
+    catalog = load_catalog(tiny_space / "data_catalog.yaml", "tiny")
+    model = ModelManifest.current(catalog.store_path, "tiny")
+    assert sorted(model.shapes) == [f"chair_{i:04d}" for i in range(4)] and model.ready == tuple(sorted(model.shapes))
+    latents = model.latents()
+    points = train.load_surface_points(catalog.store_path, ["chair_0000", "chair_0001"])
+    new = train.embed_new(model.checkpoint, latents, points, {"late": points["chair_0001"] + 0.01}, iterations=3)
+    assert set(new) == {"late"} and new["late"].shape == latents["chair_0000"].shape
+    assert np.isfinite(new["late"]).all()
