@@ -30,16 +30,7 @@ def assets_flow(
     started = time.perf_counter()
     catalog = load_catalog(catalog_file, catalog_name)
     items, context = assets.plan(catalog, ModelManifest.current(catalog.store_path, catalog.name))
-    run = run_stage(
-        assets.PAIRS,
-        catalog.store_path,
-        items,
-        context,
-        retry_failed=retry_failed,
-        chunk_size=assets_per_task,
-        show_progress=show_progress,
-        desc=f"assets {catalog.name}",
-    )
+    run = run_stage(assets.PAIRS, catalog, items, context, retry_failed, assets_per_task, show_progress)
     return assets.finish(catalog, run, time.perf_counter() - started)
 
 

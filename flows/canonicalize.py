@@ -32,16 +32,8 @@ def canonicalize_flow(
     catalog = load_catalog(catalog_file, catalog_name)
     model = ModelManifest.current(catalog.store_path, catalog.name)
     context = canonicalize.Context(catalog.store_path, model.checkpoint, model.latent_table, chunk_points)
-    run = run_stage(
-        canonicalize.SHAPES,
-        catalog.store_path,
-        canonicalize.plan(model),
-        context,
-        retry_failed=retry_failed,
-        chunk_size=shapes_per_task,
-        show_progress=show_progress,
-        desc=f"canonicalize {catalog.name}",
-    )
+    items = canonicalize.plan(model)
+    run = run_stage(canonicalize.SHAPES, catalog, items, context, retry_failed, shapes_per_task, show_progress)
     return canonicalize.finish(catalog.name, catalog.store_path, model, run, time.perf_counter() - started)
 
 

@@ -70,18 +70,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     for name in parse_stages(args.stages):
         check(BY_NAME[name], catalog, {"preset": args.preset, "steps": args.steps})
     with prefect_api():
+        options = ("stages", "preset", "steps", "retrain", "dask_address", "workers", "fail_on_error", "retry_failed")
         run = pipeline_flow(
             catalog_name=args.catalog,
             catalog_file=args.catalog_file,
-            stages=args.stages,
-            preset=args.preset,
-            steps=args.steps,
-            retrain=args.retrain,
-            dask_address=args.dask_address,
-            workers=args.workers,
-            fail_on_error=args.fail_on_error,
-            retry_failed=args.retry_failed,
             show_progress=not args.no_progress,
+            **{name: getattr(args, name) for name in options},
         )
     print()
     for name, summary in run["summaries"].items():

@@ -37,16 +37,7 @@ def correspond_flow(
     started = time.perf_counter()
     catalog = load_catalog(catalog_file, catalog_name)
     items, context = correspond.plan(catalog, ModelManifest.current(catalog.store_path, catalog.name))
-    run = run_stage(
-        correspond.SHAPES,
-        catalog.store_path,
-        items,
-        context,
-        retry_failed=retry_failed,
-        chunk_size=shapes_per_task,
-        show_progress=show_progress,
-        desc=f"correspond {catalog.name}",
-    )
+    run = run_stage(correspond.SHAPES, catalog, items, context, retry_failed, shapes_per_task, show_progress)
     cfg = catalog.config("correspond")
     previous = CorrespondManifest.read(catalog.store_path)
     if previous is not None and previous.sms_key == correspond.sms_key(run, cfg):

@@ -35,16 +35,7 @@ def preprocess_flow(
     store.clean_temporaries(catalog.store_path)
     items, gone = preprocess.plan(catalog)
     context = preprocess.Context(catalog.config("preprocess"), catalog.label_names, catalog.store_path)
-    run = run_stage(
-        preprocess.SHAPES,
-        catalog.store_path,
-        items,
-        context,
-        retry_failed=retry_failed,
-        chunk_size=chunk_size,
-        show_progress=show_progress,
-        desc=f"preprocess {catalog.name}",
-    )
+    run = run_stage(preprocess.SHAPES, catalog, items, context, retry_failed, chunk_size, show_progress)
     summary = preprocess.finish(catalog, run, gone, time.perf_counter() - started)
     if fail_on_error and summary["failed"]:
         lines = "\n".join(f"  {f['source']}: {f['reason']}" for f in summary["failed"])

@@ -98,8 +98,7 @@ def reconstruct_flow(
     per_method = {}
     if inputs.gt_store is not None and inputs.observations:
         items = reconstruct.scoring_items(inputs, result, key)
-        run = run_stage(reconstruct.SCORING, catalog.store_path, items, inputs.gt_store, retry_failed=True,
-                        show_progress=show_progress, desc="score reconstructions")  # fmt: skip
+        run = run_stage(reconstruct.SCORING, catalog, items, inputs.gt_store, True, show_progress=show_progress)
         per_method = reconstruct.add_scores(per_obs, inputs, result, run.outcomes)
     summary = {"catalog": catalog.name, "input": inputs.kind, "observations": len(inputs.observations),
                "folder": str(files.folder), "methods": reconstruct.method_means(per_method),

@@ -11,7 +11,6 @@ summaries and artifacts, starting Dask only when there is work.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 from prefect import task
@@ -19,6 +18,7 @@ from prefect.cache_policies import NO_CACHE
 from prefect.futures import as_completed
 from tqdm import tqdm
 
+from pipeline.catalog import Catalog
 from pipeline.stages.base import (
     Item,
     ItemStage,
@@ -45,16 +45,15 @@ def chunked(items: Sequence, size: int) -> list[list]:
 
 def run_stage(
     stage: ItemStage,
-    store_path: Path,
+    catalog: Catalog,
     items: Sequence[Item],
     context: Any,
-    *,
     retry_failed: bool = False,
     chunk_size: int | None = None,
     show_progress: bool = True,
-    desc: str = "",
 ) -> StageRun:
     """Do every item of `items` whose record is not current; returns what came of it (see the module doc)."""
+    store_path = catalog.store_path
     todo = todo_items(stage, store_path, items, retry_failed)
     if todo and stage.check is not None:
         stage.check(context)
@@ -62,7 +61,7 @@ def run_stage(
     futures = {submit(stage, chunk, context): chunk for chunk in chunked(todo, chunk_size or stage.chunk_size)}
     by_id = {item.id: item for item in todo}
     outcomes: list[Outcome] = []
-    bar = tqdm(total=len(todo), desc=desc or stage.name, unit=stage.unit, disable=not show_progress)
+    bar = tqdm(total=len(todo), desc=f"{stage.name} {catalog.name}", unit=stage.unit, disable=not show_progress)
     for future in as_completed(list(futures)):
         try:
             done = future.result()

@@ -171,15 +171,7 @@ def semantic_matching_terms(
 
 
 def semantic_matching_score(
-    labels_i: np.ndarray,
-    canon_i: np.ndarray,
-    labels_j: np.ndarray,
-    canon_j: np.ndarray,
-    *,
-    tree_i: cKDTree | None = None,
-    tree_j: cKDTree | None = None,
-    workers: int = DEFAULT_WORKERS,
-    name: str = "i<->j",
+    labels_i: np.ndarray, canon_i: np.ndarray, labels_j: np.ndarray, canon_j: np.ndarray, **options: Any
 ) -> float:
     """Semantic Matching Score S(X_i, X_j) in [0, 1] (MODEL.md), matching in the space of the coordinates
     given: canonical coordinates for ShapeFlow, original normalised ones for the baseline.
@@ -188,8 +180,9 @@ def semantic_matching_score(
     excluded from the means; a labelled point whose match is unlabelled counts as a mismatch. Raises
     ValueError when either shape has no labelled point at all (the score would be undefined).
     """
-    s_ij, s_ji = semantic_matching_terms(labels_i, canon_i, labels_j, canon_j, tree_i, tree_j, workers, name)
+    s_ij, s_ji = semantic_matching_terms(labels_i, canon_i, labels_j, canon_j, **options)
     if math.isnan(s_ij) or math.isnan(s_ji):
+        name = options.get("name", "i<->j")
         raise ValueError(f"{name}: a shape without any labelled point has no semantic matching score")
     return 0.5 * (s_ij + s_ji)
 
@@ -281,30 +274,14 @@ def sms_table(
     rows = []
     for a, b in pairs:
         si, sj = labelled[a], labelled[b]
-        oi, ci, li = points[si]
-        oj, cj, lj = points[sj]
-        name = f"{si}<->{sj}"
-        canon = semantic_matching_score(
-            li,
-            ci,
-            lj,
-            cj,
-            tree_i=tree(si, "canonical"),
-            tree_j=tree(sj, "canonical"),
-            workers=workers,
-            name=name,
-        )
-        base = semantic_matching_score(
-            li,
-            oi,
-            lj,
-            oj,
-            tree_i=tree(si, "original"),
-            tree_j=tree(sj, "original"),
-            workers=workers,
-            name=name,
-        )
-        rows.append({"i": _plain(si), "j": _plain(sj), "canonical": canon, "baseline": base})
+        row = {"i": _plain(si), "j": _plain(sj)}
+        # ShapeFlow matches in canonical space (column 1 of the points), the baseline in the original one (0).
+        for column, space, key in ((1, "canonical", "canonical"), (0, "original", "baseline")):
+            trees_ij = {"tree_i": tree(si, space), "tree_j": tree(sj, space)}
+            pi, pj = points[si][column], points[sj][column]
+            li, lj = points[si][2], points[sj][2]
+            row[key] = semantic_matching_score(li, pi, lj, pj, **trees_ij, workers=workers, name=f"{si}<->{sj}")
+        rows.append(row)
     return {
         "canonical": _summary([r["canonical"] for r in rows]),
         "baseline": _summary([r["baseline"] for r in rows]),

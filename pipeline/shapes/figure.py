@@ -105,23 +105,24 @@ def _layout(seed: int) -> tuple[list[_Capsule], dict[str, np.ndarray]]:
     head_c = neck_base + 0.06 + p["head_r"] * 0.9
     caps.append(_Capsule((0.0, neck_base, 0.0), (0.0, head_c, 0.0), 0.035, "head"))
     caps.append(_Capsule((0.0, head_c, 0.0), (0.0, head_c + 0.01, 0.0), p["head_r"], "head"))
+    def limb(start, d, bones: tuple[str, str], radii: tuple[str, str], joint_names: tuple[str, str]):
+        """Two capsules (bones, their lengths in `p`) from `start` along unit direction `d`; returns the end."""
+        mid = start + p[bones[0]] * d
+        end = mid + p[bones[1]] * d
+        joints[joint_names[0]], joints[joint_names[1]] = start, mid
+        caps.append(_Capsule(tuple(start), tuple(mid), p[radii[0]], f"{bones[0]}_{side}"))
+        caps.append(_Capsule(tuple(mid), tuple(end), p[radii[1]], f"{bones[1]}_{side}"))
+        return end
+
     for side, s in (("l", 1.0), ("r", -1.0)):
-        sh = np.array([s * p["shoulder_x"], p["shoulder_y"], 0.0])
         d = np.array([s * math.cos(_ARM_DROP), -math.sin(_ARM_DROP), 0.0])
-        el = sh + p["upper_arm"] * d
-        wr = el + p["forearm"] * d
-        joints[f"shoulder_{side}"], joints[f"elbow_{side}"] = sh, el
-        caps.append(_Capsule(tuple(sh), tuple(el), p["arm_r"], f"upper_arm_{side}"))
-        caps.append(_Capsule(tuple(el), tuple(wr), p["forearm_r"], f"forearm_{side}"))
+        sh = np.array([s * p["shoulder_x"], p["shoulder_y"], 0.0])
+        wr = limb(sh, d, ("upper_arm", "forearm"), ("arm_r", "forearm_r"), (f"shoulder_{side}", f"elbow_{side}"))
         hand = wr + 0.03 * d
         caps.append(_Capsule(tuple(hand), tuple(hand + 0.01 * d), p["hand_r"], f"forearm_{side}"))
-        hip = np.array([s * p["hip_x"], p["hip_y"], 0.0])
         d = np.array([s * math.sin(_LEG_SPREAD), -math.cos(_LEG_SPREAD), 0.0])
-        kn = hip + p["thigh"] * d
-        an = kn + p["shin"] * d
-        joints[f"hip_{side}"], joints[f"knee_{side}"] = hip, kn
-        caps.append(_Capsule(tuple(hip), tuple(kn), p["thigh_r"], f"thigh_{side}"))
-        caps.append(_Capsule(tuple(kn), tuple(an), p["shin_r"], f"shin_{side}"))
+        hip = np.array([s * p["hip_x"], p["hip_y"], 0.0])
+        an = limb(hip, d, ("thigh", "shin"), ("thigh_r", "shin_r"), (f"hip_{side}", f"knee_{side}"))
         heel = an + np.array([0.0, -0.035, -0.01])
         caps.append(_Capsule(tuple(heel), tuple(heel + np.array([0.0, -0.005, 0.09])), 0.03, f"shin_{side}"))
     return caps, joints

@@ -80,6 +80,12 @@ def _vertical_member(style: str, thickness: float, y0: float, y1: float, x: floa
     return _box([thickness, y1 - y0, thickness], [x, (y0 + y1) / 2, z])
 
 
+def _rails(xs: float, zs: float, height: float, thickness: float, label: str) -> list[_Part]:
+    """Left and right rails between the legs, then one cross rail: two loops through the seat or top."""
+    rails = [_Part(_box([thickness, thickness, 2 * zs], [sx * xs, height, 0]), label) for sx in (-1, 1)]
+    return rails + [_Part(_box([2 * xs, thickness, thickness], [0, height + 0.5 * thickness, 0]), label)]
+
+
 def _u(rng: np.random.Generator, lo: float, hi: float) -> float:
     return float(rng.uniform(lo, hi))
 
@@ -118,11 +124,7 @@ def _chair(rng: np.random.Generator) -> tuple[list[_Part], dict]:
                 parts.append(_Part(leg, "leg"))
         if p["stretchers"]:
             p["stretcher_height"] = sh = _u(rng, 0.10, 0.22)
-            st = 0.6 * lt
-            # Left and right rails, then one cross rail: two loops through the seat.
-            for sx in (-1, 1):
-                parts.append(_Part(_box([st, st, 2 * zs], [sx * xs, sh, 0]), "leg"))
-            parts.append(_Part(_box([2 * xs, st, st], [0, sh + 0.5 * st, 0]), "leg"))
+            parts += _rails(xs, zs, sh, 0.6 * lt, "leg")
     else:
         p["column_radius"] = cr = _u(rng, 0.025, 0.045)
         p["base_arms"] = n_arms = int(rng.choice([4, 5]))
@@ -247,10 +249,7 @@ def _table(rng: np.random.Generator) -> tuple[list[_Part], dict]:
             parts.append(_Part(_box([2 * xs + lt * 0.5, 0.025, 2 * zs + lt * 0.5], [0, sh, 0]), "support"))
         elif sup == "stretchers":
             p["stretcher_height"] = sh = _u(rng, 0.1, 0.25)
-            st = 0.5 * lt
-            for sx in (-1, 1):
-                parts.append(_Part(_box([st, st, 2 * zs], [sx * xs, sh, 0]), "support"))
-            parts.append(_Part(_box([2 * xs, st, st], [0, sh + 0.5 * st, 0]), "support"))
+            parts += _rails(xs, zs, sh, 0.5 * lt, "support")
     else:
         p["column_radius"] = cr = _u(rng, 0.04, 0.08)
         p["base_style"] = base = str(rng.choice(["disk", "cross"]))
