@@ -112,7 +112,6 @@ class Catalog:
     layout: CatalogLayout
     settings: Mapping[str, Any] = field(default_factory=dict)
     description: str = ""
-    file: str = ""
 
     @property
     def store_path(self) -> Path:
@@ -217,12 +216,12 @@ def load_catalog_file(catalog_file: str | Path, sections: Mapping[str, type] = N
     except OSError as exc:
         raise CatalogError(f"catalog file {catalog_file} cannot be read: {exc}") from exc
     key = tuple(sorted(sections.items()))
-    return dict(_parse(str(catalog_file), str(catalog_file.resolve()), raw, key))
+    return dict(_parse(str(catalog_file), str(catalog_file.absolute()), raw, key))
 
 
 @functools.lru_cache(maxsize=16)
-def _parse(shown: str, resolved: str, raw: bytes, sections: tuple[tuple[str, type], ...]):
-    """The parse of one file content (cached: one parse per command however many stages ask)."""
+def _parse(shown: str, absolute: str, raw: bytes, sections: tuple[tuple[str, type], ...]):
+    """The parse of one file content at one place (cached: one parse per command however many stages ask)."""
     catalog_file = Path(shown)
     try:
         document = yaml.safe_load(raw.decode("utf-8"))
@@ -231,7 +230,7 @@ def _parse(shown: str, resolved: str, raw: bytes, sections: tuple[tuple[str, typ
     document = _require_mapping(document, str(catalog_file))
     _check_keys(document, _TOP_KEYS, str(catalog_file))
 
-    data_root = (Path(resolved).parent / str(document.get("data_root", "data"))).resolve()
+    data_root = (Path(absolute).parent / str(document.get("data_root", "data"))).resolve()
     layout = dict(DEFAULT_LAYOUT)
     custom_layout = _require_mapping(document.get("layout", {}), f"{catalog_file}: layout")
     _check_keys(custom_layout, set(DEFAULT_LAYOUT), f"{catalog_file}: layout")
@@ -275,7 +274,6 @@ def _parse(shown: str, resolved: str, raw: bytes, sections: tuple[tuple[str, typ
             layout=CatalogLayout(**folders),
             settings=MappingProxyType(settings),
             description=str(entry.get("description", "")),
-            file=shown,
         )
     return tuple(catalogs.items())
 

@@ -21,6 +21,9 @@ from pipeline.errors import StoreError
 from pipeline.files import atomic_path, content_key, file_sha256
 
 M = TypeVar("M", bound="Manifest")
+# stage name -> its manifest class: every subclass of Manifest registers itself (a new stage's module can
+# define its own); a stage without one reads as a plain Manifest.
+MANIFESTS: dict[str, type[Manifest]] = {}
 
 
 def _plain(value: Any) -> Any:
@@ -39,6 +42,11 @@ class Manifest:
     """What every stage records: the items ready now and their keys, and when and how much it worked."""
 
     STAGE: ClassVar[str] = ""
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.STAGE:
+            MANIFESTS[cls.STAGE] = cls
 
     ready: tuple[str, ...] = ()
     keys: dict[str, str] = field(default_factory=dict)
@@ -161,16 +169,13 @@ class ReportManifest(Manifest):
     report: str = ""
 
 
-MANIFESTS: dict[str, type[Manifest]] = {
-    cls.STAGE: cls
-    for cls in (PreprocessManifest, ModelManifest, CanonicalManifest, CorrespondManifest, AssetsManifest)
-} | {ReportManifest.STAGE: ReportManifest}
-
-
 def read_manifest(store_path: Path, stage: str) -> Manifest | None:
-    """Any stage's manifest by stage name; None when it has not run (or keeps none)."""
-    cls = MANIFESTS.get(stage)
-    return cls.read(store_path) if cls else None
+    """Any stage's manifest by stage name (its own class, else a plain Manifest); None when it has not run."""
+    try:
+        data = store.read_manifest(store_path, stage)
+    except StoreError:
+        return None
+    return MANIFESTS.get(stage, Manifest).from_dict(data) if data else None
 
 
 def preprocessed(store_path: Path, catalog_name: str) -> PreprocessManifest:

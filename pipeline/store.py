@@ -24,7 +24,7 @@ import shutil
 import socket
 import time
 import uuid
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -133,7 +133,8 @@ def failure_name(stage: str, shape_id: str) -> str:
 
 def write_failure(store_path: Path, failure: FailureRecord) -> None:
     """Record that an item failed a stage, with the file and the reason (kept until it succeeds)."""
-    failure = FailureRecord(**{**asdict(failure), "time": failure.time or time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    if not failure.time:
+        failure = replace(failure, time=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
     write_record(store_path, "failures", failure_name(failure.stage, failure.shape_id), {}, asdict(failure))
 
 
