@@ -7,15 +7,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline import alignment as A
-from pipeline.geometry import normalise_to_unit_cube
-from pipeline.metrics import sample_surface
+from pipeline.geometry import normalise_to_unit_cube, sample_surface
 from pipeline.shapes.procedural import generate_shape
 
 
 def _points(family: str, index: int, n: int = 2048) -> np.ndarray:
     raw = generate_shape(family, index, seed=0)
     v, _, _ = normalise_to_unit_cube(raw.vertices)
-    pts, _ = sample_surface(v, raw.faces, n, seed=index)
+    pts = sample_surface(v, raw.faces, n, index).points
     return pts
 
 

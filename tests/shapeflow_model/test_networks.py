@@ -10,15 +10,8 @@ import trimesh
 from shapeflow_model.config import FlowConfig
 from shapeflow_model.deformer import Deformer
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """Tiny networks gain nothing from a second thread, and on a busy shared machine every parallel region
-    can stall for a scheduler slice (measured: 10x slower); restored afterwards."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# One torch thread for tiny networks (the shared fixture in tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def _model(seed=0, **kw) -> Deformer:

@@ -20,15 +20,8 @@ from shapeflow_model import (
 )
 from shapeflow_model.checkpoint import read_checkpoint, save_checkpoint
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """Tiny networks gain nothing from a second thread, and on a busy shared machine every parallel region
-    can stall for a scheduler slice (measured: 10x slower); restored afterwards."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# One torch thread for tiny networks (the shared fixture in tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def ellipsoid(axes, n: int, seed: int) -> np.ndarray:
