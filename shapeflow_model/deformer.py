@@ -156,12 +156,14 @@ class Deformer(nn.Module):
         if not every:
             self.nfe.forward += 4 * (len(grid) - 1)
             self.nfe.backward += 4 * (len(grid) - 1) if grad else 0
-            return fused.solve_leg(self.field.net, points, a, d, scale, grid)
+            return fused.solve_leg(self.field.net, points, a, d, scale, grid, self.field.symmetry_axis)
         states = [points]
         for k in range(len(grid) - 1):
             self.nfe.forward += 4
             self.nfe.backward += 4 if grad else 0
-            states.append(fused.solve_leg(self.field.net, states[-1], a, d, scale, grid[k : k + 2]))
+            states.append(
+                fused.solve_leg(self.field.net, states[-1], a, d, scale, grid[k : k + 2], self.field.symmetry_axis)
+            )
         return torch.stack(states)
 
     def _hub_scale(self, z: Tensor) -> Tensor:

@@ -14,8 +14,8 @@ flags and the compiler, and loaded with ctypes. Without a compiler, or with `SHA
 runs on the torch path (torchdiffeq), with the same results up to float rounding.
 
 Used when: CPU, float32, solver "rk4" (torchdiffeq's 3/8 rule, the same arithmetic), no adjoint while
-gradients are recorded, a plain field (not divergence-free, not mirror-symmetric), ELU / ReLU / LeakyReLU,
-hidden widths multiples of 16, at most 8 layers.
+gradients are recorded, a field that is not divergence-free (mirror symmetry is supported), ELU / ReLU /
+LeakyReLU, hidden widths multiples of 16, at most 8 layers.
 """
 
 from __future__ import annotations
@@ -154,7 +154,6 @@ def supports(cfg, points: Tensor, grad: bool) -> bool:
         and cfg.solver == "rk4"
         and not (cfg.adjoint and grad)
         and not cfg.divergence_free
-        and cfg.symmetry_plane is None
         and cfg.activation in ACTIVATIONS
         and len(cfg.widths) <= MAX_LAYERS
         and all(w % 16 == 0 for w in cfg.widths)
@@ -195,12 +194,13 @@ def _ptr(t: Tensor) -> int:
 class MLPLayout:
     """The FlowMLP's parameters in the engine's layout (see the C source's header)."""
 
-    def __init__(self, net):
+    def __init__(self, net, mirror_axis: int | None = None):
         self.net = net
         widths = net.widths
         fed = [net.offsets[k] if net.input_fed[k] else -1 for k in range(len(widths))]
+        mirror = -1 if mirror_axis is None else int(mirror_axis)
         self.meta = torch.tensor(
-            [len(widths), net.fused_width, ACTIVATIONS[net.act_name], *widths, *fed], dtype=torch.int32
+            [len(widths), net.fused_width, ACTIVATIONS[net.act_name], *widths, *fed, mirror], dtype=torch.int32
         )
 
     def params(self) -> list[Tensor]:
@@ -302,11 +302,14 @@ class _Leg(torch.autograd.Function):
         return (None, g_x, g_a.sum(0), g_d.sum(0), g_s.sum(0), None, *g_params)
 
 
-def solve_leg(net, points: Tensor, a: Tensor, d: Tensor, scale: Tensor, grid: Tensor) -> Tensor:
+def solve_leg(
+    net, points: Tensor, a: Tensor, d: Tensor, scale: Tensor, grid: Tensor, mirror_axis: int | None = None
+) -> Tensor:
     """x(t1) of dx/dt = h(x, A + t D) * scale on the fixed grid (RK4, 3/8 rule), on the fused engine.
 
-    net: the FlowMLP; points (B, N, 3); a, d: latent contexts (B, S); scale (B,); grid (steps + 1,)."""
-    layout = MLPLayout(net)
+    net: the FlowMLP g; points (B, N, 3); a, d: latent contexts (B, S); scale (B,); grid (steps + 1,);
+    mirror_axis: h = g, or with an axis h(x) = (g(x) + R g(Rx)) / 2 (R reflects that axis)."""
+    layout = MLPLayout(net, mirror_axis)
     return _Leg.apply(layout, points, a, d, scale, grid.contiguous(), *layout.params())
 
 

@@ -26,7 +26,9 @@
  *   ctx_d   (B, S)           its rate:  the layers see A + t D at time t
  *   scale   (B)              the leg's velocity scale (|z| for a hub leg)
  *   grid    (steps + 1)      the time grid (t0 ... t1, either direction)
- *   meta    int[3 + 2 L]     L, S, activation, widths[L], fed_offset[L] (-1: layer not fed with x and z)
+ *   meta    int[4 + 2 L]     L, S, activation, widths[L], fed_offset[L] (-1: layer not fed with x and z),
+ *                            mirror axis (-1: none; else the field is h(x) = (g(x) + R g(Rx)) / 2 with R the
+ *                            reflection of that axis, so that h(Rx) = R h(x): the mirror-symmetric flow)
  *   params  float[]          see param_layout() below: wx (3, S); per hidden layer k >= 1: W_k (w_{k-1}, w_k),
  *                            WT_k (w_k, w_{k-1}), b_k (w_k, zeros for fed layers); WoT (3, w_L); bo (3)
  *   grads   float[]          gwx (3, S); per k >= 1: gW_k (w_{k-1}, w_k), gb_k (w_k); gWoT (3, w_L); gbo (3)
@@ -99,6 +101,8 @@ typedef struct {
     int w[MAX_LAYERS], fed[MAX_LAYERS];
     const float *wx, *W[MAX_LAYERS], *WT[MAX_LAYERS], *b[MAX_LAYERS], *woT, *bo;
     int tape_floats; /* per point and evaluation: 3 (stage input) + sum of widths + 3 (raw output) */
+    int mirror;      /* reflected axis, or -1 */
+    int slots;       /* MLP evaluations per RK4 stage: 2 with a mirror (at x and at Rx), else 1 */
 } Net;
 
 static int net_init(Net *net, const int32_t *meta, const float *params) {
@@ -129,7 +133,15 @@ static int net_init(Net *net, const int32_t *meta, const float *params) {
     p += 3 * net->w[net->L - 1];
     net->bo = p;
     net->tape_floats = 3 + sumw + 3;
+    net->mirror = meta[3 + 2 * net->L];
+    if (net->mirror < -1 || net->mirror > 2) return -4;
+    net->slots = net->mirror >= 0 ? 2 : 1;
     return 0;
+}
+
+/* Reflect the mirror axis of a tile of 3-vectors in place. */
+static void reflect(const Net *net, float *v) {
+    for (int p = 0; p < TILE; p++) v[3 * p + net->mirror] = -v[3 * p + net->mirror];
 }
 
 /* ------------------------------------------------------------------------------------------------ forward
@@ -214,12 +226,29 @@ static void context_at(const Net *net, const float *a, const float *d, float t, 
     for (int j = 0; j < net->S; j++) lat[j] = a[j] + t * d[j];
 }
 
-/* Integrate one tile (TILE points of one row) through the leg. With `tape` (4 steps evaluations of
+/* Bind the tape slots of stage `idx` (slot 0: the MLP at y; slot 1 with a mirror: at Ry). */
+static void stage_bind(const Net *net, float *tape, size_t idx, Eval *e) {
+    for (int m = 0; m < net->slots; m++)
+        eval_bind(net, tape + (idx * net->slots + m) * net->tape_floats * TILE, &e[m]);
+}
+
+/* The field at a stage from its slots' raw outputs: g, or (g0 + R g1) / 2 with a mirror. */
+static void stage_field(const Net *net, const Eval *e, float *out) {
+    memcpy(out, e[0].g, sizeof(float) * TILE * 3);
+    if (net->slots == 2) {
+        float r[TILE * 3];
+        memcpy(r, e[1].g, sizeof r);
+        reflect(net, r);
+        for (int i = 0; i < TILE * 3; i++) out[i] = 0.5f * (out[i] + r[i]);
+    }
+}
+
+/* Integrate one tile (TILE points of one row) through the leg. With `tape` (4 steps x slots evaluations of
  * tape_floats * TILE floats each), every evaluation's state is kept for the backward sweep. */
 static void tile_solve(const Net *net, const float *a, const float *d, float s, const float *grid, int steps,
                        float *y, float *tape, float *scratch, float *lat) {
-    Eval e;
-    float k[4][TILE * 3], yin[TILE * 3];
+    Eval e[2] = {{0}};
+    float k[4][TILE * 3], yin[TILE * 3], f[TILE * 3];
     for (int n = 0; n < steps; n++) {
         float t0 = grid[n], t1 = grid[n + 1], dt = t1 - t0;
         const float third = 1.0f / 3.0f, two_thirds = 2.0f / 3.0f;
@@ -232,15 +261,15 @@ static void tile_solve(const Net *net, const float *a, const float *d, float s, 
                 if (st_ == 3) v = y[i] + dt * (k[0][i] - k[1][i] + k[2][i]);
                 yin[i] = v;
             }
-            if (tape) {
-                eval_bind(net, tape + (size_t)(4 * n + st_) * net->tape_floats * TILE, &e);
-            } else {
-                eval_bind(net, scratch, &e);
-            }
-            memcpy(e.y, yin, sizeof yin);
+            stage_bind(net, tape ? tape : scratch, tape ? (size_t)(4 * n + st_) : 0, e);
             context_at(net, a, d, ts[st_], lat);
-            mlp_fwd(net, e.y, lat, e.h, e.g);
-            for (int i = 0; i < TILE * 3; i++) k[st_][i] = e.g[i] * s;
+            for (int m = 0; m < net->slots; m++) {
+                memcpy(e[m].y, yin, sizeof yin);
+                if (m) reflect(net, e[m].y);
+                mlp_fwd(net, e[m].y, lat, e[m].h, e[m].g);
+            }
+            stage_field(net, e, f);
+            for (int i = 0; i < TILE * 3; i++) k[st_][i] = f[i] * s;
         }
         for (int i = 0; i < TILE * 3; i++) y[i] = y[i] + (k[0][i] + 3.0f * (k[1][i] + k[2][i]) + k[3][i]) * dt * 0.125f;
     }
@@ -265,8 +294,8 @@ static void tile_store(float *x, int N, int tile, const float *buf, int n) {
 }
 
 static float *scratch_alloc(const Net *net, int with_tape, int steps) {
-    size_t per_eval = (size_t)net->tape_floats * TILE;
-    size_t n = per_eval * (with_tape ? 4 * (size_t)steps : 1) + 2 * (size_t)net->S + 64;
+    size_t per_stage = (size_t)net->tape_floats * TILE * net->slots;
+    size_t n = per_stage * (with_tape ? 4 * (size_t)steps : 1) + 2 * (size_t)net->S + 64;
     return (float *)aligned_alloc(64, ((n * sizeof(float) + 63) / 64) * 64);
 }
 
@@ -281,7 +310,7 @@ int leg_forward(const int32_t *meta, const float *params, int B, int N, const fl
     (void)B;
     float *scratch = scratch_alloc(&net, 0, steps);
     if (!scratch) return -10;
-    float *lat = scratch + (size_t)net.tape_floats * TILE;
+    float *lat = scratch + (size_t)net.tape_floats * TILE * net.slots;
     float y[TILE * 3];
     for (int tile = tile_lo; tile < tile_hi; tile++) {
         int row, n = tile_load(x, N, tile, y, &row);
@@ -356,10 +385,10 @@ static void colsum(int w, const float *gpre, float *acc) {
     }
 }
 
-/* VJP of one evaluation k = s * g(y, lat(t)) given gk (TILE, 3) = dL/dk. Adds dL/dy to gy, parameter grads
- * to grads, dL/dlat to glat (S), dL/ds to *gs. gpre: scratch of TILE * max width floats, twice. */
-static void mlp_vjp(const Net *net, const Eval *e, const float *gk, float s, float *gy, float *grads, float *glat,
-                    float *gs, float *gbufA, float *gbufB) {
+/* VJP of one MLP evaluation g(y, lat) given gg (TILE, 3) = dL/dg. Adds dL/dy to gy, parameter grads to
+ * grads, dL/dlat to glat (S). gbufA, gbufB: scratch of TILE * max width floats each. */
+static void mlp_vjp(const Net *net, const Eval *e, const float *gg, float *gy, float *grads, float *glat,
+                    float *gbufA, float *gbufB) {
     int L = net->L, wL = net->w[L - 1], S = net->S;
     /* grads layout pointers */
     float *gwx = grads, *p = grads + 3 * S;
@@ -372,13 +401,6 @@ static void mlp_vjp(const Net *net, const Eval *e, const float *gk, float s, flo
     }
     float *gwoT = p, *gbo = p + 3 * wL;
 
-    float gg[TILE * 3];
-    float ds = 0.0f;
-    for (int i = 0; i < TILE * 3; i++) {
-        ds += gk[i] * e->g[i];
-        gg[i] = gk[i] * s;
-    }
-    *gs += ds;
     /* output layer */
     for (int c = 0; c < 3; c++) {
         float sb = 0.0f;
@@ -447,7 +469,7 @@ int leg_backward(const int32_t *meta, const float *params, int B, int N, const f
         free(gbuf);
         return -10;
     }
-    float *lat = tape + (size_t)net.tape_floats * TILE * 4 * steps;
+    float *lat = tape + (size_t)net.tape_floats * TILE * net.slots * 4 * steps;
     float *glat = gbuf + 2 * TILE * wmax;
     float y[TILE * 3], G[TILE * 3], gk[TILE * 3], a[4][TILE * 3];
     for (int tile = tile_lo; tile < tile_hi; tile++) {
@@ -475,11 +497,27 @@ int leg_backward(const int32_t *meta, const float *params, int B, int N, const f
                     gk[i] = v;
                     a[stage][i] = 0.0f;
                 }
-                Eval e;
-                eval_bind(&net, tape + (size_t)(4 * step + stage) * net.tape_floats * TILE, &e);
+                Eval e[2] = {{0}};
+                stage_bind(&net, tape, (size_t)(4 * step + stage), e);
+                /* k = s f: dL/ds = sum gk . f; dL/dg = s gk (the MLP at y), and with a mirror s gk / 2 at y
+                 * and R (s gk / 2) at Ry, whose input gradient is reflected back. */
+                float f[TILE * 3], gg[TILE * 3], gm[TILE * 3];
+                stage_field(&net, e, f);
+                float half = net.slots == 2 ? 0.5f : 1.0f;
+                for (int i = 0; i < TILE * 3; i++) {
+                    gs += gk[i] * f[i];
+                    gg[i] = gk[i] * s * half;
+                }
                 float *gl = glat_d; /* dL/dlat of this evaluation, then split into a and t * d parts */
                 memset(gl, 0, sizeof(float) * net.S);
-                mlp_vjp(&net, &e, gk, s, a[stage], grads, gl, &gs, gbuf, gbuf + TILE * wmax);
+                mlp_vjp(&net, &e[0], gg, a[stage], grads, gl, gbuf, gbuf + TILE * wmax);
+                if (net.slots == 2) {
+                    reflect(&net, gg);
+                    memset(gm, 0, sizeof gm);
+                    mlp_vjp(&net, &e[1], gg, gm, grads, gl, gbuf, gbuf + TILE * wmax);
+                    reflect(&net, gm);
+                    for (int i = 0; i < TILE * 3; i++) a[stage][i] += gm[i];
+                }
                 float t = ts[stage];
                 for (int j = 0; j < net.S; j++) {
                     glat[j] += gl[j];

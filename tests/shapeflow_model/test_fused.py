@@ -49,6 +49,8 @@ def _compare(cfg: FlowConfig, b: int = 5, n: int = 37, seed: int = 0) -> None:
         {"widths": (32, 16), "activation": "relu", "latent_size": 8},  # widths below one 64-float block
         {"widths": (96, 48), "activation": "leakyrelu", "steps": 3},
         {"pair_mode": "direct"},  # one solve with the sign network's scale
+        {"symmetry_plane": "yz"},  # mirror-symmetric: the MLP at x and at its reflection
+        {"symmetry_plane": "xy", "skip_input": True, "pair_mode": "direct"},
     ],
 )
 def test_fused_leg_matches_torchdiffeq_rk4_values_and_gradients(overrides):
@@ -91,7 +93,6 @@ def test_unsupported_configurations_use_the_torch_path():
     light = FlowConfig.preset("light")
     for cfg in (
         light.replace(divergence_free=True),
-        light.replace(symmetry_plane="yz"),
         light.replace(solver="dopri5"),
         light.replace(activation="softplus"),
         light.replace(widths=(64, 40)),
