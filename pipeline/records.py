@@ -1,7 +1,9 @@
 """Typed records of a catalog's store: each stage's manifest, failures, and the latent table file.
 
 A manifest is what a stage leaves in the store's root attrs once per run (written by the flow only, never
-by tasks, STACK.md): which items are ready under which key, and the stage's own figures. Later stages and
+by tasks, STACK.md): which items are ready under which key, and the stage's own figures. The files a
+manifest names (`PATHS`: checkpoint, latent table, index, report) are stored relative to the store's folder
+and read back as absolute paths, so that a data root can be moved or copied whole. Later stages and
 `status` read manifests through these classes, never as loose dicts. Reading is lenient about keys it
 does not know (a store written by an older version still opens); every field has a default.
 """
@@ -9,6 +11,7 @@ does not know (a store written by an older version still opens); every field has
 from __future__ import annotations
 
 import dataclasses
+import os
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +45,7 @@ class Manifest:
     """What every stage records: the items ready now and their keys, and when and how much it worked."""
 
     STAGE: ClassVar[str] = ""
+    PATHS: ClassVar[tuple[str, ...]] = ()  # fields holding file paths (a path, or a tuple of paths)
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -79,10 +83,31 @@ class Manifest:
             data = store.read_manifest(store_path, cls.STAGE)
         except StoreError:
             return None
-        return cls.from_dict(data) if data else None
+        return cls.from_dict(_resolve_paths(cls, data, store_path, _absolute)) if data else None
 
     def write(self, store_path: Path) -> None:
-        store.write_manifest(store_path, self.STAGE, self.to_dict())
+        store.write_manifest(store_path, self.STAGE, _resolve_paths(type(self), self.to_dict(), store_path, _relative))
+
+
+def _relative(path: str, base: Path) -> str:
+    return os.path.relpath(path, base) if path and os.path.isabs(path) else path
+
+
+def _absolute(path: str, base: Path) -> str:
+    return os.path.normpath(os.path.join(base, path)) if path and not os.path.isabs(path) else path
+
+
+def _resolve_paths(cls: type[Manifest], data: dict[str, Any], store_path: Path, how) -> dict[str, Any]:
+    """`data` with the class's path fields made relative to (or absolute from) the store's folder."""
+    base = Path(store_path).absolute().parent
+    out = dict(data)
+    for name in cls.PATHS:
+        value = out.get(name)
+        if isinstance(value, str):
+            out[name] = how(value, base)
+        elif isinstance(value, list | tuple):
+            out[name] = [how(v, base) for v in value]
+    return out
 
 
 @dataclass(frozen=True)
@@ -109,6 +134,7 @@ class ModelManifest(Manifest):
     """The current deformation space: checkpoint, latent table, and every shape it holds (`ready`)."""
 
     STAGE: ClassVar[str] = "train"
+    PATHS: ClassVar[tuple[str, ...]] = ("checkpoint", "latent_table")
 
     checkpoint: str = ""
     checkpoint_sha: str = ""
@@ -137,6 +163,7 @@ class ModelManifest(Manifest):
 @dataclass(frozen=True)
 class CanonicalManifest(Manifest):
     STAGE: ClassVar[str] = "canonicalize"
+    PATHS: ClassVar[tuple[str, ...]] = ("checkpoint",)
 
     checkpoint: str = ""
     round_trip_mean: float | None = None
@@ -155,6 +182,7 @@ class CorrespondManifest(Manifest):
 @dataclass(frozen=True)
 class AssetsManifest(Manifest):
     STAGE: ClassVar[str] = "assets"
+    PATHS: ClassVar[tuple[str, ...]] = ("index",)
 
     index: tuple[str, ...] = ()
     mean_chamfer_l1: float | None = None
@@ -164,6 +192,7 @@ class AssetsManifest(Manifest):
 @dataclass(frozen=True)
 class ReportManifest(Manifest):
     STAGE: ClassVar[str] = "report"
+    PATHS: ClassVar[tuple[str, ...]] = ("report",)
 
     key: str = ""
     report: str = ""
@@ -175,7 +204,8 @@ def read_manifest(store_path: Path, stage: str) -> Manifest | None:
         data = store.read_manifest(store_path, stage)
     except StoreError:
         return None
-    return MANIFESTS.get(stage, Manifest).from_dict(data) if data else None
+    cls = MANIFESTS.get(stage, Manifest)
+    return cls.from_dict(_resolve_paths(cls, data, store_path, _absolute)) if data else None
 
 
 def preprocessed(store_path: Path, catalog_name: str) -> PreprocessManifest:

@@ -1,6 +1,9 @@
 """The Zarr store of a catalog: one record (a child group of arrays + attrs) per shape and stage.
 
-Layout (Zarr v3, local directory store)::
+Layout (Zarr v3, local directory store; consolidated metadata at the root, so that
+``zarr.open_consolidated(STORE)`` and ``xarray.open_datatree(STORE, engine="zarr")`` read the whole tree in one
+go, and every array carries ``dimension_names`` and ``units``/``frame`` attrs, so that
+``xarray.open_zarr(STORE, group="canonical/<id>")`` opens any record as a Dataset)::
 
     STORE/                      root group; its attrs hold one manifest per stage (written by flows only)
       shapes/<shape_id>/        preprocessed shape: vertices, faces, samples, occupancy, labels, transform
@@ -13,7 +16,13 @@ Why records are written the way they are (see STACK.md): concurrent writers lose
 shared group, so each task writes only its own child group, under a temporary name, and renames it into
 place when complete. A killed task therefore leaves either the old record or the new one, never half of
 one, and the record's own attrs (its cache key) are the truth a restarted run reads. Root attrs are
-written by one flow at the end of a stage, never by tasks.
+written by one flow at the end of a stage, never by tasks, and the flow consolidates the metadata then
+(records added later are on disk at once but in the consolidated view only after their stage's manifest).
+
+Frames: a shape's arrays are in its *normalised* frame (the unit cube: original = normalised / scale +
+center; the record's attrs `frame.to_original` is that 4x4 matrix); canonical coordinates are in the
+*canonical* (hub) frame shared by every shape, in the same units; an asset's vertices are in its target's
+normalised frame.
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ import shutil
 import socket
 import time
 import uuid
+import warnings
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -49,9 +59,98 @@ class FailureRecord:
     time: str = ""
 
 
+# Axis names of every stored array (xarray reads them from `dimension_names`): by array name, and for the
+# correspondence maps (<template>__vertex_index, <template>__sample_labels, ...) by their middle part.
+DIMENSIONS: dict[str, tuple[str, ...]] = {
+    "vertices": ("vertex", "xyz"),
+    "faces": ("face", "corner"),
+    "face_labels": ("face",),
+    "surface_points": ("point", "xyz"),
+    "surface_normals": ("point", "xyz"),
+    "surface_labels": ("point",),
+    "occupancy_points": ("query", "xyz"),
+    "occupancy": ("query",),
+    "surface_canonical": ("point", "xyz"),
+    "vertices_canonical": ("vertex", "xyz"),
+    "canonical": ("vertex", "xyz"),
+    "labels": ("vertex",),
+    "target_vertex": ("vertex",),
+    "target_distance": ("vertex",),
+}
+_MAP_DIMENSIONS = {"vertex": ("vertex",), "sample": ("point",)}
+NORMALISED = "normalised"  # the shape's unit cube (record attrs frame.to_original maps it back)
+CANONICAL = "canonical"  # the hub frame every shape is deformed to
+TARGET = "target normalised"  # an asset's target's normalised frame
+# What the numbers of an array are, and in which frame coordinates live (array attrs `units`, `frame`).
+_LENGTH, _INDEX, _LABEL = "unit-cube length", "index", "part label (-1: none; names in the record attrs)"
+ARRAY_ATTRS: dict[tuple[str, str], dict[str, str]] = {
+    ("shapes", "vertices"): {"units": _LENGTH, "frame": NORMALISED},
+    ("shapes", "surface_points"): {"units": _LENGTH, "frame": NORMALISED},
+    ("shapes", "occupancy_points"): {"units": _LENGTH, "frame": NORMALISED},
+    ("shapes", "surface_normals"): {"units": "unit vector", "frame": NORMALISED},
+    ("shapes", "faces"): {"units": "vertex index"},
+    ("shapes", "occupancy"): {"units": "inside (boolean)"},
+    ("canonical", "surface_canonical"): {"units": _LENGTH, "frame": CANONICAL},
+    ("canonical", "vertices_canonical"): {"units": _LENGTH, "frame": CANONICAL},
+    ("assets", "vertices"): {"units": _LENGTH, "frame": TARGET},
+    ("assets", "canonical"): {"units": _LENGTH, "frame": CANONICAL},
+    ("assets", "target_vertex"): {"units": "target vertex index"},
+    ("assets", "target_distance"): {"units": _LENGTH, "frame": CANONICAL},
+}
+
+
+def dimension_names(name: str, ndim: int) -> tuple[str, ...]:
+    """The axis names of array `name` (the table above; otherwise `<name>_0`, `<name>_1`, ...)."""
+    dims = DIMENSIONS.get(name)
+    if dims is None and "__" in name:
+        dims = _MAP_DIMENSIONS.get(name.rsplit("__", 1)[1].split("_", 1)[0])
+    if dims is None or len(dims) != ndim:
+        dims = tuple(f"{name}_{k}" for k in range(ndim))
+    return dims
+
+
+def array_attrs(group: str, name: str) -> dict[str, str]:
+    """The `units` (and `frame`, for coordinates) of array `name` in a record of `group`."""
+    if (group, name) in ARRAY_ATTRS:
+        return ARRAY_ATTRS[group, name]
+    if name.endswith("labels"):
+        return {"units": _LABEL}
+    if name.endswith("_index"):
+        return {"units": _INDEX}
+    if name.endswith("_distance"):
+        return {"units": _LENGTH, "frame": CANONICAL}
+    return {}
+
+
+def to_original_matrix(center, scale: float) -> list[list[float]]:
+    """The 4x4 matrix (row-major, column vectors) taking normalised coordinates back to the original ones:
+    original = normalised / scale + center."""
+    m = np.eye(4)
+    m[:3, :3] /= float(scale)
+    m[:3, 3] = np.asarray(center, dtype=np.float64)
+    return m.tolist()
+
+
+def create_array(record: zarr.Group, group: str, name: str, value: np.ndarray) -> None:
+    """One array of a record: chunked whole, with its dimension names and units/frame attrs."""
+    value = np.ascontiguousarray(value)
+    chunks = value.shape if value.size else "auto"
+    array = record.create_array(name, data=value, chunks=chunks, dimension_names=dimension_names(name, value.ndim))
+    if attrs := array_attrs(group, name):
+        array.attrs.update(attrs)
+
+
+def consolidate(store_path: Path) -> None:
+    """Rewrite the root's consolidated metadata (flows only, when a stage ends: see the module docstring)."""
+    with warnings.catch_warnings():
+        # zarr notes that consolidated metadata is not (yet) in the v3 spec; zarr and xarray read it.
+        warnings.filterwarnings("ignore", message="Consolidated metadata", category=UserWarning)
+        zarr.consolidate_metadata(str(store_path))
+
+
 def init_store(store_path: Path) -> None:
     """Create the store and its stage groups if missing (called once by a flow before any task runs)."""
-    root = zarr.open_group(store_path, mode="a")
+    root = zarr.open_group(store_path, mode="a", use_consolidated=False)
     for name in STAGE_GROUPS:
         root.require_group(name)
 
@@ -69,11 +168,9 @@ def write_record(
     group_dir = Path(store_path) / group
     final_dir = group_dir / name
     tmp_name = f"{TMP_PREFIX}{name}-{uuid.uuid4().hex[:8]}"
-    record = zarr.open_group(store_path, mode="r+").require_group(group).create_group(tmp_name)
+    record = zarr.open_group(store_path, mode="r+", use_consolidated=False).require_group(group).create_group(tmp_name)
     for key, value in arrays.items():
-        value = np.ascontiguousarray(value)
-        chunks = value.shape if value.size else None
-        record.create_array(key, data=value, chunks=chunks if chunks else "auto")
+        create_array(record, group, key, value)
     record.attrs.update(json.loads(json.dumps(attrs)))  # plain JSON types only, fail here if not
     replace_dir(group_dir / tmp_name, final_dir)
 
@@ -155,9 +252,11 @@ def read_root_attrs(store_path: Path) -> dict[str, Any]:
 
 
 def write_manifest(store_path: Path, stage: str, manifest: dict[str, Any]) -> None:
-    """Store the stage's summary in the root attrs (flows only, once per stage run)."""
-    root = zarr.open_group(store_path, mode="r+")
+    """Store the stage's summary in the root attrs and consolidate the metadata (flows only, once per stage
+    run)."""
+    root = zarr.open_group(store_path, mode="r+", use_consolidated=False)
     root.attrs[stage] = json.loads(json.dumps(manifest))
+    consolidate(store_path)
 
 
 def read_manifest(store_path: Path, stage: str) -> dict[str, Any]:

@@ -109,19 +109,11 @@ def tiny_space(tmp_path_factory):
 
 @pytest.fixture
 def copy_space(tiny_space, tmp_path):
-    """A private copy of `tiny_space`; returns its catalog (paths inside the copy)."""
+    """A private copy of `tiny_space`; returns its catalog (the manifests name their files relative to the
+    store, so the copy's point into the copy)."""
     import shutil
 
     from flows.registry import load_catalog
-    from pipeline.records import ModelManifest
 
     shutil.copytree(tiny_space, tmp_path / "space")
-    catalog = load_catalog(tmp_path / "space" / "data_catalog.yaml", "tiny")
-    # The model manifest names its files by absolute path: point it at the copy's.
-    model = ModelManifest.current(catalog.store_path, "tiny")
-    moved = {k: str(v).replace(str(tiny_space), str(tmp_path / "space")) for k, v in
-             {"checkpoint": model.checkpoint, "latent_table": model.latent_table}.items()}  # fmt: skip
-    import dataclasses
-
-    dataclasses.replace(model, **moved).write(catalog.store_path)
-    return catalog
+    return load_catalog(tmp_path / "space" / "data_catalog.yaml", "tiny")

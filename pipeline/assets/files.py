@@ -8,11 +8,18 @@ label transferred from the target, and the index of its corresponding vertex on 
 - PLY, binary little-endian, written here with numpy structured arrays (exact, and any reader that
   ignores unknown properties, MeshLab and Blender included, opens it): per vertex x, y, z (float32),
   red, green, blue, alpha (uchar), canonical_x, canonical_y, canonical_z (float32), label (int32),
-  target_vertex (int32) and optionally target_distance (float32); faces as ``list uchar int``.
+  quality (float32: the label again, as the per-vertex scalar MeshLab and pymeshlab read:
+  ``vertex_scalar_array()``, "Colorize by vertex quality"), target_vertex (int32) and optionally
+  target_distance (float32); faces as ``list uchar int``. The header carries the asset's metadata as one
+  ``comment shapeflow {JSON}`` line (template, target, frame, the 4x4 transforms to the target's original
+  and normalised frames, label names) and one ``comment label <id> <name>`` line per part label.
 - GLB (glTF 2.0 binary), written here from the spec: POSITION, COLOR_0 (normalised RGBA bytes) and the
   application-specific attributes _CANONICAL (VEC3 float), _LABEL and _TARGET_VERTEX (SCALAR float: the
   spec forbids unsigned ints for custom attributes and has no 32-bit signed type; float32 holds every
-  integer below 2^24 exactly, and the writer refuses larger ones).
+  integer below 2^24 exactly, and the writer refuses larger ones); the same metadata in the mesh's extras.
+
+`load_asset_trimesh(path)` opens either as a ``trimesh.Trimesh`` whose ``vertex_attributes`` hold the
+annotations (label, canonical, target_vertex, ...) and whose ``metadata`` holds the asset's metadata.
 
 Every write is atomic (``pipeline.files.atomic_write``).
 """
@@ -128,11 +135,20 @@ _PLY_TYPES = {
 }
 
 
-def write_asset_ply(path: str | os.PathLike, mesh: AnnotatedMesh, comments: Sequence[str] = ()) -> Path:
+METADATA_COMMENT = "shapeflow "  # the PLY comment line that holds the asset's metadata as JSON
+
+
+def write_asset_ply(
+    path: str | os.PathLike,
+    mesh: AnnotatedMesh,
+    comments: Sequence[str] = (),
+    metadata: Mapping[str, Any] | None = None,
+) -> Path:
     """Write an annotated asset as a binary PLY (layout in the module docstring); returns the path.
 
     Vertices and canonical coordinates are stored as float32, labels and target vertices as int32, target
-    distances as float32 when given. ``comments`` (e.g. template and target ids) go into the header.
+    distances as float32 when given. ``comments`` (e.g. template and target ids) go into the header, and
+    ``metadata`` (plain JSON) as a ``shapeflow`` comment, with a ``label`` comment per ``label_names`` entry.
     """
     path = Path(path)
     v, f, c, lab, idx, rgba = _check_asset(mesh, str(path))
@@ -148,6 +164,7 @@ def write_asset_ply(path: str | os.PathLike, mesh: AnnotatedMesh, comments: Sequ
         ("canonical_y", "<f4"),
         ("canonical_z", "<f4"),
         ("label", "<i4"),
+        ("quality", "<f4"),
         ("target_vertex", "<i4"),
     ]
     if mesh.target_distance is not None:
@@ -162,6 +179,7 @@ def write_asset_ply(path: str | os.PathLike, mesh: AnnotatedMesh, comments: Sequ
     for k, name in enumerate(("red", "green", "blue", "alpha")):
         vert[name] = rgba[:, k]
     vert["label"] = lab
+    vert["quality"] = lab
     vert["target_vertex"] = idx
     if mesh.target_distance is not None:
         vert["target_distance"] = dist
@@ -172,6 +190,10 @@ def write_asset_ply(path: str | os.PathLike, mesh: AnnotatedMesh, comments: Sequ
     header = ["ply", "format binary_little_endian 1.0"]
     # A newline inside a comment would end the header line early and corrupt the file.
     header += [f"comment {' '.join(str(line).split())}" for line in comments]
+    if metadata:
+        header.append(f"comment {METADATA_COMMENT}{json.dumps(dict(metadata), separators=(',', ':'))}")
+        names = metadata.get("label_names", ())
+        header += [f"comment label {k} {' '.join(str(n).split())}" for k, n in enumerate(names)]
     header.append(f"element vertex {len(v)}")
     header += [f"property {ply_type[t]} {name}" for name, t in fields]
     header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
@@ -219,7 +241,8 @@ def read_asset_ply(path: str | os.PathLike) -> dict[str, Any]:
     properties) back exactly.
 
     Returns "vertices" (V, 3) and "faces" (F, 3) int64, "properties" (every vertex property by name, in
-    its stored dtype), "comments" (header comment lines), and when present "colors" (V, 4) uint8
+    its stored dtype), "comments" (header comment lines), "metadata" (the ``shapeflow`` comment's JSON,
+    {} without one), and when present "colors" (V, 4) uint8
     (alpha 255 if absent), "canonical" (V, 3), "label" (V,) int64, "target_vertex" (V,) int64,
     "target_distance" (V,).
     """
@@ -230,7 +253,7 @@ def read_asset_ply(path: str | os.PathLike) -> dict[str, Any]:
         raise InvalidMeshError(source, f"cannot read: {exc}") from exc
     fmt, comments, elements, offset = _parse_ply_header(raw, source)
     order = "<" if fmt == "binary_little_endian" else ">"
-    out: dict[str, Any] = {"comments": comments}
+    out: dict[str, Any] = {"comments": comments, "metadata": _ply_metadata(comments, source)}
     for el in elements:
         props = el["props"]
         if any(p[1] == "list" for p in props):
@@ -269,6 +292,16 @@ def read_asset_ply(path: str | os.PathLike) -> dict[str, Any]:
     if "target_distance" in props:
         out["target_distance"] = props["target_distance"]
     return out
+
+
+def _ply_metadata(comments: list[str], source: str) -> dict[str, Any]:
+    for line in comments:
+        if line.startswith(METADATA_COMMENT):
+            try:
+                return json.loads(line[len(METADATA_COMMENT) :])
+            except json.JSONDecodeError as exc:
+                raise InvalidMeshError(source, f"unreadable shapeflow metadata comment: {exc}") from exc
+    return {}
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -364,10 +397,10 @@ def write_asset_glb(
     return path
 
 
-def read_asset_glb(path: str | os.PathLike) -> dict[str, np.ndarray]:
+def read_asset_glb(path: str | os.PathLike) -> dict[str, Any]:
     """Reopen an asset GLB with trimesh (an independent reader, as a user's tool would) -> "vertices"
     (V, 3) float32, "faces" (F, 3) int64, "colors" (V, 4) uint8, "canonical" (V, 3), "label" (V,) int64,
-    "target_vertex" (V,) int64."""
+    "target_vertex" (V,) int64, "metadata" (the mesh's extras)."""
     import trimesh
 
     source = str(path)
@@ -392,5 +425,31 @@ def read_asset_glb(path: str | os.PathLike) -> dict[str, np.ndarray]:
         "target_vertex": np.rint(np.asarray(attrs["_TARGET_VERTEX"], dtype=np.float64).reshape(-1)).astype(
             np.int64
         ),
+        "metadata": _glb_extras(path),
     }
+
+
+def _glb_extras(path: str | os.PathLike) -> dict[str, Any]:
+    """The first mesh's extras of a GLB (read from its JSON chunk: trimesh does not keep mesh extras)."""
+    raw = Path(path).read_bytes()
+    (length,) = struct.unpack_from("<I", raw, 12)
+    gltf = json.loads(raw[20 : 20 + length])
+    return dict(gltf.get("meshes", [{}])[0].get("extras") or {})
+
+
+def load_asset_trimesh(path: str | os.PathLike):
+    """An asset file (PLY or GLB) as a ``trimesh.Trimesh``: vertex colours, ``vertex_attributes`` "label",
+    "canonical" (V, 3), "target_vertex" (and "target_distance" when stored), ``metadata`` the asset's own
+    (template, target, frame, transforms, label_names)."""
+    import trimesh
+
+    path = Path(path)
+    data = read_asset_ply(path) if path.suffix.lower() == ".ply" else read_asset_glb(path)
+    names = ("label", "canonical", "target_vertex", "target_distance")
+    mesh = trimesh.Trimesh(data["vertices"], data["faces"], vertex_colors=data.get("colors"), process=False)
+    for name in names:
+        if name in data:
+            mesh.vertex_attributes[name] = data[name]
+    mesh.metadata.update(data["metadata"])
+    return mesh
 

@@ -1,4 +1,8 @@
-"""The asset library's index: one row per asset with its quality figures, as CSV and Parquet."""
+"""The asset library's index: one row per asset with its quality figures, as CSV and Parquet.
+
+The file columns name each asset file relative to the index's own folder, so that the library folder can
+be moved or copied whole; `read_library_index(path, resolve=True)` turns them into paths from wherever the
+index is now."""
 
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ LIBRARY_COLUMNS = {
     "file_ply": str,
     "file_glb": str,
 }
+FILE_COLUMNS = ("file_ply", "file_glb")  # relative to the index's folder
 
 
 def _columns(rows: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -100,17 +105,23 @@ def _parse_cell(text: str, kind: type | None) -> Any:
     return {"True": True, "False": False}.get(text, text)
 
 
-def read_library_index(path: str | os.PathLike) -> list[dict[str, Any]]:
+def read_library_index(path: str | os.PathLike, resolve: bool = False) -> list[dict[str, Any]]:
     """Read a library index written by ``write_library_index`` (CSV, or Parquet by suffix) -> one dict
-    per asset, values typed as LIBRARY_COLUMNS says (extra CSV columns as int, float, bool or str)."""
+    per asset, values typed as LIBRARY_COLUMNS says (extra CSV columns as int, float, bool or str).
+    ``resolve``: the file columns as paths joined to the index's folder (as stored: relative to it)."""
     path = Path(path)
     if path.suffix == ".parquet":
         import pyarrow.parquet as pq
 
-        return pq.read_table(path).to_pylist()
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        missing = [c for c in LIBRARY_COLUMNS if c not in (reader.fieldnames or [])]
-        if missing:
-            raise ValueError(f"{path}: not a library index, missing columns {missing}")
-        return [{k: _parse_cell(v, LIBRARY_COLUMNS.get(k)) for k, v in row.items()} for row in reader]
+        rows = pq.read_table(path).to_pylist()
+    else:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            missing = [c for c in LIBRARY_COLUMNS if c not in (reader.fieldnames or [])]
+            if missing:
+                raise ValueError(f"{path}: not a library index, missing columns {missing}")
+            rows = [{k: _parse_cell(v, LIBRARY_COLUMNS.get(k)) for k, v in row.items()} for row in reader]
+    if resolve:
+        for row in rows:
+            row.update({c: str(path.parent / row[c]) if row.get(c) else "" for c in FILE_COLUMNS})
+    return rows

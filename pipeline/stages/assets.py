@@ -6,12 +6,20 @@ own mesh (its style: connectivity, details) moved by Phi_template->target (the t
 as RGB colour), the part label transferred from the target and the index of its corresponding target
 vertex, and its quality figures. Each asset is written as PLY and GLB, its per-vertex maps go to the store
 (`assets/<asset_id>`), and an index of the library (CSV + Parquet) lists every asset. An asset's key is
-its (template, target, model) and the options that change its files (formats, quality samples), so that
-raising `top_k` builds only the new assets.
+its (template, target, model) and the options that change its files (formats, quality samples, frame), so
+that raising `top_k` builds only the new assets.
+
+The library is portable: the index names each file relative to the index's own folder, and each file
+carries what it needs to be read alone (template, target, label names, its frame and the 4x4 transforms
+to the target's original and normalised frames). Files are written in the target's normalised frame (the
+unit cube the store, the quality figures and the report use) unless `frame: original` asks for the target's
+original frame (its source mesh's coordinates).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +39,7 @@ from pipeline.stages.correspond import CanonicalShape, load_canonical_shape
 
 STAGE = "assets"
 FORMATS = ("ply", "glb")
+FRAMES = ("normalised", "original")
 
 
 @dataclass(frozen=True)
@@ -43,11 +52,16 @@ class AssetsConfig:
     """Mesh formats written per asset."""
     quality_samples: int = 30_000
     """Points sampled on the deformed mesh for its Chamfer-L1 to the target."""
+    frame: str = "normalised"
+    """Frame of the asset files: "normalised" (the target's unit cube, as in the store) or "original"
+    (the target's own coordinates); either way each file names its frame and the transforms to both."""
 
     def __post_init__(self) -> None:
         bad = sorted(set(self.formats) - set(FORMATS))
         if bad:
             raise ConfigError(f"formats: unknown format(s) {bad}; valid are {sorted(FORMATS)}")
+        if self.frame not in FRAMES:
+            raise ConfigError(f"frame: {self.frame!r} is not one of {list(FRAMES)}")
         if self.top_k < 1:
             raise ConfigError("top_k must be >= 1")
 
@@ -95,19 +109,46 @@ def build_asset(
     return Asset(mesh, quality, float((labels == template.vertex_labels).mean()))
 
 
-def index_row(aid: str, template: str, target: str, asset: Asset, files: dict[str, Path]) -> dict[str, Any]:
-    """The asset's row of the library index (LIBRARY_COLUMNS, then extras)."""
+def index_row(aid: str, template: str, target: str, asset: Asset, files: dict[str, str]) -> dict[str, Any]:
+    """The asset's row of the library index (LIBRARY_COLUMNS, then extras); `files` relative to the index."""
     q = asset.quality
     return {
         "asset_id": aid,
         "template": template,
         "target": target,
         **{k: q[k] for k in ("chamfer_l1", "volume_ratio", "degenerate_faces", "self_intersects", "n_vertices")},
-        "file_ply": str(files.get("ply", "")),
-        "file_glb": str(files.get("glb", "")),
+        "file_ply": files.get("ply", ""),
+        "file_glb": files.get("glb", ""),
         "normal_consistency": q.get("normal_consistency"),
         "label_agreement_with_template": asset.label_agreement_with_template,
     }
+
+
+def file_metadata(template: str, target: str, target_attrs: dict[str, Any], frame: str, checkpoint_sha: str,
+                  label_names: tuple[str, ...]) -> tuple[dict[str, Any], np.ndarray | None]:  # fmt: skip
+    """What every asset file says about itself, and the 4x4 matrix that takes the stored (normalised)
+    vertices into the file's frame (None: the file is in the normalised frame)."""
+    to_original = np.asarray(store.to_original_matrix(target_attrs["center"], target_attrs["scale"]))
+    to_file = to_original if frame == "original" else None
+    meta = {
+        "template": template,
+        "target": target,
+        "frame": f"target {frame}",
+        "units": "target original units" if to_file is not None else "target unit cube",
+        # row-major 4x4, column vectors: [x' 1] = M [x 1]
+        "to_original": (np.eye(4) if to_file is not None else to_original).tolist(),
+        "to_normalised": (np.linalg.inv(to_original) if to_file is not None else np.eye(4)).tolist(),
+        "canonical": "per-vertex canonical (hub) coordinates, unit-cube units; colours show them as RGB",
+        "label_names": list(label_names),
+        "model_checkpoint_sha256": checkpoint_sha,
+    }
+    return meta, to_file
+
+
+def transformed(mesh: AnnotatedMesh, matrix: np.ndarray | None) -> AnnotatedMesh:
+    if matrix is None:
+        return mesh
+    return dataclasses.replace(mesh, vertices=mesh.vertices @ matrix[:3, :3].T + matrix[:3, 3])
 
 
 @dataclass(frozen=True)
@@ -116,6 +157,8 @@ class Context:
     checkpoint: str
     latent_table: str
     cfg: AssetsConfig
+    checkpoint_sha: str = ""
+    label_names: tuple[str, ...] = ()
 
 
 def plan(catalog: Catalog, model: ModelManifest) -> tuple[list[Item], Context]:
@@ -130,21 +173,24 @@ def plan(catalog: Catalog, model: ModelManifest) -> tuple[list[Item], Context]:
         raise StoreError(f"catalog {catalog.name!r}: assets need at least 2 canonical shapes")
     latents = model.latents()
     active = {sid: latents[sid] for sid in shape_ids}
-    files_key = {"formats": list(cfg.formats), "quality_samples": cfg.quality_samples}
+    files_key = {"formats": list(cfg.formats), "quality_samples": cfg.quality_samples, "frame": cfg.frame}
     items = []
     for target in shape_ids:
         for template in nearest_in_latent(active, target, cfg.top_k):
             key = content_key(STAGE, canonical_keys[template], canonical_keys[target], model.checkpoint_sha, files_key)
             aid = asset_id(template, target)
             items.append(Item(aid, key, aid, (template, target)))
-    return items, Context(catalog.layout, model.checkpoint, model.latent_table, cfg)
+    context = Context(catalog.layout, model.checkpoint, model.latent_table, cfg, model.checkpoint_sha,
+                      tuple(catalog.label_names))  # fmt: skip
+    return items, context
 
 
 def _prepare(ctx: Context) -> dict[str, Any]:
     from shapeflow_model import load_model
 
     model, _, _ = load_model(ctx.checkpoint)
-    return {"ctx": ctx, "model": model, "latents": load_latent_table(Path(ctx.latent_table)), "shapes": {}}
+    return {"ctx": ctx, "model": model, "latents": load_latent_table(Path(ctx.latent_table)), "shapes": {},
+            "frames": {}}  # fmt: skip
 
 
 def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
@@ -158,13 +204,17 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
         state["model"], state["latents"], template_id, shapes[template_id], target_id, shapes[target_id],
         ctx.cfg.quality_samples,
     )  # fmt: skip
-    files = {}
-    if "ply" in ctx.cfg.formats:
-        comments = [f"template {template_id}", f"target {target_id}"]
-        files["ply"] = write_asset_ply(ctx.layout.asset_file(target_id, item.id, "ply"), asset.mesh, comments)
-    if "glb" in ctx.cfg.formats:
-        meta = {"template": template_id, "target": target_id, "checkpoint": ctx.checkpoint}
-        files["glb"] = write_asset_glb(ctx.layout.asset_file(target_id, item.id, "glb"), asset.mesh, meta, item.id)
+    if target_id not in state["frames"]:
+        state["frames"][target_id] = store.read_record(ctx.layout.store, "shapes", target_id, [])[1]
+    meta, to_file = file_metadata(template_id, target_id, state["frames"][target_id], ctx.cfg.frame,
+                                  ctx.checkpoint_sha, ctx.label_names)  # fmt: skip
+    mesh, files = transformed(asset.mesh, to_file), {}
+    comments = [f"template {template_id}", f"target {target_id}"]
+    writers = {"ply": lambda path: write_asset_ply(path, mesh, comments, meta),
+               "glb": lambda path: write_asset_glb(path, mesh, meta, item.id)}  # fmt: skip
+    for fmt in ctx.cfg.formats:
+        path = writers[fmt](ctx.layout.asset_file(target_id, item.id, fmt))
+        files[fmt] = os.path.relpath(path, ctx.layout.library_index.parent)
     row = index_row(item.id, template_id, target_id, asset, files)
     m = asset.mesh
     arrays = {
@@ -174,7 +224,11 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
         "target_vertex": m.target_vertex,
         "target_distance": m.target_distance,
     }
-    store.write_record(ctx.layout.store, "assets", item.id, arrays, {"key": item.key, "row": row})
+    target_attrs = state["frames"][target_id]
+    to_original = store.to_original_matrix(target_attrs["center"], target_attrs["scale"])
+    frame = {"name": store.TARGET, "to_original": to_original}
+    attrs = {"key": item.key, "row": row, "frame": frame, "label_names": list(ctx.label_names)}
+    store.write_record(ctx.layout.store, "assets", item.id, arrays, attrs)
     return {}
 
 

@@ -101,7 +101,7 @@ def _run_batch(items: list[Item], state) -> list[dict[str, Any]]:
     for item, canonical in zip(items, done, strict=True):
         attrs = {
             "key": item.key,
-            "checkpoint": ctx.checkpoint,
+            "frame": {"name": store.CANONICAL},
             "round_trip_mean": canonical.round_trip_mean,
             "round_trip_max": canonical.round_trip_max,
         }

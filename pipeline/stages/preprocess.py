@@ -287,7 +287,9 @@ def plan(catalog: Catalog) -> tuple[list[Item], list[str]]:
 def _run(item: Item, ctx: Context) -> dict[str, Any]:
     raw = load_raw_shape(item.data, ctx.label_names)
     arrays, attrs = to_record(preprocess_shape(raw, ctx.cfg))
-    attrs.update(key=item.key, source=item.source, label_names=list(ctx.label_names), metadata=raw.metadata)
+    frame = {"name": store.NORMALISED, "to_original": store.to_original_matrix(attrs["center"], attrs["scale"])}
+    attrs.update(key=item.key, source=item.source, label_names=list(ctx.label_names), metadata=raw.metadata,
+                 frame=frame)  # fmt: skip
     store.write_record(ctx.store_path, "shapes", item.id, arrays, attrs)
     return {}
 

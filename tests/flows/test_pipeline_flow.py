@@ -14,6 +14,7 @@ from flows.pipeline import pipeline_flow
 from flows.registry import load_catalog
 from pipeline import store
 from pipeline.assets import read_asset_glb, read_asset_ply, read_library_index
+from pipeline.records import ModelManifest
 from tests.flows.catalogs import TINY_TRAIN, write_chair, write_folder_catalog
 
 pytestmark = [pytest.mark.server, pytest.mark.slow]
@@ -52,7 +53,7 @@ def test_canonical_coordinates_come_back_to_the_original(first_run):
     from shapeflow_model.inference import deform_many
 
     catalog = first_run["catalog"]
-    model, latents, _ = load_model(store.read_manifest(catalog.store_path, "train")["checkpoint"])
+    model, latents, _ = load_model(ModelManifest.read(catalog.store_path).checkpoint)
     for sid in ("chair0", "chair3"):
         shape, _ = store.read_record(catalog.store_path, "shapes", sid, ["vertices"])
         canonical, attrs = store.read_record(catalog.store_path, "canonical", sid, ["vertices_canonical"])
@@ -87,7 +88,7 @@ def test_correspondence_maps_are_valid_and_a_template_maps_to_itself(first_run):
 
 def test_asset_files_reopen_and_the_index_lists_every_asset(first_run):
     catalog = first_run["catalog"]
-    rows = read_library_index(catalog.layout.library_index)
+    rows = read_library_index(catalog.layout.library_index, resolve=True)
     assert len(rows) == N_CHAIRS * TOP_K
     assert {r["target"] for r in rows} == {f"chair{i}" for i in range(N_CHAIRS)}
     row = rows[0]

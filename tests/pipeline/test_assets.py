@@ -93,6 +93,7 @@ def test_ply_round_trip_exact(tmp_path, sphere):
         "canonical_y",
         "canonical_z",
         "label",
+        "quality",
         "target_vertex",
         "target_distance",
     ]
@@ -111,6 +112,34 @@ def test_ply_opens_in_a_standard_reader(tmp_path, sphere):
     np.testing.assert_allclose(m.vertices, v, atol=1e-7)
     np.testing.assert_array_equal(m.faces, f)
     np.testing.assert_array_equal(m.visual.vertex_colors, A.canonical_colors(canonical))
+
+
+META = {"template": "t", "target": "u", "frame": "target normalised", "to_original": np.eye(4).tolist(),
+        "label_names": ["back", "seat rest", "leg", "arm", "base"]}  # fmt: skip
+
+
+def test_ply_carries_label_names_and_transform_that_pymeshlab_and_trimesh_read(tmp_path, sphere):
+    import pymeshlab
+
+    v, f = sphere
+    canonical, labels, index = _annotations(len(v))
+    path = A.write_asset_ply(tmp_path / "a.ply", A.AnnotatedMesh(v, f, canonical, labels, index), metadata=META)
+    back = A.read_asset_ply(path)
+    assert back["metadata"] == META and "label 1 seat rest" in back["comments"]
+    ms = pymeshlab.MeshSet()
+    ms.load_new_mesh(str(path))
+    mesh = ms.current_mesh()
+    np.testing.assert_array_equal(mesh.vertex_scalar_array(), labels)  # the label is the vertex quality
+    ms.compute_new_custom_scalar_attribute_per_vertex(name="label", expr="q")  # as a named attribute
+    np.testing.assert_array_equal(mesh.vertex_custom_scalar_attribute_array("label"), labels)
+    np.testing.assert_allclose(mesh.vertex_matrix(), v, atol=1e-6)
+    tm = A.load_asset_trimesh(path)  # trimesh, with the annotations in public attributes
+    np.testing.assert_array_equal(tm.vertex_attributes["label"], labels)
+    np.testing.assert_allclose(tm.vertex_attributes["canonical"], canonical, atol=1e-6)
+    assert tm.metadata["label_names"] == META["label_names"] and tm.metadata["to_original"] == META["to_original"]
+    glb = A.write_asset_glb(tmp_path / "a.glb", A.AnnotatedMesh(v, f, canonical, labels, index), META)
+    assert A.read_asset_glb(glb)["metadata"] == META
+    assert A.load_asset_trimesh(glb).metadata["label_names"] == META["label_names"]
 
 
 def test_ply_errors_name_the_file(tmp_path, sphere):

@@ -4,12 +4,13 @@ corrupt shape fails its own assets alone."""
 from __future__ import annotations
 
 import dataclasses
+import shutil
 
 import numpy as np
 import pytest
 
 from pipeline import store
-from pipeline.assets import read_asset_ply
+from pipeline.assets import read_asset_glb, read_asset_ply, read_library_index
 from pipeline.errors import ConfigError
 from pipeline.records import ModelManifest
 from pipeline.stages import assets
@@ -45,7 +46,8 @@ def test_raising_top_k_builds_only_the_new_assets(copy_space):
     run = run_items(assets.PAIRS, catalog.store_path, items, context)
     assert len(run.ready) == 4 * 2 and not run.failures
     row = run.records[run.ready[0]]["row"]
-    assert read_asset_ply(row["file_ply"])["vertices"].shape[0] == row["n_vertices"] and not row["file_glb"]
+    ply = read_asset_ply(catalog.layout.assets / row["file_ply"])  # relative to the library folder
+    assert ply["vertices"].shape[0] == row["n_vertices"] and not row["file_glb"]
     cfg = dataclasses.replace(catalog.config("assets"), top_k=3)
     wider = dataclasses.replace(catalog, settings={**catalog.settings, "assets": cfg})
     more, _ = assets.plan(wider, model)
@@ -68,3 +70,28 @@ def test_one_corrupt_shape_fails_its_assets_alone(copy_space):
     assert all("non-finite" in f.reason for f in run.failures)
     summary = assets.finish(catalog, run, 0.0)
     assert summary["processed"] == len(items) - len(involved) and len(summary["failed"]) == len(involved)
+
+
+def test_files_name_their_frame_and_labels_and_the_library_moves_whole(copy_space, tmp_path):
+    catalog = copy_space
+    model = ModelManifest.current(catalog.store_path, "tiny")
+    cfg = dataclasses.replace(catalog.config("assets"), top_k=1, formats=("ply", "glb"), frame="original")
+    catalog = dataclasses.replace(catalog, settings={**catalog.settings, "assets": cfg})
+    items, context = assets.plan(catalog, model)
+    assets.finish(catalog, run_items(assets.PAIRS, catalog.store_path, items, context), 0.0)
+    moved = shutil.move(catalog.layout.assets, tmp_path / "elsewhere")
+    rows = read_library_index(f"{moved}/library.parquet", resolve=True)
+    assert len(rows) == 4 and all(not r["file_ply"].startswith(str(catalog.layout.assets)) for r in rows)
+    row = rows[0]
+    ply, glb = read_asset_ply(row["file_ply"]), read_asset_glb(row["file_glb"])
+    stored, attrs = store.read_record(catalog.store_path, "assets", row["asset_id"])
+    meta = ply["metadata"]
+    assert meta == glb["metadata"] and meta["frame"] == "target original" and meta["target"] == row["target"]
+    assert meta["label_names"] == list(catalog.label_names) and attrs["label_names"] == meta["label_names"]
+    # the file is in the target's original frame; its to_normalised matrix takes it back to the store's frame
+    to_original = np.asarray(attrs["frame"]["to_original"])
+    np.testing.assert_allclose(ply["vertices"], stored["vertices"] @ to_original[:3, :3].T + to_original[:3, 3],
+                               atol=1e-5)  # fmt: skip
+    back = np.asarray(meta["to_normalised"])
+    np.testing.assert_allclose(ply["vertices"] @ back[:3, :3].T + back[:3, 3], stored["vertices"], atol=1e-5)
+    np.testing.assert_array_equal(ply["label"], stored["labels"])
