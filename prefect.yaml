@@ -25,6 +25,23 @@ pull:
   - prefect.deployments.steps.set_working_directory:
       directory: "{{ project-root.stdout }}"
 
+# Every flow run gets the runtime settings the `shapeflow` command sets for itself (flows/runtime.py
+# QUIET_ENV: torch threads that sleep instead of spinning when they wait, quiet logs, no telemetry): a process
+# worker starts each flow run with these environment variables (job_variables.env).
+definitions:
+  work_pool: &work_pool
+    name: shapeflow-pool
+    work_queue_name: default
+    job_variables:
+      env:
+        OMP_WAIT_POLICY: PASSIVE
+        DO_NOT_TRACK: "1"
+        PREFECT_SERVER_ANALYTICS_ENABLED: "false"
+        PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS: "90"
+        PREFECT_UI_ENABLED: "false"
+        DASK_LOGGING__DISTRIBUTED: warning
+        PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL: WARNING
+
 # Entrypoints are module paths (flows.pipeline:pipeline_flow), not file paths: loading flows/pipeline.py
 # as a script puts flows/ first on sys.path, where it shadows the `pipeline` package.
 deployments:
@@ -43,9 +60,7 @@ deployments:
       stages: all
       dask_address: null
       show_progress: false
-    work_pool:
-      name: shapeflow-pool
-      work_queue_name: default
+    work_pool: *work_pool
 
   # Runs on demand; every parameter may be overridden with `--param key=value`, e.g.
   #   --param catalog_name=demo_tables --param stages=preprocess,train --param preset=light
@@ -65,6 +80,4 @@ deployments:
       workers: 2
       fail_on_error: false
       show_progress: false
-    work_pool:
-      name: shapeflow-pool
-      work_queue_name: default
+    work_pool: *work_pool

@@ -18,7 +18,8 @@ from pathlib import Path
 
 import yaml
 
-from flows.runtime import apply_quiet_env, dask_task_runner, prefect_api
+from flows.cluster import dask_task_runner
+from flows.runtime import apply_quiet_env, prefect_api
 
 apply_quiet_env()
 

@@ -8,10 +8,12 @@ alone. Cached on (preprocess key, latent, checkpoint) per shape.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
 from prefect import flow
 
+from flows import observe
 from flows.registry import load_catalog
 from flows.runner import describe_counts, run_stage
 from pipeline.records import ModelManifest
@@ -34,7 +36,11 @@ def canonicalize_flow(
     context = canonicalize.Context(catalog.store_path, model.checkpoint, model.latent_table, chunk_points)
     items = canonicalize.plan(model)
     run = run_stage(canonicalize.SHAPES, catalog, items, context, retry_failed, shapes_per_task, show_progress)
-    return canonicalize.finish(catalog.name, catalog.store_path, model, run, time.perf_counter() - started)
+    summary = canonicalize.finish(catalog.name, catalog.store_path, model, run, time.perf_counter() - started)
+    observe.materialize(catalog.store_path / "canonical", f"canonical {catalog.name}", "shapes at the hub (Zarr)",
+                        [catalog.store_path / "shapes", Path(model.checkpoint).parent],
+                        {"ready": len(run.ready), "round_trip_mean": summary["round_trip_mean"]})  # fmt: skip
+    return observe.publish("canonicalize", summary, describe)
 
 
 def describe(summary: dict[str, Any]) -> str:

@@ -1,9 +1,10 @@
 """The `shapeflow` command: one subcommand per stage of the registry, plus the whole pipeline, pose
 interpolation and the status.
 
-Every subcommand checks its catalog (every section) and options first, then gets a Prefect API (the
-user's, or a loopback server for the duration of the command) and, for Dask stages, a Dask task runner
-(a LocalCluster, or --dask-address).
+Every subcommand checks its catalog (every section) and options first (argparse refuses an unknown stage,
+preset or variant and a worker count below 1 with the valid values listed), then gets a Prefect API (the
+user's, or a loopback server for the duration of the command) and, for Dask stages, a Dask cluster that
+starts when a stage first has work (a LocalCluster, or --dask-address).
 """
 
 from __future__ import annotations
@@ -23,6 +24,54 @@ os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "CRITICAL")
 apply_quiet_env()
 
 
+def at_least(minimum: int):
+    """argparse type: an integer >= `minimum` (a LocalCluster of 0 workers would wait forever for one)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def stage_list(text: str) -> str:
+    """argparse type: `all` or a comma-separated subset of the pipeline's stages."""
+    from flows.registry import parse_stages
+    from pipeline.errors import CatalogError
+
+    try:
+        parse_stages(text)
+    except CatalogError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def variant_list(text: str) -> list[str]:
+    """argparse type: a comma-separated subset of the pose-interpolation variants."""
+    from shapeflow_model.pose import VARIANTS
+
+    names = [v for v in text.split(",") if v]
+    unknown = sorted(set(names) - set(VARIANTS))
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"unknown variant(s) {unknown}; valid are {list(VARIANTS)}")
+    return names
+
+
+def version() -> str:
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as package_version
+
+    try:
+        return package_version("shapeflow-pipeline")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def _add_common(parser: argparse.ArgumentParser, dask: bool = True) -> None:
     parser.add_argument("catalog", help="catalog name in the catalog file (the built-in one is `demo`)")
     parser.add_argument("--catalog-file", default="data_catalog.yaml", help="path of data_catalog.yaml")
@@ -32,27 +81,28 @@ def _add_common(parser: argparse.ArgumentParser, dask: bool = True) -> None:
             default=None,
             help="address of an existing Dask scheduler (tcp://host:8786); default: a LocalCluster on this machine",
         )
-        parser.add_argument("--workers", type=int, default=2, help="LocalCluster worker processes")
+        parser.add_argument("--workers", type=at_least(1), default=2, help="LocalCluster worker processes (>= 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _write_summary(args: argparse.Namespace, summary: dict) -> None:
+def _write_summary(args: argparse.Namespace, summary: dict | list) -> None:
     if getattr(args, "summary_json", None):
         Path(args.summary_json).write_text(json.dumps(summary, indent=2, default=str))
 
 
 def cmd_stage(args: argparse.Namespace) -> int:
     """One stage of the registry on one catalog."""
+    from flows.cluster import dask_cluster, dask_task_runner
     from flows.registry import BY_NAME, check, load_catalog
-    from flows.runtime import dask_task_runner, prefect_api
+    from flows.runtime import prefect_api
 
     stage = BY_NAME[args.command]
     options = {option.param: getattr(args, option.param) for option in stage.options}
     check(stage, load_catalog(args.catalog_file, args.catalog), options)  # before any server starts
     run_flow = stage.load_flow()
-    with prefect_api():
+    with prefect_api(), dask_cluster(getattr(args, "dask_address", None), getattr(args, "workers", 1)) as cluster:
         if stage.dask:
-            run_flow = run_flow.with_options(task_runner=dask_task_runner(args.dask_address, args.workers))
+            run_flow = run_flow.with_options(task_runner=dask_task_runner(cluster))
         summary = run_flow(
             catalog_name=args.catalog, catalog_file=args.catalog_file, show_progress=not args.no_progress, **options
         )
@@ -98,7 +148,7 @@ def cmd_interpolate(args: argparse.Namespace) -> int:
         summary = interpolate_flow(
             meshes=args.meshes or None,
             out_dir=out or DEFAULT_OUT,
-            variants=args.variants.split(",") if args.variants else None,
+            variants=args.variants,
             steps=args.steps,
             vertices_per_step=args.vertices_per_step,
             edges_per_step=args.edges_per_step,
@@ -114,17 +164,20 @@ def cmd_interpolate(args: argparse.Namespace) -> int:
 def cmd_status(args: argparse.Namespace) -> int:
     from flows.status import catalog_status, format_status
 
-    print(format_status(catalog_status(args.catalog_file, args.catalog)))
+    entries = catalog_status(args.catalog_file, args.catalog)
+    print(json.dumps(entries, indent=2, default=str) if args.json else format_status(entries))
+    _write_summary(args, entries)
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from flows.registry import PIPELINE, RETRY, STAGES
+    from flows.registry import PIPELINE, PRESET, RETRY, STAGES
 
     parser = argparse.ArgumentParser(
         prog="shapeflow",
         description="ShapeFlow pipeline: learnable deformation spaces among 3D shapes, on Prefect + Dask.",
     )
+    parser.add_argument("--version", action="version", version=f"shapeflow {version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for stage in STAGES:
         p = sub.add_parser(stage.name, help=stage.help)
@@ -135,8 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help=f"the whole pipeline: {', '.join(PIPELINE)}")
     _add_common(p)
-    p.add_argument("--stages", default="all", help="comma-separated subset of the stages (default: all)")
-    p.add_argument("--preset", default=None, help="model preset: light (CPU default) or paper (GPU)")
+    p.add_argument("--stages", default="all", type=stage_list,
+                   help=f"comma-separated subset of the stages {', '.join(PIPELINE)} (default: all)")  # fmt: skip
+    p.add_argument(*PRESET.flags, dest=PRESET.param, **PRESET.args)
     p.add_argument("--steps", type=int, default=None, help="training steps (overrides the catalog's)")
     p.add_argument("--retrain", action="store_true", help="train anew even if the model could be reused")
     p.add_argument("--fail-on-error", action="store_true", help="exit non-zero when any item failed")
@@ -148,18 +202,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default data/05_reports/pose)")
     p.add_argument("--catalog", default=None, help="write into this catalog's reports/pose (its report shows it)")
     p.add_argument("--catalog-file", default="data_catalog.yaml", help="path of data_catalog.yaml")
-    p.add_argument("--variants", default=None, help="comma-separated subset of the flow variants (default all)")
+    p.add_argument("--variants", default=None, type=variant_list,
+                   help="comma-separated subset of the flow variants (default all)")  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="training steps per variant (paper: 1000)")
     p.add_argument("--vertices-per-step", type=int, default=None, help="vertices drawn per step (0: all)")
     p.add_argument("--edges-per-step", type=int, default=None, help="edges drawn per step (0: all)")
     p.add_argument("--max-seconds", type=float, default=None, help="wall-clock budget per variant")
-    p.add_argument("--frames", type=int, default=21, help="frames per segment in the outputs")
+    p.add_argument("--frames", type=at_least(2), default=21, help="frames per segment in the outputs (>= 2)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_interpolate)
 
     p = sub.add_parser("status", help="per catalog: each stage's state, counts, failures and last run")
     p.add_argument("catalog", nargs="?", default=None, help="one catalog (default: every catalog)")
     p.add_argument("--catalog-file", default="data_catalog.yaml", help="path of data_catalog.yaml")
+    p.add_argument("--json", action="store_true", help="print the status as JSON")
     p.set_defaults(func=cmd_status)
 
     for p in sub.choices.values():

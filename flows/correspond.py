@@ -14,13 +14,14 @@ from typing import Any
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
+from flows import observe
 from flows.registry import load_catalog
-from flows.runner import describe_counts, run_stage
+from flows.runner import IO_RETRIES, describe_counts, run_stage
 from pipeline.records import CorrespondManifest, ModelManifest
 from pipeline.stages import correspond
 
 
-@task(name="semantic-matching-score", cache_policy=NO_CACHE)
+@task(name="semantic-matching-score", cache_policy=NO_CACHE, **IO_RETRIES)
 def sms_task(store_path: Path, shape_ids: list[str], cfg: correspond.CorrespondConfig) -> dict[str, Any]:
     return correspond.sms_scores({sid: correspond.load_canonical_shape(store_path, sid) for sid in shape_ids}, cfg)
 
@@ -44,7 +45,13 @@ def correspond_flow(
         sms = previous.sms
     else:
         sms = correspond.write_sms(catalog, sms_task(catalog.store_path, run.ready, cfg))
-    return correspond.finish(catalog, run, context.templates, sms, time.perf_counter() - started)
+    summary = correspond.finish(catalog, run, context.templates, sms, time.perf_counter() - started)
+    observe.materialize(catalog.store_path / "correspondence", f"correspondence {catalog.name}",
+                        "dense maps to the reference templates (Zarr)", [catalog.store_path / "canonical"],
+                        {"templates": list(context.templates), "sms": summary["sms"]})  # fmt: skip
+    observe.markdown("sms", catalog.name, f"# Semantic Matching Score: {catalog.name}\n\n{summary['sms_markdown']}",
+                     "label transfer through canonical space vs the original-space baseline")  # fmt: skip
+    return observe.publish("correspond", summary, describe)
 
 
 def describe(summary: dict[str, Any]) -> str:

@@ -1,22 +1,25 @@
 """The top-level Prefect flow: the registry's stages in order (preprocess -> ... -> report).
 
 Each stage is its own subflow, cached and restartable on its own, so a rerun with nothing changed
-finishes with no stage doing work. The catalog is parsed and every option checked before the cluster
-starts; one Dask cluster serves every stage of a run, and the catalog's store is locked for the whole run:
-a second run on the same catalog is refused with a clear message.
+finishes with no stage doing work. The catalog is parsed and every option checked before anything starts;
+one Dask cluster serves every stage of a run, started only when a stage first has work. A second run of
+the same catalog on the same Prefect server waits for the first (a Prefect concurrency limit per catalog,
+`flows.runtime.catalog_slot`), then finds the store's lock free.
 """
 
 from __future__ import annotations
 
 import inspect
+import os
 import time
 from typing import Any
 
-from prefect import flow
+from prefect import flow, get_run_logger
 
+from flows.cluster import dask_cluster, dask_task_runner
 from flows.registry import BY_NAME, check, load_catalog, parse_stages
-from flows.runtime import dask_cluster, dask_task_runner
-from pipeline.errors import ShapeFlowError
+from flows.runtime import QUIET_ENV, catalog_slot
+from pipeline.errors import ConfigError, ShapeFlowError
 from pipeline.files import write_json
 from pipeline.stages.base import now
 from pipeline.store import StoreLock, init_store
@@ -38,6 +41,8 @@ def pipeline_flow(
 ) -> dict[str, Any]:
     """Run the chosen stages on one catalog. Returns {stage: summary} plus the run's timing."""
     started = time.perf_counter()
+    if workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
     chosen = [BY_NAME[name] for name in parse_stages(stages)]
     catalog = load_catalog(catalog_file, catalog_name)
     options = {"preset": preset, "steps": steps, "retrain": retrain, "fail_on_error": fail_on_error,
@@ -45,16 +50,18 @@ def pipeline_flow(
     for stage in chosen:
         check(stage, catalog, options)
     summaries: dict[str, Any] = {}
-    init_store(catalog.store_path)
     with (
+        catalog_slot(catalog_name, get_run_logger()),
         StoreLock(catalog.store_path, owner=f"pipeline run of {catalog_name}"),
-        dask_cluster(dask_address, workers) as address,
+        dask_cluster(dask_address, workers) as cluster,
     ):
+        began = time.time()
+        init_store(catalog.store_path)
         for stage in chosen:
             t0 = time.perf_counter()
             run_flow = stage.load_flow()
             if stage.dask:
-                run_flow = run_flow.with_options(task_runner=dask_task_runner(address))
+                run_flow = run_flow.with_options(task_runner=dask_task_runner(cluster))
             accepted = inspect.signature(run_flow.fn).parameters
             params = {k: v for k, v in {**options, "run": summaries}.items() if k in accepted}
             result = run_flow(catalog_name=catalog_name, catalog_file=catalog_file, **params)
@@ -62,13 +69,17 @@ def pipeline_flow(
             summaries[stage.name] = result
             if fail_on_error and result.get("failed"):
                 raise ShapeFlowError(f"stage {stage.name}: {len(result['failed'])} item(s) failed; see the summary")
+        ended = time.time()
     run = {
         "catalog": catalog_name,
         "stages": [stage.name for stage in chosen],
         "finished": now(),
+        "window": [began, ended],  # epoch seconds the run held the catalog (its slot and the store lock)
         "seconds": time.perf_counter() - started,
         "did_work": {name: bool(s.get("did_work")) for name, s in summaries.items()},
+        "dask": cluster.summary(),
+        "environment": {key: os.environ.get(key) for key in QUIET_ENV},
         "summaries": summaries,
     }
-    write_json(catalog.layout.runs / f"{time.strftime('%Y%m%d-%H%M%S')}.json", run)
+    write_json(catalog.layout.runs / f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.json", run)
     return run

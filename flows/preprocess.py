@@ -8,10 +8,12 @@ had not finished, and failures are recorded in the store (file and reason) and n
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
 from prefect import flow
 
+from flows import observe
 from flows.registry import load_catalog
 from flows.runner import run_stage
 from pipeline import store
@@ -37,6 +39,9 @@ def preprocess_flow(
     context = preprocess.Context(catalog.config("preprocess"), catalog.label_names, catalog.store_path)
     run = run_stage(preprocess.SHAPES, catalog, items, context, retry_failed, chunk_size, show_progress)
     summary = preprocess.finish(catalog, run, gone, time.perf_counter() - started)
+    observe.materialize(catalog.store_path / "shapes", f"shapes {catalog.name}", "preprocessed shapes (Zarr)",
+                        [Path(catalog_file)], {"ready": len(run.ready), "failed": len(run.failures)})  # fmt: skip
+    observe.publish("preprocess", summary, describe)
     if fail_on_error and summary["failed"]:
         lines = "\n".join(f"  {f['source']}: {f['reason']}" for f in summary["failed"])
         raise ShapeFlowError(f"{len(summary['failed'])} shape(s) failed preprocessing:\n{lines}")

@@ -24,6 +24,7 @@ from pipeline.stages.correspond import CorrespondConfig
 from pipeline.stages.preprocess import PreprocessConfig
 from pipeline.stages.reconstruct import ReconstructSettings
 from pipeline.stages.train import TrainSettings
+from shapeflow_model import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -53,7 +54,9 @@ class Stage:
 
 
 RETRY = Option(("--retry-failed",), "retry_failed", {"action": "store_true", "help": "retry items that failed"})
-PRESET = Option(("--preset",), "preset", {"default": None, "help": "model preset: light (CPU default) or paper"})
+PRESETS = tuple(TrainConfig.PRESETS)
+PRESET = Option(("--preset",), "preset", {"default": None, "choices": PRESETS,
+                                          "help": "model preset: light (CPU default) or paper"})  # fmt: skip
 STEPS = Option(("--steps",), "steps", {"type": int, "default": None, "help": "training steps (overrides the catalog)"})
 RETRAIN = Option(("--retrain",), "retrain", {"action": "store_true", "help": "train anew even if reusable"})
 FAIL = Option(("--fail-on-error",), "fail_on_error", {"action": "store_true", "help": "exit non-zero on failures"})

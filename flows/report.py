@@ -6,10 +6,12 @@ a stage manifest, a failure or an embedded table changed.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from prefect import flow
 
+from flows import observe
 from flows.registry import PIPELINE, load_catalog
 from pipeline.records import ReportManifest, read_manifest
 from pipeline.report import write_report
@@ -31,10 +33,19 @@ def report_flow(
     page = catalog.layout.report_page
     previous = ReportManifest.read(catalog.store_path)
     if previous is not None and previous.key == key and page.is_file():
-        return {"catalog": catalog.name, "report": str(page), "written": False, "did_work": False}
+        summary = {"catalog": catalog.name, "report": str(page), "written": False, "did_work": False}
+        return observe.publish(report.STAGE, summary, describe)
     write_report(page, report.build_report_data(catalog, manifests, run))
     ReportManifest(key=key, report=str(page), last_run=now()).write(catalog.store_path)
-    return {"catalog": catalog.name, "report": str(page), "written": True, "did_work": True}
+    observe.link("report", catalog.name, page, f"the HTML report of catalog {catalog.name}")
+    if (errors := report.correspondence_error_markdown(catalog)) is not None:
+        observe.markdown("correspondence-error", catalog.name, errors, "dense correspondence error vs ground truth")
+    model = manifests.get("train")
+    upstream = [catalog.store_path / "correspondence", catalog.layout.assets]
+    upstream += [Path(model.checkpoint).parent] if model is not None and getattr(model, "checkpoint", "") else []
+    observe.materialize(page, f"report {catalog.name}", "the HTML report", upstream)
+    summary = {"catalog": catalog.name, "report": str(page), "written": True, "did_work": True}
+    return observe.publish(report.STAGE, summary, describe)
 
 
 def describe(summary: dict[str, Any]) -> str:

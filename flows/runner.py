@@ -1,15 +1,18 @@
 """The one stage runner: list the work, compare cache keys, chunk it onto Dask, guard each item, record
-failures, report progress. Every item stage runs through `run_stage`.
+failures, report progress (a bar on the terminal, lines in the run log). Every item stage runs through
+`run_stage`.
 
 The per-item work is `pipeline.stages.base.process_items` (plain Python, each item guarded), run here in
 one Prefect task per chunk on the flow's task runner (Dask). A chunk whose task dies (a crashed worker, a
-native abort) fails its items, recorded; the run goes on. This is the place for what every stage's run
-shares: a lock for every writer, checksums verified on read, per-item time and memory bounds, run-logger
-summaries and artifacts, starting Dask only when there is work.
+native abort) fails its items, recorded; the run goes on; a chunk task that raises an I/O error that may
+pass is retried by Prefect (`transient`), a bad input never is. Dask is started only when a stage submits
+its first chunk (flows/cluster.py). This is the place for what every stage's run shares: a lock for every
+writer, checksums verified on read, per-item time and memory bounds.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -18,6 +21,7 @@ from prefect.cache_policies import NO_CACHE
 from prefect.futures import as_completed
 from tqdm import tqdm
 
+from flows import observe
 from pipeline.catalog import Catalog
 from pipeline.stages.base import (
     Item,
@@ -26,13 +30,29 @@ from pipeline.stages.base import (
     StageRun,
     crashed,
     finish_run,
+    is_transient,
     process_items,
     record_outcome,
     todo_items,
 )
 
+LOG_EVERY_S = 10.0  # progress lines in the run log, at most this often
 
-@task(name="stage-chunk", cache_policy=NO_CACHE)
+
+def transient(task, task_run, state) -> bool:
+    """Prefect retry condition: retry a task whose failure was I/O that may pass (a bad input is not)."""
+    try:
+        state.result()
+    except Exception as exc:  # noqa: BLE001 - the failure's exception is what we classify
+        return is_transient(exc)
+    return False
+
+
+# Retries where a retry can help: a task that raised an I/O error (a busy shared filesystem, the API).
+IO_RETRIES = {"retries": 2, "retry_delay_seconds": 2, "retry_condition_fn": transient}
+
+
+@task(name="stage-chunk", cache_policy=NO_CACHE, **IO_RETRIES)
 def stage_chunk(stage: ItemStage, items: list[Item], context: Any) -> list[Outcome]:
     """A chunk of a stage's items, each guarded (on a Dask worker)."""
     return process_items(stage, items, context)
@@ -62,6 +82,7 @@ def run_stage(
     by_id = {item.id: item for item in todo}
     outcomes: list[Outcome] = []
     bar = tqdm(total=len(todo), desc=f"{stage.name} {catalog.name}", unit=stage.unit, disable=not show_progress)
+    log = _progress_log(stage.name, catalog.name, len(items), len(todo))
     for future in as_completed(list(futures)):
         try:
             done = future.result()
@@ -72,8 +93,26 @@ def run_stage(
         outcomes.extend(done)
         bar.update(len(done))
         bar.set_postfix(failed=sum(not o.ok for o in outcomes))
+        log(outcomes)
     bar.close()
     return finish_run(stage, store_path, items, todo, outcomes)
+
+
+def _progress_log(stage: str, catalog: str, total: int, todo: int):
+    """A function of the outcomes so far that writes a progress line to the run log now and then."""
+    if not observe.in_run():
+        return lambda outcomes: None
+    from prefect import get_run_logger
+
+    logger, last = get_run_logger(), [time.monotonic()]
+    logger.info(f"{stage} {catalog}: {todo} of {total} {'item' if total == 1 else 'items'} to do")
+
+    def log(outcomes: list[Outcome]) -> None:
+        if time.monotonic() - last[0] >= LOG_EVERY_S or len(outcomes) == todo:
+            last[0] = time.monotonic()
+            logger.info(f"{stage} {catalog}: {len(outcomes)}/{todo} done, {sum(not o.ok for o in outcomes)} failed")
+
+    return log
 
 
 def describe_counts(stage: str, summary: dict[str, Any], total: int) -> list[str]:

@@ -1,4 +1,4 @@
-"""Where flows get their Prefect API and their Dask task runner: built here, in one place.
+"""Where flows get their Prefect API (and, in flows/cluster.py, their Dask cluster): built in one place.
 
 Prefect: when PREFECT_API_URL is set the user's server is used. Otherwise `prefect_api()` starts a
 real server on loopback for the duration of the command (`flows.server`) and stops it (by PID)
@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+import time
 from collections.abc import Iterator
 
 # Quiet, offline-friendly defaults for every process we start (the flow, the server, Dask workers).
@@ -27,12 +28,6 @@ QUIET_ENV = {
 }
 # Work inside a Dask worker uses one thread: parallelism comes from the workers, not from BLAS/torch.
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-LOCAL_CLUSTER_KWARGS = {
-    "threads_per_worker": 1,
-    "processes": True,
-    "dashboard_address": None,
-    "env": WORKER_ENV,
-}
 
 
 def apply_quiet_env() -> None:
@@ -81,29 +76,25 @@ def _drain_prefect_clients(timeout_s: float = 15.0) -> None:
             service.drain_all(timeout=timeout_s)
 
 
-def dask_task_runner(address: str | None = None, n_workers: int = 2):
-    """A DaskTaskRunner: on the cluster at `address`, or on a LocalCluster of `n_workers` processes."""
-    from prefect_dask import DaskTaskRunner
-
-    client_kwargs = {"direct_to_workers": True}
-    if address:
-        return DaskTaskRunner(address=address, client_kwargs=client_kwargs)
-    return DaskTaskRunner(cluster_kwargs={"n_workers": n_workers, **LOCAL_CLUSTER_KWARGS}, client_kwargs=client_kwargs)
-
-
 @contextlib.contextmanager
-def dask_cluster(address: str | None = None, n_workers: int = 2) -> Iterator[str]:
-    """Yield a scheduler address: `address` itself, or a LocalCluster's that lives for this block.
+def catalog_slot(catalog_name: str, logger=None) -> Iterator[None]:
+    """Hold the catalog's Prefect concurrency slot (a global limit of 1 named `shapeflow-catalog-<name>`)
+    for this block: a second pipeline run of the same catalog on the same server waits here, queued, until
+    the first ends (its slot is a lease: a run killed with -9 frees it when the lease expires)."""
+    from prefect.client.orchestration import get_client
+    from prefect.concurrency.sync import concurrency
+    from prefect.exceptions import ObjectAlreadyExists, ObjectNotFound
 
-    Start it inside `prefect_api()`: the workers inherit PREFECT_API_URL from this process's environment.
-    """
-    if address:
-        yield address
-        return
-    from distributed import LocalCluster
-
-    cluster = LocalCluster(n_workers=n_workers, **LOCAL_CLUSTER_KWARGS)
-    try:
-        yield cluster.scheduler_address
-    finally:
-        cluster.close()
+    name = f"shapeflow-catalog-{catalog_name}"
+    with get_client(sync_client=True) as client:
+        with contextlib.suppress(ObjectAlreadyExists):  # a run starting at the same moment made it first
+            client.upsert_global_concurrency_limit_by_name(name, limit=1)
+        with contextlib.suppress(ObjectNotFound):
+            busy = client.read_global_concurrency_limit_by_name(name).active_slots
+            if busy and logger is not None:
+                logger.info(f"catalog {catalog_name}: another run holds its slot ({name}); waiting for it to end")
+    started = time.monotonic()
+    with concurrency(name, occupy=1, strict=True):
+        if logger is not None and time.monotonic() - started > 1:
+            logger.info(f"catalog {catalog_name}: slot taken after waiting {time.monotonic() - started:.0f} s")
+        yield

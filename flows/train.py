@@ -2,19 +2,22 @@
 
 The stage is `pipeline.stages.train` (the decision, the training and embedding calls, the manifest). Here
 the work runs in the flow's own process (one process per GPU; CUDA when present), resumable from its last
-checkpoint, with a progress bar.
+checkpoint, with a progress bar, progress lines in the run log and a progress artifact in the UI.
 """
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
-from prefect import flow, task
+from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 from tqdm import tqdm
 
+from flows import observe
 from flows.registry import load_catalog
+from flows.runner import LOG_EVERY_S
 from pipeline.catalog import Catalog
 from pipeline.errors import StoreError
 from pipeline.files import content_key
@@ -31,19 +34,27 @@ def check(catalog: Catalog, preset: str | None = None, steps: int | None = None,
 def train_task(catalog: Catalog, train_cfg, flow_cfg, shape_ids: list[str], key: str, resume: bool, show: bool):
     bar = tqdm(total=train_cfg.steps, desc=f"train {catalog.name}", unit="step", disable=not show)
     last_val: list[float | None] = [None]
+    logger, last_log = get_run_logger(), [time.monotonic()]
 
-    def progress(step: int, loss: float, val_ratio: float | None) -> None:
-        last_val[0] = val_ratio if val_ratio is not None else last_val[0]
-        bar.n = step
-        postfix = {"loss": f"{loss:.4g}"} | ({"val/identity": f"{last_val[0]:.3f}"} if last_val[0] else {})
-        bar.set_postfix(postfix, refresh=False)
-        bar.refresh()
+    with observe.progress("training", catalog.name, train_cfg.steps) as artifact:
 
-    points = load_surface_points(catalog.store_path, shape_ids)
-    try:
-        return train.train_space(points, train_cfg, flow_cfg, catalog.layout.model_run(key), resume, progress)
-    finally:
-        bar.close()
+        def progress(step: int, loss: float, val_ratio: float | None) -> None:
+            last_val[0] = val_ratio if val_ratio is not None else last_val[0]
+            bar.n = step
+            postfix = {"loss": f"{loss:.4g}"} | ({"val/identity": f"{last_val[0]:.3f}"} if last_val[0] else {})
+            bar.set_postfix(postfix, refresh=False)
+            bar.refresh()
+            note = f"step {step}/{train_cfg.steps}, " + ", ".join(f"{k} {v}" for k, v in postfix.items())
+            artifact(step, note)
+            if time.monotonic() - last_log[0] >= LOG_EVERY_S or step == train_cfg.steps:
+                last_log[0] = time.monotonic()
+                logger.info(f"train {catalog.name}: {note}")
+
+        points = load_surface_points(catalog.store_path, shape_ids)
+        try:
+            return train.train_space(points, train_cfg, flow_cfg, catalog.layout.model_run(key), resume, progress)
+        finally:
+            bar.close()
 
 
 @task(name="embed-new-shapes", cache_policy=NO_CACHE)
@@ -78,8 +89,9 @@ def train_flow(
     summary: dict[str, Any] = {"catalog": catalog.name, "shapes": len(ready), "changed": plan.changed,
                                "removed": plan.removed, "trained": False, "embedded": []}  # fmt: skip
     if plan.action == "none":
-        return summary | {"checkpoint": previous.checkpoint, "note": plan.reason, "did_work": False,
-                          "seconds": time.perf_counter() - started}  # fmt: skip
+        summary |= {"checkpoint": previous.checkpoint, "note": plan.reason, "did_work": False,
+                    "seconds": time.perf_counter() - started}  # fmt: skip
+        return observe.publish("train", summary, describe)
     if plan.action == "train":
         data_key = content_key(key, sorted((sid, pkeys[sid]) for sid in ready))
         result = train_task(catalog, train_cfg, flow_cfg, ready, data_key, not retrain, show_progress)
@@ -101,8 +113,11 @@ def train_flow(
             summary["embedded"] = sorted(new)
     preset = preset or settings.preset
     model = train.record_model(catalog.layout, checkpoint, latents, origins, pkeys, key, preset, history)
-    return summary | {"checkpoint": model.checkpoint, "latent_table": model.latent_table, "did_work": True,
-                      "seconds": time.perf_counter() - started}  # fmt: skip
+    observe.materialize(Path(model.checkpoint).parent, f"model {catalog.name}", "the deformation space",
+                        [catalog.store_path / "shapes"], {"shapes": len(latents), "best": history.get("best")})
+    summary |= {"checkpoint": model.checkpoint, "latent_table": model.latent_table, "did_work": True,
+                "seconds": time.perf_counter() - started}  # fmt: skip
+    return observe.publish("train", summary, describe)
 
 
 def describe(summary: dict[str, Any]) -> str:

@@ -19,6 +19,18 @@ from typing import Any
 
 # Temporary names start with this (the store skips and cleans them; nothing else uses the prefix).
 TMP_PREFIX = ".tmp-"
+# The mode of every file we write: what a plain open() gives under this process's umask (0644 under the
+# usual 022), also for files that a library wrote through mkstemp (0600): outputs are for other users too.
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+FILE_MODE = 0o666 & ~_UMASK
+
+
+def make_readable(path: str | os.PathLike) -> None:
+    """Give `path` (a file, or every file under a folder) the mode of a plainly created file."""
+    path = Path(path)
+    for item in [path] if path.is_file() else (p for p in path.rglob("*") if p.is_file()):
+        os.chmod(item, FILE_MODE)
 
 
 def temporary_name(path: Path, tag: str = "") -> Path:
@@ -34,6 +46,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp = temporary_name(final)
     try:
         yield tmp
+        make_readable(tmp)
         os.replace(tmp, final)
     finally:
         tmp.unlink(missing_ok=True)

@@ -111,6 +111,12 @@ class CatalogLayout:
         return self.reports / "sms.json"
 
     @property
+    def correspondence_error(self) -> Path:
+        """Dense correspondence error against ground truth, when the catalog has it:
+        {"canonical": {"mean_error", "within": {...}, "curve": {"threshold", "share"}}, "original": {...}}."""
+        return self.reports / "correspondence.json"
+
+    @property
     def report_page(self) -> Path:
         return self.reports / "report.html"
 

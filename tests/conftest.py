@@ -33,10 +33,10 @@ def prefect_server(tmp_path_factory):
 @pytest.fixture(scope="session")
 def dask_cluster(prefect_server):
     """A LocalCluster of two single-threaded worker processes; yields its scheduler address."""
-    from flows.runtime import dask_cluster as local_cluster
+    from flows.cluster import dask_cluster as local_cluster
 
-    with local_cluster(n_workers=2) as address:
-        yield address
+    with local_cluster(n_workers=2) as cluster:
+        yield cluster.address()
 
 
 @pytest.fixture(scope="module")

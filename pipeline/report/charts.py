@@ -79,10 +79,14 @@ def svg_scatter(z: np.ndarray, ids: Sequence[str], width: int = 640, height: int
 
 
 def svg_lines(
-    series: list[tuple[str, np.ndarray]], xlabel: str, ylabel: str, width: int = 720, height: int = 380
-) -> str:
-    """Line chart of several (K, 2) series; log y when all values are positive and span > 1.5 decades."""
-    m = dict(left=64, right=130, top=14, bottom=44)
+    series: list[tuple[str, np.ndarray]], xlabel: str, ylabel: str, width: int = 720, height: int = 380,
+    chart_id: str = "loss-chart",
+) -> str:  # fmt: skip
+    """Line chart of several (K, 2) series; log y when all values are positive and span > 1.5 decades.
+    The legend sits under the plot, one line per series, so that long names are never cut."""
+    legend_h = 18 * len(series) + 6
+    m = dict(left=64, right=18, top=14, bottom=44 + legend_h)
+    height += legend_h
     allp = np.vstack([a[np.isfinite(a).all(axis=1)] for _, a in series])
     ys = allp[:, 1]
     log = bool((ys > 0).all() and ys.max() / ys.min() > 10**1.5)
@@ -111,7 +115,7 @@ def svg_lines(
         yt = _nice_ticks(y0, y1)
         ylab = None
     out = [
-        f'<svg class="chart" id="loss-chart" xmlns="http://www.w3.org/2000/svg" width="{width}" '
+        f'<svg class="chart" id="{chart_id}" xmlns="http://www.w3.org/2000/svg" width="{width}" '
         f'height="{height}" viewBox="0 0 {width} {height}">'
     ]
     out += _svg_axes(
@@ -146,8 +150,8 @@ def svg_lines(
                 f"<title>{html.escape(name)} step {fmt(a[i, 0])}: {fmt(a[i, 1])}</title></circle>"
                 for i in np.flatnonzero(ok)
             ]
-        ly = m["top"] + 14 + 18 * k
-        lx = width - m["right"] + 12
+        ly = height - legend_h + 14 + 18 * k
+        lx = m["left"]
         out.append(
             f'<line x1="{lx}" y1="{ly - 4}" x2="{lx + 18}" y2="{ly - 4}" stroke="{color}" stroke-width="2"/>'
             f'<text x="{lx + 24}" y="{ly}">{html.escape(name)}</text>'
@@ -180,7 +184,7 @@ def _svg_axes(xt, yt, sx, sy, x0, x1, y0, y1, xlabel, ylabel, width, height, m, 
         f'fill="none"/>'
     )
     out.append(
-        f'<text x="{(left + right) / 2:.1f}" y="{height - 8}" text-anchor="middle">'
+        f'<text x="{(left + right) / 2:.1f}" y="{bottom + 36}" text-anchor="middle">'
         f"{html.escape(xlabel)}</text>"
     )
     out.append(

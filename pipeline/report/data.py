@@ -20,8 +20,8 @@ from pipeline.files import atomic_write
 class ReportLimits:
     """Caps that keep report.html small enough to open quickly (a few MB at the defaults)."""
 
-    max_assets: int = 12
-    """Assets embedded in the 3D viewer; the rest are listed by name only."""
+    max_assets: int = 2000
+    """Meshes given by file (`assets`) embedded in the 3D viewer; the rest are listed by name only."""
     max_faces: int = 20_000
     """Faces per embedded mesh; larger meshes are simplified (fast-simplification) to about this many."""
     max_points: int = 50_000
@@ -68,6 +68,18 @@ class ReportData:
     assets: Sequence[Mapping[str, Any]] = field(default_factory=list)
     """3D viewer entries: {"name", "path"} to a GLB/PLY/OBJ mesh or point cloud, or {"name", "vertices",
     "faces", "colors"} arrays ((V,3) float, (F,3) int or None, (V,3|4) uint8 or None)."""
+    library: Mapping[str, Any] | None = None
+    """The asset library for the viewer: {"shapes": {id: {"vertices", "faces", "colors" (V,3|4) uint8,
+    "labels" (V,) int}}, "views": [{"kind": "asset", "name", "template", "target", "vertices" (the
+    template's vertices deformed), "labels"} | {"kind": "shape", "name", "template", "labels" (transferred
+    from the template)}], "label_names": [...]}: every asset over its target, every shape beside a template."""
+    asset_table: Sequence[Mapping[str, Any]] | None = None
+    """Every asset's index row; a "files" entry {format: href} becomes links (sortable, filterable table)."""
+    links: Sequence[tuple[str, str]] = field(default_factory=list)
+    """[(label, href)] of output files, hrefs relative to the page."""
+    correspondence_error: Mapping[str, Any] | None = None
+    """{map: {"mean_error", "within": {threshold: share}, "curve": {"threshold": [...], "share": [...]}}}:
+    dense correspondence error against ground truth (05_reports/<catalog>/correspondence.json)."""
 
 
 # ----------------------------------------------------------------------------------------------------

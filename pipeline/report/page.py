@@ -2,39 +2,47 @@
 
 `write_report(path, data)` turns a plain `ReportData` into one HTML file. Everything the page
 needs is inlined (CSS, the three.js bundle from `report_assets/`, images as base64, meshes as JSON), so it
-opens from file:// and loads nothing from the network. Every section is optional: a section without data
-says so instead of breaking the page, and an unreadable image or mesh is named in the page, not raised.
+opens from file:// and loads nothing from the network; its only links are to the output files beside it
+(relative hrefs). Every section is optional: a section without data says so instead of breaking the page,
+and an unreadable image or mesh is named in the page, not raised.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
 import html
-import json
 import math
-from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from pipeline.errors import InvalidMeshError
 from pipeline.files import atomic_write
-from pipeline.readers import read_geometry
 from pipeline.report.charts import svg_lines, svg_scatter
 from pipeline.report.data import ReportData, ReportLimits, explained_share_2d, pca_2d
-from pipeline.report.tables import b64, empty, figure, fmt, html_table, kv_table, read_script, table_any
+from pipeline.report.tables import (
+    asset_table,
+    empty,
+    figure,
+    fmt,
+    html_table,
+    kv_table,
+    link_list,
+    read_script,
+    table_any,
+)
+from pipeline.report.viewer import section_viewer
 
 ASSETS_DIR = Path(__file__).parents[1] / "report_assets"
 THREE_BUNDLE = ASSETS_DIR / "three_bundle.min.js"
 VIEWER_JS = ASSETS_DIR / "report_viewer.js"
+TABLES_JS = ASSETS_DIR / "report_tables.js"
 REPORT_CSS = ASSETS_DIR / "report.css"
-_DEFAULT_RGB = (150, 156, 166)  # shown for meshes that carry no colours
 
 
 def write_report(path: Path | str, data: ReportData, limits: ReportLimits | None = None) -> Path:
     """Write the page for `data` to `path` (self-contained, atomically); returns the path."""
     return atomic_write(path, render_report_html(data, limits or ReportLimits()))
+
 
 def render_report_html(data: ReportData, limits: ReportLimits | None = None) -> str:
     """The report page as one HTML string (what `write_report` writes)."""
@@ -44,12 +52,13 @@ def render_report_html(data: ReportData, limits: ReportLimits | None = None) -> 
         ("latent", "Latent space", _section_latents(data, limits)),
         ("loss", "Loss curves", _section_losses(data, limits)),
         ("volume", "Volume ratio", _section_volume(data)),
-        ("correspondence", "Correspondence", _section_images(data)),
+        ("correspondence", "Correspondence", _section_images(data) + _section_correspondence_error(data)),
         ("metrics", "Metrics", _section_tables(data)),
+        ("library", "Asset library", _section_asset_table(data)),
         ("failures", "Failures", _section_failures(data)),
     ]
-    viewer_html, asset_json, has_assets = _section_assets(data, limits)
-    sections.append(("viewer", "3D assets", viewer_html))
+    viewer_html, asset_json, has_assets = section_viewer(data, limits)
+    sections.append(("viewer", "3D viewer", viewer_html))
 
     e = html.escape
     nav = "".join(f'<a href="#sec-{sid}">{e(name)}</a>' for sid, name, _ in sections)
@@ -60,9 +69,9 @@ def render_report_html(data: ReportData, limits: ReportLimits | None = None) -> 
     generated = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
     sub = [f"catalog <b>{e(str(data.catalog))}</b>"] if data.catalog else []
     sub.append(f"generated {generated}")
-    scripts = ""
+    scripts = f"<script>{read_script(TABLES_JS)}</script>\n"
     if has_assets:
-        scripts = (
+        scripts += (
             f'<script type="application/json" id="report-assets">{asset_json}</script>\n'
             f"<script>{read_script(THREE_BUNDLE)}</script>\n"
             f"<script>{read_script(VIEWER_JS)}</script>"
@@ -119,9 +128,34 @@ window.addEventListener("unhandledrejection", function (ev) {
 
 
 def _section_run_info(data: ReportData) -> str:
+    files = f"<h3>Files</h3>{link_list(data.links)}" if data.links else ""
     if not data.run_info:
-        return empty("No run information was recorded for this run.")
-    return kv_table(data.run_info)
+        return empty("No run information was recorded for this run.") + files
+    return kv_table(data.run_info) + files
+
+
+def _section_asset_table(data: ReportData) -> str:
+    if not data.asset_table:
+        return empty("No asset library yet (the asset stage has not run).")
+    return asset_table(data.asset_table)
+
+
+def _section_correspondence_error(data: ReportData) -> str:
+    """The dense correspondence error against ground truth (a table, and the cumulative curves)."""
+    record = data.correspondence_error
+    if not record:
+        return ""
+    thresholds = sorted({t for v in record.values() for t in v.get("within", {})}, key=float)
+    rows = [[method, v.get("mean_error"), *(v.get("within", {}).get(t) for t in thresholds)]
+            for method, v in record.items()]  # fmt: skip
+    table = html_table(["map", "mean error (share of the diagonal)", *(f"within {float(t):.0%}" for t in thresholds)],
+                       rows)  # fmt: skip
+    curves = [(m, np.c_[v["curve"]["threshold"], v["curve"]["share"]]) for m, v in record.items() if v.get("curve")]
+    chart = ""
+    if curves:
+        svg = svg_lines(curves, "error (share of the diagonal)", "share of vertices within", chart_id="corr-error")
+        chart = f'<figure>{svg}<figcaption class="caption">Cumulative correspondence error.</figcaption></figure>'
+    return f"<h3>Correspondence error against ground truth</h3>{table}{chart}"
 
 
 def _section_latents(data: ReportData, limits: ReportLimits) -> str:
@@ -153,13 +187,7 @@ def _section_latents(data: ReportData, limits: ReportLimits) -> str:
         extra.append(f"A random {limits.max_scatter_points} of {int(finite.sum())} shapes are drawn.")
     svg = svg_scatter(z[idx], [ids[i] for i in idx])
     caption = " ".join(
-        x
-        for x in [
-            f"{len(z)} shapes; hover a point for its shape id; the star is the hub (z = 0).",
-            note,
-            *extra,
-        ]
-        if x
+        x for x in [f"{len(z)} shapes; hover a point for its shape id; the star is the hub (z = 0).", note, *extra] if x
     )
     return f'<figure>{svg}<figcaption class="caption">{html.escape(caption)}</figcaption></figure>'
 
@@ -219,122 +247,3 @@ def _section_failures(data: ReportData) -> str:
     ]
     count = "1 shape was" if len(rows) == 1 else f"{len(rows)} shapes were"
     return f"<p>{count} quarantined.</p>" + html_table(cols, [[r.get(c, "") for c in cols] for r in rows])
-
-
-def _section_assets(data: ReportData, limits: ReportLimits) -> tuple[str, str, bool]:
-    """The viewer's HTML, the embedded JSON, and whether any asset made it in."""
-    if not data.assets:
-        return empty("No assets for this run (the asset stage has not run)."), "", False
-    embedded, problems = [], []
-    for entry in list(data.assets)[: limits.max_assets]:
-        name = str(entry.get("name") or Path(str(entry.get("path", "asset"))).stem)
-        try:
-            embedded.append(_embed_asset(name, entry, limits))
-        except Exception as exc:  # one bad asset must not cost the whole report; the page names it
-            problems.append(f"{name}: {exc}")
-    notes = []
-    skipped = [str(a.get("name") or a.get("path")) for a in list(data.assets)[limits.max_assets :]]
-    if skipped:
-        notes.append(
-            f"Only the first {limits.max_assets} of {len(data.assets)} assets are embedded; not shown: "
-            + ", ".join(skipped)
-            + "."
-        )
-    notes.append(
-        f"Meshes over {limits.max_faces} faces are simplified and point clouds over "
-        f"{limits.max_points} points subsampled for the page; the asset files are full size."
-    )
-    note_html = "".join(f'<p class="note">{html.escape(n)}</p>' for n in notes)
-    problem_html = ""
-    if problems:
-        problem_html = (
-            "<p>Assets that could not be embedded:</p><ul>"
-            + "".join(f"<li>{html.escape(p)}</li>" for p in problems)
-            + "</ul>"
-        )
-    if not embedded:
-        return empty("None of the assets could be embedded.") + problem_html + note_html, "", False
-    options = "".join(f"<option>{html.escape(a['name'])}</option>" for a in embedded)
-    viewer = (
-        f'<div id="viewer"><div class="viewer-bar"><label>Asset <select>{options}</select></label>'
-        '<label><input type="checkbox" class="viewer-flat"> flat shading</label>'
-        f'<span class="viewer-info"></span><span class="viewer-status">Loading the viewer...</span></div>'
-        f'<div class="viewer-canvas"></div></div>'
-    )
-    payload = json.dumps({"assets": embedded}, separators=(",", ":")).replace("<", "\\u003c")
-    return viewer + problem_html + note_html, payload, True
-
-
-def _embed_asset(name: str, entry: Mapping[str, Any], limits: ReportLimits) -> dict[str, Any]:
-    """One asset as the viewer's JSON: base64 float32 positions, uint32 faces (or None), uint8 RGB."""
-    if "vertices" in entry:
-        verts = np.asarray(entry["vertices"], dtype=np.float64)
-        faces = None if entry.get("faces") is None else np.asarray(entry["faces"], dtype=np.int64)
-        colors = None if entry.get("colors") is None else np.asarray(entry["colors"])
-        source = name
-    elif entry.get("path"):
-        source = str(entry["path"])
-        verts, faces, colors = _load_mesh_file(Path(source))
-    else:
-        raise ValueError("entry has neither 'path' nor 'vertices'")
-    if verts.ndim != 2 or verts.shape[1] != 3 or len(verts) == 0:
-        raise InvalidMeshError(source, f"vertices must be a non-empty (V, 3) array, got {verts.shape}")
-    if not np.isfinite(verts).all():
-        raise InvalidMeshError(source, "non-finite vertex coordinates")
-    if faces is not None and len(faces) == 0:
-        faces = None
-    if faces is not None and (
-        faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= len(verts)
-    ):
-        raise InvalidMeshError(source, f"faces must be (F, 3) indices below {len(verts)}")
-    if colors is None:
-        colors = np.tile(np.array(_DEFAULT_RGB, np.uint8), (len(verts), 1))
-    colors = np.asarray(colors)
-    if colors.shape[0] != len(verts) or colors.ndim != 2 or colors.shape[1] not in (3, 4):
-        raise InvalidMeshError(source, f"colors must be (V, 3|4) for V={len(verts)}, got {colors.shape}")
-    if colors.dtype.kind == "f":
-        colors = np.round(np.clip(colors, 0, 1) * 255)
-    colors = colors[:, :3].astype(np.uint8)
-
-    note = ""
-    if faces is not None and len(faces) > limits.max_faces:
-        n0 = len(faces)
-        verts, faces, colors = _simplify(verts, faces, colors, limits.max_faces)
-        note = f"simplified from {n0} faces for the page"
-    elif faces is None and len(verts) > limits.max_points:
-        n0 = len(verts)
-        keep = np.sort(np.random.default_rng(0).choice(n0, limits.max_points, replace=False))
-        verts, colors = verts[keep], colors[keep]
-        note = f"{limits.max_points} of {n0} points shown"
-    return {
-        "name": name,
-        "n_vertices": int(len(verts)),
-        "n_faces": 0 if faces is None else int(len(faces)),
-        "positions": b64(verts.astype("<f4")),
-        "faces": None if faces is None else b64(faces.astype("<u4")),
-        "colors": b64(colors),
-        "note": note,
-    }
-
-
-def _load_mesh_file(path: Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """(vertices (V,3), faces (F,3) or None for a point cloud, colors (V,3|4) uint8 or None)."""
-    geom = read_geometry(path, colors=True)
-    return geom.vertices, (geom.faces if len(geom.faces) else None), geom.colors
-
-
-def _simplify(verts: np.ndarray, faces: np.ndarray, colors: np.ndarray, max_faces: int):
-    """Quadric simplification to about max_faces; colours follow from the nearest original vertex."""
-    import fast_simplification
-    from scipy.spatial import cKDTree
-
-    reduction = 1.0 - max_faces / len(faces)
-    v2, f2 = fast_simplification.simplify(verts.astype(np.float32), faces.astype(np.int32), reduction)
-    v2 = np.asarray(v2, np.float64)
-    f2 = np.asarray(f2, np.int64)
-    if len(f2) > max_faces:  # the simplifier may stop a little short of its target
-        f2 = f2[np.sort(np.random.default_rng(0).choice(len(f2), max_faces, replace=False))]
-    _, nearest = cKDTree(verts).query(v2)
-    return v2, f2, colors[nearest]
-
-

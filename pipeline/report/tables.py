@@ -137,3 +137,42 @@ def read_script(path: Path) -> str:
         raise ShapeFlowError(f"{path}: contains '</script' and cannot be inlined")
     return text
 
+
+
+def link_list(links: Sequence[tuple[str, str]]) -> str:
+    """A list of links to files beside the page (hrefs relative to it)."""
+    items = "".join(
+        f'<li><a href="{html.escape(href, quote=True)}">{html.escape(label)}</a> '
+        f'<span class="note">{html.escape(href)}</span></li>'
+        for label, href in links
+    )
+    return f'<ul class="files">{items}</ul>'
+
+
+def asset_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Every asset as one sortable, filterable table (report_tables.js): its figures, links to its files
+    (a row's "files": {format: href}) and a button that shows it in the 3D viewer."""
+    columns = [c for c in dict.fromkeys(k for r in rows for k in r) if c != "files"]
+    head = "".join(f'<th data-column="{k}" title="sort">{html.escape(c)}</th>' for k, c in enumerate(columns))
+    body = []
+    for r in rows:
+        cells = []
+        for c in columns:
+            v = r.get(c)
+            number = isinstance(v, int | float | np.number) and not isinstance(v, bool)
+            sort = f' data-sort="{float(v)!r}"' if number and math.isfinite(float(v)) else ""
+            cells.append(f'<td{sort}{" class=num" if number else ""}>{html.escape(fmt(v))}</td>')
+        files = " ".join(
+            f'<a href="{html.escape(href, quote=True)}">{html.escape(kind)}</a>'
+            for kind, href in (r.get("files") or {}).items()
+        )
+        name = html.escape(str(r.get("asset_id", "")), quote=True)
+        view = f'<button type="button" class="view-asset" data-view="{name}">view</button>'
+        body.append(f"<tr>{''.join(cells)}<td>{files}</td><td>{view}</td></tr>")
+    return (
+        '<div class="table-tools"><input type="search" class="table-filter" data-table="asset-table" '
+        'placeholder="filter rows (any column)"> <span class="table-count"></span> '
+        '<span class="note">click a column title to sort</span></div>'
+        f'<table id="asset-table" class="sortable"><thead><tr>{head}<th>files</th><th></th></tr></thead>'
+        f"<tbody>{''.join(body)}</tbody></table>"
+    )

@@ -1,24 +1,34 @@
-// The report's interactive asset viewer. A classic script (works from file://), run after
-// three_bundle.min.js has defined globalThis.ShapeFlowThree. Reads the meshes embedded by
-// pipeline/report.py as JSON (typed arrays in base64) from <script id="report-assets">.
+// The report's interactive 3D viewer. A classic script (works from file://), run after
+// three_bundle.min.js has defined globalThis.ShapeFlowThree. Reads what pipeline/report/viewer.py embeds
+// as JSON from <script id="report-assets">: meshes (typed arrays in base64; an asset shares its template's
+// faces and canonical colours) and views (layers over meshes: an asset over its target, a shape beside a
+// template, a file).
 //
 // For tests and debugging it exposes:
-//   window.viewerReady          true once the first frame of the first asset has been drawn
-//   window.viewerStats()        {nonBackground, total, width, height, asset} read back with gl.readPixels
-//   window.reportViewer.show(i) switch to asset i (same as the dropdown)
+//   window.viewerReady            true once the first frame of the first view has been drawn
+//   window.viewerStats()          {nonBackground, total, width, height, view, colour, overlay} via gl.readPixels
+//   window.reportViewer           {count, names, show(i), showByName(name), setColour("canonical"|"labels"),
+//                                  setOverlay(bool)}: the same paths as the controls
 (function () {
   "use strict";
   window.viewerReady = false;
   const BACKGROUND = 0xf3f4f6;  // must match .viewer-canvas background in report.css
+  // Part-label colours (matplotlib's tab10), cycled; -1 (unlabelled) is light grey.
+  const PALETTE = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+                   [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]];
+  const UNLABELLED = [205, 208, 214];
 
   const root = document.getElementById("viewer");
   const dataEl = document.getElementById("report-assets");
-  if (!root || !dataEl) return;  // the page has no asset section
+  if (!root || !dataEl) return;  // the page has no viewer
   const status = root.querySelector(".viewer-status");
-  const select = root.querySelector("select");
+  const select = root.querySelector(".viewer-select");
+  const colourSelect = root.querySelector(".viewer-colour");
+  const overlayBox = root.querySelector(".viewer-overlay");
+  const flat = root.querySelector(".viewer-flat");
   const holder = root.querySelector(".viewer-canvas");
   const info = root.querySelector(".viewer-info");
-  const flat = root.querySelector(".viewer-flat");
+  const legend = root.querySelector(".viewer-legend");
 
   function setStatus(text) { if (status) status.textContent = text; }
 
@@ -37,8 +47,10 @@
   }
 
   const data = JSON.parse(dataEl.textContent);
-  const assets = data.assets || [];
-  if (assets.length === 0) { setStatus("No assets to show."); return; }
+  const meshes = data.meshes || [];
+  const views = data.views || [];
+  const labelNames = data.label_names || [];
+  if (views.length === 0) { setStatus("Nothing to show."); return; }
 
   const T = globalThis.ShapeFlowThree;
   if (!T) { console.error("report viewer: the bundled three.js did not load"); return; }
@@ -59,8 +71,8 @@
   const scene = new T.Scene();
   scene.background = new T.Color(BACKGROUND);
   const camera = new T.PerspectiveCamera(40, 1, 0.001, 1000);
-  // Mostly ambient light: the vertex colours carry the information (canonical coordinates), so shading
-  // should show the shape without washing the colours out.
+  // Mostly ambient light: the vertex colours carry the information (canonical coordinates, labels), so
+  // shading should show the shape without washing the colours out.
   scene.add(new T.AmbientLight(0xffffff, 1.0));
   const headLight = new T.DirectionalLight(0xffffff, 1.4);
   headLight.position.set(0.3, 0.6, 1.0);
@@ -69,38 +81,85 @@
   const controls = new T.OrbitControls(camera, renderer.domElement);
   controls.enableDamping = false;  // render on demand: no animation loop needed
 
-  let current = null;
-  let currentIndex = -1;
-
-  function buildObject(a) {
-    const positions = decode(a.positions, Float32Array);
-    const n = positions.length / 3;
-    const geometry = new T.BufferGeometry();
-    geometry.setAttribute("position", new T.BufferAttribute(positions, 3));
-    const rgb = decode(a.colors, Uint8Array);
-    const colors = new Float32Array(rgb.length);
-    for (let i = 0; i < rgb.length; i++) colors[i] = SRGB_TO_LINEAR[rgb[i]];
-    geometry.setAttribute("color", new T.BufferAttribute(colors, 3));
-    if (a.faces) {
-      geometry.setIndex(new T.BufferAttribute(decode(a.faces, Uint32Array), 1));
-      geometry.computeVertexNormals();
-      const material = new T.MeshStandardMaterial({
-        vertexColors: true, side: T.DoubleSide, roughness: 0.8, metalness: 0.0,
-        flatShading: Boolean(flat && flat.checked),
-      });
-      return new T.Mesh(geometry, material);
-    }
-    geometry.computeBoundingSphere();
-    const size = geometry.boundingSphere.radius / Math.max(40, Math.sqrt(n));  // world units
-    return new T.Points(geometry, new T.PointsMaterial({ vertexColors: true, size: size }));
+  const cache = new Map();
+  function arrays(i) {  // the decoded arrays of mesh i (shared faces and colours resolved)
+    if (cache.has(i)) return cache.get(i);
+    const m = meshes[i];
+    const out = {
+      positions: decode(m.positions, Float32Array),
+      faces: m.faces_of !== undefined ? arrays(m.faces_of).faces : (m.faces ? decode(m.faces, Uint32Array) : null),
+      colors: m.colors_of !== undefined ? arrays(m.colors_of).colors : decode(m.colors, Uint8Array),
+      labels: m.labels ? decode(m.labels, Int16Array) : null,
+      n_vertices: m.n_vertices, n_faces: m.n_faces, note: m.note || "",
+    };
+    cache.set(i, out);
+    return out;
   }
 
-  function fitCamera(object) {
-    object.geometry.computeBoundingSphere();
-    const center = object.geometry.boundingSphere.center.clone();
-    const radius = Math.max(object.geometry.boundingSphere.radius, 1e-6);
+  function vertexColours(a, labels, mode) {
+    const n = a.positions.length / 3;
+    const out = new Float32Array(n * 3);
+    for (let v = 0; v < n; v++) {
+      let rgb;
+      if (mode === "labels" && labels) {
+        const l = labels[v];
+        rgb = l < 0 ? UNLABELLED : PALETTE[l % PALETTE.length];
+      } else if (mode === "labels") {
+        rgb = UNLABELLED;
+      } else {
+        rgb = [a.colors[3 * v], a.colors[3 * v + 1], a.colors[3 * v + 2]];
+      }
+      for (let c = 0; c < 3; c++) out[3 * v + c] = SRGB_TO_LINEAR[rgb[c]];
+    }
+    return out;
+  }
+
+  function buildLayer(layer, mode, overlay) {
+    const a = arrays(layer.mesh);
+    const geometry = new T.BufferGeometry();
+    geometry.setAttribute("position", new T.BufferAttribute(a.positions, 3));
+    const isOverlay = layer.role === "overlay";
+    const labels = layer.labels ? decode(layer.labels, Int16Array) : a.labels;
+    geometry.setAttribute("color", new T.BufferAttribute(vertexColours(a, labels, isOverlay ? "canonical" : mode), 3));
+    let object;
+    if (a.faces) {
+      geometry.setIndex(new T.BufferAttribute(a.faces, 1));
+      geometry.computeVertexNormals();
+      const material = isOverlay
+        ? new T.MeshStandardMaterial({ color: 0x7a8494, transparent: true, opacity: 0.35, depthWrite: false,
+                                       side: T.DoubleSide, roughness: 0.9, metalness: 0.0 })
+        : new T.MeshStandardMaterial({ vertexColors: true, side: T.DoubleSide, roughness: 0.8, metalness: 0.0,
+                                       flatShading: Boolean(flat && flat.checked) });
+      object = new T.Mesh(geometry, material);
+    } else {
+      geometry.computeBoundingSphere();
+      const size = geometry.boundingSphere.radius / Math.max(40, Math.sqrt(a.positions.length / 3));
+      object = new T.Points(geometry, new T.PointsMaterial({ vertexColors: true, size: size }));
+    }
+    if (layer.offset) object.position.set(layer.offset[0], layer.offset[1], layer.offset[2]);
+    object.visible = !isOverlay || overlay;
+    if (isOverlay) object.renderOrder = 1;
+    return object;
+  }
+
+  function fitCamera(objects) {
+    // The bounding box of what is visible (positions plus each layer's offset), by hand: the bundle keeps
+    // only the three.js names the viewer needs.
+    const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
+    objects.forEach((o) => {
+      if (!o.visible) return;
+      const p = o.geometry.attributes.position.array, off = [o.position.x, o.position.y, o.position.z];
+      for (let i = 0; i < p.length; i += 3) {
+        for (let c = 0; c < 3; c++) {
+          lo[c] = Math.min(lo[c], p[i + c] + off[c]);
+          hi[c] = Math.max(hi[c], p[i + c] + off[c]);
+        }
+      }
+    });
+    const center = new T.Vector3((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, (lo[2] + hi[2]) / 2);
+    const radius = Math.max(Math.hypot(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) / 2, 1e-6);
     const distance = radius / Math.sin((camera.fov * Math.PI) / 360) * 1.15;
-    const dir = new T.Vector3(0.9, 0.6, 1.3).normalize();
+    const dir = new T.Vector3(0.35, 0.45, 1.3).normalize();
     camera.position.copy(center).addScaledVector(dir, distance);
     camera.near = distance / 100;
     camera.far = distance * 100;
@@ -119,25 +178,49 @@
 
   function render() { renderer.render(scene, camera); }
 
-  function show(index) {
-    if (index < 0 || index >= assets.length) throw new RangeError("no asset " + index);
-    if (current) {
-      scene.remove(current);
-      current.geometry.dispose();
-      current.material.dispose();
-    }
-    const a = assets[index];
-    current = buildObject(a);
+  let objects = [];
+  let currentIndex = -1;
+  const state = { colour: colourSelect ? colourSelect.value : "canonical", overlay: overlayBox ? overlayBox.checked : true };
+
+  function showLegend(view) {
+    if (!legend) return;
+    legend.textContent = "";
+    if (state.colour !== "labels") return;
+    const used = new Set();
+    view.layers.forEach((layer) => {
+      const a = arrays(layer.mesh);
+      const labels = layer.labels ? decode(layer.labels, Int16Array) : a.labels;
+      if (labels && layer.role !== "overlay") labels.forEach((l) => used.add(l));
+    });
+    Array.from(used).sort((x, y) => x - y).forEach((l) => {
+      const rgb = l < 0 ? UNLABELLED : PALETTE[l % PALETTE.length];
+      const item = document.createElement("span");
+      item.className = "legend-item";
+      item.innerHTML = '<span class="swatch" style="background:rgb(' + rgb.join(",") + ')"></span>';
+      item.appendChild(document.createTextNode(l < 0 ? "unlabelled" : (labelNames[l] || "label " + l)));
+      legend.appendChild(item);
+    });
+  }
+
+  function show(index, keepCamera) {
+    if (index < 0 || index >= views.length) throw new RangeError("no view " + index);
+    objects.forEach((o) => { scene.remove(o); o.geometry.dispose(); o.material.dispose(); });
+    const view = views[index];
+    objects = view.layers.map((layer) => buildLayer(layer, state.colour, state.overlay));
+    objects.forEach((o) => scene.add(o));
     currentIndex = index;
-    scene.add(current);
-    fitCamera(current);
+    if (!keepCamera) fitCamera(objects);
     resize();
     render();
-    if (select && select.selectedIndex !== index) select.selectedIndex = index;
+    if (select && select.value !== String(index)) select.value = String(index);
     if (info) {
+      const a = arrays(view.layers[0].mesh);
       const kind = a.faces ? a.n_faces + " faces" : "point cloud";
-      info.textContent = a.name + ": " + a.n_vertices + " vertices, " + kind + (a.note ? " (" + a.note + ")" : "");
+      const note = view.note || a.note;
+      info.textContent = view.name + ": " + a.n_vertices + " vertices, " + kind + (note ? " (" + note + ")" : "")
+        + (view.info ? ". " + view.info : "");
     }
+    showLegend(view);
   }
 
   function stats() {
@@ -151,22 +234,43 @@
     for (let i = 0; i < px.length; i += 4) {
       if (Math.abs(px[i] - br) + Math.abs(px[i + 1] - bg) + Math.abs(px[i + 2] - bb) > 6) count++;
     }
-    return { nonBackground: count, total: w * h, width: w, height: h, asset: currentIndex };
+    return { nonBackground: count, total: w * h, width: w, height: h, view: currentIndex,
+             colour: state.colour, overlay: state.overlay };
   }
 
-  if (select) select.addEventListener("change", () => show(select.selectedIndex));
-  if (flat) flat.addEventListener("change", () => {
-    if (current && current.isMesh) {
-      current.material.flatShading = flat.checked;
-      current.material.needsUpdate = true;
-      render();
-    }
-  });
+  function setColour(mode) {
+    state.colour = mode;
+    if (colourSelect) colourSelect.value = mode;
+    show(currentIndex, true);
+  }
+
+  function setOverlay(on) {
+    state.overlay = Boolean(on);
+    if (overlayBox) overlayBox.checked = state.overlay;
+    show(currentIndex, true);
+  }
+
+  if (select) select.addEventListener("change", () => show(parseInt(select.value, 10)));
+  if (colourSelect) colourSelect.addEventListener("change", () => setColour(colourSelect.value));
+  if (overlayBox) overlayBox.addEventListener("change", () => setOverlay(overlayBox.checked));
+  if (flat) flat.addEventListener("change", () => show(currentIndex, true));
   controls.addEventListener("change", render);
   if (window.ResizeObserver) new ResizeObserver(() => { resize(); render(); }).observe(holder);
 
+  const names = views.map((v) => v.name + " [" + v.kind + "]");
   window.viewerStats = stats;
-  window.reportViewer = { show: show, count: assets.length };
+  window.reportViewer = {
+    count: views.length,
+    names: names,
+    show: (i) => show(i),
+    showByName: (name) => {
+      const i = views.findIndex((v) => v.name === name);
+      if (i < 0) throw new RangeError("no view named " + name);
+      show(i);
+    },
+    setColour: setColour,
+    setOverlay: setOverlay,
+  };
   show(0);
   setStatus("Drag to rotate, scroll to zoom, right-drag to pan.");
   // show() drew the first frame synchronously, and preserveDrawingBuffer keeps it readable.

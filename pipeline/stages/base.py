@@ -79,10 +79,31 @@ def todo_items(stage: ItemStage, store_path: Path, items: Sequence[Item], retry_
     ]
 
 
+# OSErrors that another try cannot fix: the input is missing or forbidden, not the filesystem busy.
+_PERMANENT_OS_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)
+
+
+def is_transient(exc: BaseException) -> bool:
+    """An I/O error that may pass on a second try (a busy or remote filesystem); never a bad input."""
+    return isinstance(exc, OSError | TimeoutError) and not isinstance(exc, _PERMANENT_OS_ERRORS + (ShapeFlowError,))
+
+
+def run_retrying_io(run: Callable[[Item, Any], dict], item: Item, state: Any, tries: int = 2, delay_s: float = 1.0):
+    """`run(item, state)`, tried again after `delay_s` when it failed with a transient I/O error."""
+    for attempt in range(tries):
+        try:
+            return run(item, state)
+        except Exception as exc:
+            if attempt + 1 == tries or not is_transient(exc):
+                raise
+            time.sleep(delay_s)
+    return None
+
+
 def _guarded(run: Callable[[Item, Any], dict], item: Item, state: Any) -> Outcome:
     started = time.perf_counter()
     try:
-        info = run(item, state)
+        info = run_retrying_io(run, item, state)
     except Exception as exc:  # noqa: BLE001 - one bad item must never stop the others
         return Outcome(item.id, False, time.perf_counter() - started, failure_reason(exc))
     return Outcome(item.id, True, time.perf_counter() - started, info=info or {})

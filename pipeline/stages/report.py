@@ -3,14 +3,16 @@
 `build_report_data` (pure apart from reading the store) gathers the latent space in 2D (PCA, the hub at
 the origin), the training and validation curves, correspondence renderings (shapes coloured by canonical
 coordinates), the SMS, reconstruction and pose-interpolation tables and plot when those have run, the
-failures, and the asset library for the 3D viewer; `pipeline.report.write_report` writes the page. The
-page is keyed by the stage manifests, the failures and the embedded tables: an unchanged catalog
-rewrites nothing.
+correspondence error against ground truth when `correspondence.json` exists, the failures, links to the
+files (relative to the page), the whole asset library as a table, and for the 3D viewer every asset (with
+its target, for the overlay) and every shape beside a reference template (the per-shape correspondence
+view); `pipeline.report.write_report` writes the page. The page is keyed by the stage manifests, the
+failures and the embedded files: an unchanged catalog rewrites nothing.
 """
 
 from __future__ import annotations
 
-import json
+import os
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -21,15 +23,23 @@ import numpy as np
 from pipeline import store
 from pipeline.assets import canonical_colors, read_library_index
 from pipeline.catalog import Catalog
-from pipeline.files import content_key
-from pipeline.records import AssetsManifest, CanonicalManifest, Manifest, ModelManifest, load_latent_table
+from pipeline.files import content_key, read_json
+from pipeline.records import (
+    AssetsManifest,
+    CanonicalManifest,
+    CorrespondManifest,
+    Manifest,
+    ModelManifest,
+    load_latent_table,
+)
 from pipeline.report import ReportData, explained_share_2d, pca_2d, render_colored_points_png
 from pipeline.stages.base import now
+from pipeline.stages.correspond import vertex_labels_from_faces
 
 STAGE = "report"
 RENDERED_SHAPES = 4
-VIEWER_ASSETS = 12
-TABLE_ROWS = 30
+ASSET_COLUMNS = ("asset_id", "template", "target", "chamfer_l1", "volume_ratio", "degenerate_faces",
+                 "self_intersects", "n_vertices", "label_agreement_with_template")  # fmt: skip
 
 
 def embedded_tables(catalog: Catalog) -> list[tuple[str, Path]]:
@@ -51,7 +61,8 @@ def report_key(catalog: Catalog, manifests: dict[str, Manifest | None]) -> str:
     volatile = ("last_run", "seconds", "processed")
     shown = {s: {k: v for k, v in m.to_dict().items() if k not in volatile} if m else {} for s, m in manifests.items()}
     failures = [asdict(f) for f in store.list_failures(catalog.store_path)]
-    return content_key(STAGE, shown, failures, [_text(path) for _, path in embedded_tables(catalog)])
+    embedded = [_text(path) for _, path in embedded_tables(catalog)] + [_text(catalog.layout.correspondence_error)]
+    return content_key(STAGE, shown, failures, embedded)
 
 
 def _stage_rows(manifests: dict[str, Manifest | None]) -> list[dict[str, Any]]:
@@ -90,10 +101,7 @@ def _model_section(data: ReportData, model: ModelManifest) -> dict[str, Any]:
     matrix = np.stack([table[sid] for sid in ids])
     data.latents_2d, data.latent_ids = pca_2d(matrix), ids
     share = explained_share_2d(matrix)
-    data.latent_note = (
-        f"{len(ids)} shapes; the two axes hold {share[0]:.0%} and {share[1]:.0%} of the "
-        f"latent table's squared norm; the star is the hub (z = 0)"
-    )
+    data.latent_note = f"The two axes hold {share[0]:.0%} and {share[1]:.0%} of the latent table's squared norm."
     history = model.history
     curves = {}
     if history.get("loss_history"):
@@ -102,14 +110,86 @@ def _model_section(data: ReportData, model: ModelManifest) -> dict[str, Any]:
     if val:
         curves["validation Chamfer (held-out pairs)"] = val
     data.loss_curves = curves or None
-    return {"preset": model.preset, "checkpoint": model.checkpoint, "best held-out": json.dumps(history.get("best"))}
+    best = history.get("best") or {}
+    return {"preset": model.preset, "checkpoint": model.checkpoint, "best held-out": best or "-"}
 
 
-def _library_section(data: ReportData, assets: AssetsManifest) -> tuple[str, list[dict[str, Any]]]:
-    rows = read_library_index(Path(assets.index[0]))
-    columns = ("asset_id", "chamfer_l1", "volume_ratio", "degenerate_faces", "self_intersects")
-    data.assets = [{"name": r["asset_id"], "path": r["file_glb"] or r["file_ply"]} for r in rows[:VIEWER_ASSETS]]
-    return f"Asset library (first {TABLE_ROWS} rows)", [{k: r[k] for k in columns} for r in rows[:TABLE_ROWS]]
+def _href(catalog: Catalog, path: Path) -> str:
+    """`path` relative to the report page (links keep working when the data root moves whole)."""
+    return os.path.relpath(path, catalog.layout.report_page.parent)
+
+
+def _links(catalog: Catalog, model: Manifest | None) -> list[tuple[str, str]]:
+    """(label, href) of the outputs that exist, for the page's file list."""
+    layout = catalog.layout
+    files = [("Zarr store", layout.store), ("asset index (CSV)", layout.library_index),
+             ("asset index (Parquet)", layout.library_index.with_suffix(".parquet")),
+             ("SMS table (Markdown)", layout.sms_table), ("SMS (JSON)", layout.sms_json),
+             ("correspondence error (JSON)", layout.correspondence_error),
+             ("pipeline run records", layout.runs)]  # fmt: skip
+    if isinstance(model, ModelManifest):
+        files += [("best checkpoint", Path(model.checkpoint)), ("latent table", Path(model.latent_table))]
+    return [(label, _href(catalog, path)) for label, path in files if path.exists()]
+
+
+def _mesh(store_path: Path, sid: str) -> dict[str, np.ndarray]:
+    """A shape for the viewer: its mesh, canonical vertex colours and vertex labels."""
+    shape, _ = store.read_record(store_path, "shapes", sid, ["vertices", "faces", "face_labels"])
+    canonical, _ = store.read_record(store_path, "canonical", sid, ["vertices_canonical"])
+    labels = vertex_labels_from_faces(shape["faces"], shape["face_labels"], len(shape["vertices"]))
+    colors = canonical_colors(canonical["vertices_canonical"])
+    return {"vertices": shape["vertices"], "faces": shape["faces"], "colors": colors, "labels": labels}
+
+
+def _library_section(catalog: Catalog, data: ReportData, assets: Manifest | None, correspond: Manifest | None) -> None:
+    """The asset table (every asset, links relative to the page) and the viewer's library: every asset,
+    its target, and every corresponded shape beside its reference template."""
+    layout = catalog.layout
+    has_index = isinstance(assets, AssetsManifest) and assets.index and layout.library_index.is_file()
+    rows = read_library_index(layout.library_index) if has_index else []
+    table = []
+    for r in rows:
+        files = {fmt: _href(catalog, layout.assets / r[f"file_{fmt}"]) for fmt in ("ply", "glb") if r[f"file_{fmt}"]}
+        table.append({**{k: r.get(k) for k in ASSET_COLUMNS}, "files": files})
+    data.asset_table = table if has_index else None
+    store_path, shapes = catalog.store_path, {}
+    views = []
+    for r in rows:
+        for sid in (r["template"], r["target"]):
+            shapes.setdefault(sid, _mesh(store_path, sid))
+        arrays, _ = store.read_record(store_path, "assets", r["asset_id"], ["vertices", "labels"])
+        views.append({"kind": "asset", "name": r["asset_id"], "template": r["template"], "target": r["target"],
+                      "vertices": arrays["vertices"], "labels": arrays["labels"]})  # fmt: skip
+    if isinstance(correspond, CorrespondManifest):
+        for sid in correspond.ready:
+            template = next((t for t in correspond.templates if t != sid), None)
+            if template is None:
+                continue
+            maps, _ = store.read_record(store_path, "correspondence", sid, [f"{template}__vertex_labels"])
+            for s in (sid, template):
+                shapes.setdefault(s, _mesh(store_path, s))
+            views.append({"kind": "shape", "name": sid, "template": template,
+                          "labels": maps[f"{template}__vertex_labels"]})  # fmt: skip
+    if views:
+        data.library = {"shapes": shapes, "views": views, "label_names": list(catalog.label_names)}
+
+
+def correspondence_error_markdown(catalog: Catalog) -> str | None:
+    """The correspondence error against ground truth as a Markdown table, when the catalog has it."""
+    record = read_json(catalog.layout.correspondence_error)
+    if not isinstance(record, dict):
+        return None
+    lines = ["| map | mean error | " + " | ".join(f"within {float(t):.0%}" for t in _thresholds(record)) + " |"]
+    lines.append("|---" * (2 + len(_thresholds(record))) + "|")
+    for method, values in record.items():
+        within = values.get("within", {})
+        cells = [f"{within.get(t, float('nan')):.3f}" for t in _thresholds(record)]
+        lines.append(f"| {method} | {values.get('mean_error', float('nan')):.4f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _thresholds(record: dict[str, Any]) -> list[str]:
+    return sorted({t for v in record.values() if isinstance(v, dict) for t in v.get("within", {})}, key=float)
 
 
 def build_report_data(
@@ -118,6 +198,7 @@ def build_report_data(
     """What the page shows, from the stage manifests (in stage order) and this run's summaries."""
     data = ReportData(title=f"ShapeFlow report: {catalog.name}", catalog=catalog.name)
     info: dict[str, Any] = {"generated": now(), "store": str(catalog.store_path), "stages": _stage_rows(manifests)}
+    data.links = _links(catalog, manifests.get("train"))
     if run:
         info["this run"] = {s: "did work" if r.get("did_work") else "nothing to do" for s, r in run.items()}
     model = manifests.get("train")
@@ -129,10 +210,10 @@ def build_report_data(
         info["round trip |Phi_0i(Phi_i0(x)) - x|"] = trip
         data.images = _renderings(catalog, canonical.ready)
     tables: list[tuple[str, Any]] = [(t, text) for t, path in embedded_tables(catalog) if (text := _text(path))]
-    assets = manifests.get("assets")
-    if isinstance(assets, AssetsManifest) and assets.index:
-        tables.append(_library_section(data, assets))
+    _library_section(catalog, data, manifests.get("assets"), manifests.get("correspond"))
     data.tables = tables
+    record = read_json(catalog.layout.correspondence_error)
+    data.correspondence_error = record if isinstance(record, dict) else None
     plot = catalog.layout.pose.plot
     data.volume_plot_png = plot if plot.is_file() else None
     data.failures = [asdict(f) for f in store.list_failures(catalog.store_path)]

@@ -7,9 +7,9 @@ import pytest
 import trimesh
 import yaml
 
+from flows.cluster import dask_task_runner
 from flows.preprocess import preprocess_flow
 from flows.registry import load_catalog
-from flows.runtime import dask_task_runner
 from pipeline import store
 from pipeline.shapes.procedural import LABEL_NAMES
 from tests.flows.catalogs import SMALL_PREPROCESS as SMALL

@@ -7,11 +7,7 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import re
-import signal
-import subprocess
-import tempfile
 import time
 from pathlib import Path
 
@@ -29,9 +25,7 @@ from pipeline.report import (
     render_report_html,
     write_report,
 )
-
-CHROMIUM = Path(os.environ.get("SHAPEFLOW_CHROMIUM", "/usr/bin/chromium"))
-
+from tests.pipeline.browser import canvas_screenshot, open_page, page_problems
 
 # ----------------------------------------------------------------------------------------------------
 # Synthetic data
@@ -124,10 +118,21 @@ def _full_data(tmp: Path) -> ReportData:
     )
 
 
-def _embedded_assets(page: str) -> list[dict]:
+def _payload(page: str) -> dict:
     m = re.search(r'<script type="application/json" id="report-assets">(.*?)</script>', page, re.S)
     assert m, "no embedded asset data"
-    return json.loads(m.group(1))["assets"]
+    return json.loads(m.group(1))
+
+
+def _embedded_assets(page: str) -> list[dict]:
+    """The file views' meshes, each with its view's name and note."""
+    payload = _payload(page)
+    out = []
+    for view in payload["views"]:
+        if view["kind"] == "file":
+            mesh = payload["meshes"][view["layers"][0]["mesh"]]
+            out.append({**mesh, "name": view["name"], "note": view["note"]})
+    return out
 
 
 def _decode(b64: str, dtype: str) -> np.ndarray:
@@ -277,202 +282,13 @@ def test_tables_failures_and_escaping(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------------
-# The page in a real browser
-
-
-class _DevTools:
-    """A minimal Chrome DevTools Protocol client over the `websockets` sync client."""
-
-    def __init__(self, url: str):
-        from websockets.sync.client import connect
-
-        self.ws = connect(url, max_size=None, open_timeout=30)
-        self.events: list[dict] = []
-        self._id = 0
-
-    def call(self, method: str, session: str | None = None, timeout: float = 60.0, **params) -> dict:
-        self._id += 1
-        msg = {"id": self._id, "method": method, "params": params}
-        if session:
-            msg["sessionId"] = session
-        self.ws.send(json.dumps(msg))
-        deadline = time.monotonic() + timeout
-        while True:
-            reply = json.loads(self.ws.recv(timeout=max(deadline - time.monotonic(), 0.01)))
-            if reply.get("id") == self._id:
-                if "error" in reply:
-                    raise RuntimeError(f"{method}: {reply['error']}")
-                return reply.get("result", {})
-            self.events.append(reply)
-
-    def evaluate(self, session: str, expression: str):
-        r = self.call(
-            "Runtime.evaluate", session, expression=expression, returnByValue=True, awaitPromise=True
-        )
-        if "exceptionDetails" in r:
-            raise RuntimeError(f"page JS failed: {r['exceptionDetails']}")
-        return r["result"].get("value")
-
-    def wait_for(self, session: str, expression: str, timeout: float = 90.0) -> None:
-        deadline = time.monotonic() + timeout
-        while not self.evaluate(session, expression):
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"page never satisfied {expression!r} within {timeout} s")
-            time.sleep(0.2)
-
-    def close(self) -> None:
-        self.ws.close()
-
-
-def _processes_mentioning(marker: str) -> list[int]:
-    pids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if marker.encode() in (d / "cmdline").read_bytes():
-                    pids.append(int(d.name))
-            except OSError:
-                pass
-    return pids
-
-
-def _group_alive(proc: subprocess.Popen) -> bool:
-    proc.poll()  # reap the leader, or its zombie keeps the group alive
-    try:
-        os.killpg(proc.pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
-
-
-def _wait(condition, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.05)
-    return True
-
-
-def _stop_browser(proc: subprocess.Popen, marker: str) -> None:
-    """Stop the browser's process group (SIGTERM, then SIGKILL), then by PID any process that left the
-    group (crashpad handlers re-parent to init) and carries our temp folder on its command line."""
-    _wait(lambda: not _group_alive(proc), 5.0)  # after Browser.close the browser exits by itself
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        if not _group_alive(proc):
-            break
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            break
-        _wait(lambda: not _group_alive(proc), 5.0)
-    for pid in _processes_mentioning(marker):
-        try:
-            os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-    proc.wait(timeout=10)
-    assert _wait(lambda: not _processes_mentioning(marker), 5.0), "chromium processes survived the test"
-
-
-@pytest.fixture(scope="module")
-def browser():
-    """One headless Chromium for this module (its own profile and HOME in a temp folder), stopped at the
-    end with every process it started: its process group, then any helper (crashpad) that left the group,
-    found by the temp folder on its command line."""
-    if not CHROMIUM.exists():
-        pytest.skip(f"{CHROMIUM} not installed (run scripts/install_browser.sh)")
-    with tempfile.TemporaryDirectory(prefix="shapeflow-chromium-") as tmp:
-        profile = Path(tmp) / "profile"
-        env = dict(os.environ, HOME=tmp, XDG_CONFIG_HOME=f"{tmp}/config", XDG_CACHE_HOME=f"{tmp}/cache")
-        args = [
-            str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
-            "--use-angle=swiftshader", "--disable-background-networking", "--disable-component-update",
-            "--disable-sync", "--no-first-run", "--no-default-browser-check", "--disable-crash-reporter",
-            "--disable-extensions", "--mute-audio", "--hide-scrollbars", "--window-size=1280,900",
-            f"--user-data-dir={profile}", "--remote-debugging-port=0", "--remote-allow-origins=*",
-            "about:blank",
-        ]  # fmt: skip
-        with open(Path(tmp) / "chromium.log", "wb") as log:
-            # start_new_session: the browser leads its own process group, which _stop_browser ends.
-            proc = subprocess.Popen(
-                args, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
-            )
-        client = None
-        try:
-            port_file = profile / "DevToolsActivePort"
-            deadline = time.monotonic() + 60
-            while not (port_file.exists() and len(port_file.read_text().split()) == 2):
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    log_text = (Path(tmp) / "chromium.log").read_text(errors="replace")[-2000:]
-                    pytest.fail(f"chromium did not start (exit {proc.poll()}):\n{log_text}")
-                time.sleep(0.1)
-            port, path = port_file.read_text().split()
-            client = _DevTools(f"ws://127.0.0.1:{port}{path}")
-            yield client
-        finally:
-            if client is not None:
-                try:
-                    client.call("Browser.close", timeout=10)
-                except Exception:
-                    pass
-                client.close()
-            _stop_browser(proc, tmp)
-
-
-def _open(browser: _DevTools, html_path: Path) -> tuple[str, int]:
-    """Open the page in a fresh tab; returns the tab's session and the index of its first event."""
-    target = browser.call("Target.createTarget", url="about:blank")["targetId"]
-    session = browser.call("Target.attachToTarget", targetId=target, flatten=True)["sessionId"]
-    for domain in ("Page", "Runtime", "Log", "Network"):
-        browser.call(f"{domain}.enable", session)
-    start = len(browser.events)
-    browser.call("Page.navigate", session, url=html_path.resolve().as_uri())
-    browser.wait_for(session, "document.readyState === 'complete'")
-    return session, start
-
-
-def _problems(browser: _DevTools, session: str, start: int) -> tuple[list[str], list[str]]:
-    """(console errors and uncaught exceptions, URLs requested that are not file:// or data:)."""
-    errors, remote = [], []
-    for ev in browser.events[start:]:
-        if ev.get("sessionId") != session:
-            continue
-        m, p = ev.get("method"), ev.get("params", {})
-        if m == "Runtime.consoleAPICalled" and p.get("type") in ("error", "assert"):
-            errors.append(
-                "console: " + " ".join(str(a.get("value", a.get("description"))) for a in p["args"])
-            )
-        elif m == "Runtime.exceptionThrown":
-            errors.append("exception: " + json.dumps(p["exceptionDetails"])[:500])
-        elif m == "Log.entryAdded" and p["entry"].get("level") == "error":
-            errors.append(f"log: {p['entry'].get('text')} {p['entry'].get('url', '')}")
-        elif m == "Network.requestWillBeSent":
-            url = p["request"]["url"]
-            if not url.startswith(("file://", "data:")):
-                remote.append(url)
-    return errors, remote
-
-
-def _canvas_screenshot(browser: _DevTools, session: str, out: Path):
-    from PIL import Image
-
-    rect = browser.evaluate(
-        session,
-        """(() => { const c = document.querySelector('#viewer canvas');
-        c.scrollIntoView(); const r = c.getBoundingClientRect();
-        return {x: r.left + scrollX, y: r.top + scrollY, width: r.width, height: r.height}; })()""",
-    )
-    shot = browser.call(
-        "Page.captureScreenshot", session, format="png", captureBeyondViewport=True, clip={**rect, "scale": 1}
-    )
-    out.write_bytes(base64.b64decode(shot["data"]))
-    return np.asarray(Image.open(out).convert("RGB"))
+# ----------------------------------------------------------------------------------------------------
+# The page in a real browser (tests/pipeline/browser.py)
 
 
 def test_report_renders_in_headless_chromium(browser, tmp_path):
     html_path = write_report(tmp_path / "report" / "report.html", _full_data(tmp_path))
-    session, start = _open(browser, html_path)
+    session, start = open_page(browser, html_path)
     browser.wait_for(session, "window.viewerReady === true")
 
     n_assets = browser.evaluate(session, "window.reportViewer.count")
@@ -481,33 +297,33 @@ def test_report_renders_in_headless_chromium(browser, tmp_path):
     for i in range(1, n_assets):  # every asset draws something, through the same path as the dropdown
         browser.evaluate(
             session,
-            f"(() => {{ const s = document.querySelector('#viewer select'); s.selectedIndex = "
+            f"(() => {{ const s = document.querySelector('#viewer select.viewer-select'); s.selectedIndex = "
             f"{i}; s.dispatchEvent(new Event('change')); }})()",
         )
         stats.append(browser.evaluate(session, "window.viewerStats()"))
     for i, s in enumerate(stats):
-        assert s["asset"] == i and s["width"] > 300 and s["height"] > 300
+        assert s["view"] == i and s["width"] > 300 and s["height"] > 300
         assert 0.005 * s["total"] < s["nonBackground"] < 0.95 * s["total"], s
 
     # The screenshot shows a coloured mesh in the canvas: many distinct colours, not one flat fill.
     browser.evaluate(session, "window.reportViewer.show(2)")
-    pixels = _canvas_screenshot(browser, session, tmp_path / "viewer.png")
+    pixels = canvas_screenshot(browser, session, tmp_path / "viewer.png")
     assert pixels.shape[0] > 300 and len(np.unique(pixels.reshape(-1, 3), axis=0)) > 50
 
     assert browser.evaluate(session, "window.reportErrors") == []
     assert browser.evaluate(session, "document.querySelectorAll('svg.chart').length") == 2
     assert browser.evaluate(session, "[...document.images].every(i => i.complete && i.naturalWidth > 0)")
-    errors, remote = _problems(browser, session, start)
+    errors, remote = page_problems(browser, session, start)
     assert errors == [] and remote == []
 
 
 def test_empty_report_renders_in_headless_chromium(browser, tmp_path):
     html_path = write_report(tmp_path / "report" / "report.html", ReportData(title="nothing yet"))
-    session, start = _open(browser, html_path)
+    session, start = open_page(browser, html_path)
     assert browser.evaluate(session, "document.title") == "nothing yet"
-    assert browser.evaluate(session, "document.querySelectorAll('p.empty').length") == 8
+    assert browser.evaluate(session, "document.querySelectorAll('p.empty').length") == 9
     assert browser.evaluate(session, "window.reportErrors") == []
-    assert _problems(browser, session, start) == ([], [])
+    assert page_problems(browser, session, start) == ([], [])
 
 
 def test_the_browser_check_catches_errors_and_remote_requests(browser, tmp_path):
@@ -518,8 +334,8 @@ def test_the_browser_check_catches_errors_and_remote_requests(browser, tmp_path)
         "<!DOCTYPE html><html><body><img src='http://127.0.0.1:9/x.png'>"
         "<script>console.error('boom'); throw new Error('bang');</script></body></html>"
     )
-    session, start = _open(browser, bad)
+    session, start = open_page(browser, bad)
     time.sleep(0.5)
-    errors, remote = _problems(browser, session, start)
+    errors, remote = page_problems(browser, session, start)
     assert any("boom" in e for e in errors) and any("bang" in e for e in errors)
     assert remote == ["http://127.0.0.1:9/x.png"]
