@@ -59,6 +59,11 @@ class Cluster:
 
             get_run_logger().info(f"Dask dashboard: {dashboard_link}")
 
+    def __getstate__(self) -> dict:
+        # Prefect ships the flow's context (its task runner, so this object) with every task to the workers:
+        # only what names the cluster travels, never the LocalCluster itself (it holds loops and sockets).
+        return {**self.__dict__, "local": None}
+
     def summary(self) -> dict:
         return {"started": self.started, "dashboard": self.dashboard_link, "local": self.local is not None}
 
@@ -98,8 +103,6 @@ class LazyDaskTaskRunner(DaskTaskRunner):
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, LazyDaskTaskRunner) and other.cluster is self.cluster
-
-    __hash__ = DaskTaskRunner.__hash__
 
 
 def dask_task_runner(address: Cluster | str | None = None, n_workers: int = 2) -> DaskTaskRunner:

@@ -2,9 +2,12 @@
 
 Exactly what the README tells a user to do, on loopback: create the work pool, `prefect --no-prompt
 deploy --all` from the project root, `prefect worker start --pool ...` in the background, then
-`prefect deployment run 'shapeflow-pipeline/on-demand' --param ... --watch` on a tiny catalog. The server
-is the session's (tests/conftest.py, stopped by PID there); the worker is stopped here by its PID and its
-whole process group (the flow-run process and its Dask workers) is checked to be gone.
+`prefect deployment run 'shapeflow-pipeline/on-demand' --param ... --watch` on a tiny catalog, twice at
+once: the second run waits for the catalog's concurrency slot, then completes (with nothing left to do).
+The worker runs without the project's runtime settings in its environment: the flow runs get them from
+prefect.yaml's job_variables.env. The server is the session's (tests/conftest.py, stopped by PID there);
+the worker is stopped here by its PID and its whole process group (the flow-run processes and their Dask
+workers) is checked to be gone.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import pytest
 import yaml
 
 from flows.registry import load_catalog
+from flows.runtime import QUIET_ENV
 from flows.server import stop_process
 from pipeline import store
 
@@ -144,11 +148,13 @@ def test_prefect_yaml_declares_the_two_deployments():
         assert deployment["entrypoint"] == "flows.pipeline:pipeline_flow"
         assert set(deployment["parameters"]) <= set(pipeline_flow.parameters.properties)
         assert deployment["parameters"]["show_progress"] is False
+        # every flow run gets the runtime settings the CLI sets for itself
+        assert deployment["work_pool"]["job_variables"]["env"] == QUIET_ENV
 
 
 def test_deploy_worker_and_run_on_a_tiny_catalog(tmp_path, prefect_server):
     from prefect.client.orchestration import get_client
-    from prefect.client.schemas.filters import DeploymentFilter, DeploymentFilterId
+    from prefect.client.schemas.filters import DeploymentFilter, DeploymentFilterId, LogFilter, LogFilterFlowRunId
 
     config = yaml.safe_load((ROOT / "prefect.yaml").read_text())
     (pool,) = {d["work_pool"]["name"] for d in config["deployments"]}
@@ -165,61 +171,49 @@ def test_deploy_worker_and_run_on_a_tiny_catalog(tmp_path, prefect_server):
         # no 03:00 run of the real `demo` catalog may ever reach this test's worker
         client.delete_deployment(nightly.id)
 
+    assert on_demand.job_variables["env"]["OMP_WAIT_POLICY"] == "PASSIVE"
     catalog_file = write_tiny_catalog(tmp_path)
-    env = {**os.environ, "PREFECT_WORKER_QUERY_SECONDS": "1"}
+    env = {k: v for k, v in os.environ.items() if k not in QUIET_ENV} | {"PREFECT_WORKER_QUERY_SECONDS": "1"}
     worker = start_background(
-        [
-            str(BIN / "prefect"),
-            "worker",
-            "start",
-            "--pool",
-            pool,
-            "--type",
-            "process",
-            "--name",
-            "shapeflow-test-worker",
-            "--limit",
-            "1",
-        ],
+        [str(BIN / "prefect"), "worker", "start", "--pool", pool, "--type", "process",
+         "--name", "shapeflow-test-worker", "--limit", "2"],
         tmp_path / "worker.log",
         env,
-    )
+    )  # fmt: skip
+    params = ["--param", "catalog_name=tiny", "--param", f"catalog_file={catalog_file}", "--param", "workers=1"]
+    command = [str(BIN / "prefect"), "deployment", "run", f"{FLOW}/on-demand", *params, "--watch",
+               "--watch-timeout", "400"]  # fmt: skip
+    runs: list[subprocess.Popen] = []
     try:
         started = time.perf_counter()
-        run = cli(
-            "deployment",
-            "run",
-            f"{FLOW}/on-demand",
-            "--param",
-            "catalog_name=tiny",
-            "--param",
-            f"catalog_file={catalog_file}",
-            "--param",
-            "workers=1",
-            "--watch",
-            "--watch-timeout",
-            "400",
-            timeout=420,
-            check=False,
-        )
+        runs += [start_background(command, tmp_path / f"run{k}.log") for k in range(2)]  # two at once
+        codes = [r.wait(timeout=420) for r in runs]
         seconds = time.perf_counter() - started
         worker_log = (tmp_path / "worker.log").read_text()
-        assert run.returncode == 0, f"{run.stdout}\n{run.stderr}\nworker log:\n{worker_log[-4000:]}"
+        outputs = "\n".join((tmp_path / f"run{k}.log").read_text() for k in range(2))
+        assert codes == [0, 0], f"{outputs}\nworker log:\n{worker_log[-4000:]}"
         assert worker.poll() is None, worker_log[-4000:]
     finally:
+        for r in runs:
+            stop_process(r)
         stopped = stop_and_assert_gone(worker)
-    print(f"deployment run, submitted to completed: {seconds:.1f} s; worker stopped in {stopped:.1f} s")
+    print(f"two deployment runs, submitted to both completed: {seconds:.1f} s; worker stopped in {stopped:.1f} s")
 
     with get_client(sync_client=True) as client:
-        (flow_run,) = client.read_flow_runs(
+        flow_runs = client.read_flow_runs(
             deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[on_demand.id]))
         )
-    assert flow_run.state.is_completed(), flow_run.state
-    # the flow-run process the worker started (in a session of its own, with its LocalCluster) is gone too
-    flow_pid = int(str(flow_run.infrastructure_pid).rsplit(":", 1)[-1])
-    assert not process_alive(flow_pid) and not live_group_members(flow_pid)
-    assert flow_run.deployment_id == on_demand.id and flow_run.work_pool_name == pool
-    assert flow_run.parameters["catalog_name"] == "tiny" and flow_run.parameters["workers"] == 1
+        assert len(flow_runs) == 2 and all(r.state.is_completed() for r in flow_runs), [r.state for r in flow_runs]
+        waited = [r for r in flow_runs if any(
+            "holds its slot" in log.message or "slot taken after waiting" in log.message
+            for log in client.read_logs(LogFilter(flow_run_id=LogFilterFlowRunId(any_=[r.id]))))]  # fmt: skip
+    assert len(waited) == 1  # one of them queued behind the other
+    for flow_run in flow_runs:
+        # the flow-run process the worker started (in a session of its own, with its LocalCluster) is gone too
+        flow_pid = int(str(flow_run.infrastructure_pid).rsplit(":", 1)[-1])
+        assert not process_alive(flow_pid) and not live_group_members(flow_pid)
+        assert flow_run.deployment_id == on_demand.id and flow_run.work_pool_name == pool
+        assert flow_run.parameters["catalog_name"] == "tiny" and flow_run.parameters["workers"] == 1
 
     catalog = load_catalog(catalog_file, "tiny")
     shapes = {f"chair_{i:04d}" for i in range(3)}
@@ -228,7 +222,9 @@ def test_deploy_worker_and_run_on_a_tiny_catalog(tmp_path, prefect_server):
     assert set(store.read_manifest(catalog.store_path, "canonicalize")["ready"]) == shapes
     assert set(store.list_records(catalog.store_path, "canonical")) == shapes
     assert (catalog.layout.report_page).is_file()
-    (run_record,) = catalog.layout.runs.glob("*.json")
-    record = json.loads(run_record.read_text())
-    assert record["stages"] == ["preprocess", "train", "canonicalize", "correspond", "assets", "report"]
-    assert all(record["did_work"].values())
+    first, second = sorted((json.loads(p.read_text()) for p in catalog.layout.runs.glob("*.json")),
+                           key=lambda r: r["window"][0])  # fmt: skip
+    assert first["stages"] == ["preprocess", "train", "canonicalize", "correspond", "assets", "report"]
+    assert all(first["did_work"].values()) and not any(second["did_work"].values())
+    assert second["window"][0] >= first["window"][1]  # the second held the catalog only after the first
+    assert first["environment"]["OMP_WAIT_POLICY"] == "PASSIVE"  # from prefect.yaml's job_variables.env

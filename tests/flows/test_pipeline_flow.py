@@ -1,11 +1,19 @@
 """The whole pipeline on a tiny catalog, on a real Prefect server and Dask cluster.
 
-One module-scoped run is inspected by several tests (canonical round trip, maps, assets, index), then the
-same catalog is rerun unchanged (no stage works), grown (the new shape is embedded, not retrained) and
-shrunk (the removed shape leaves the outputs).
+One module-scoped run is inspected by several tests (canonical round trip, maps, assets, index, what the
+Prefect server holds: logs, artifacts, asset materializations; the report; file modes), then the same
+catalog is rerun unchanged (no stage works, no cluster is used), grown (the new shape is embedded, not
+retrained) and shrunk (the removed shape leaves the outputs).
 """
 
 from __future__ import annotations
+
+import json
+import re
+import stat
+import time
+import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -46,6 +54,11 @@ def test_every_stage_ran_and_reported(first_run):
     assert summaries["train"]["trained"] and summaries["canonicalize"]["processed"] == N_CHAIRS
     assert summaries["report"]["written"]
     assert (first_run["catalog"].layout.report_page).is_file()
+    # the Dask dashboard (bokeh) answers at the URL the run printed and logged
+    link = run_["dask"]["dashboard"]
+    assert link.startswith("http://127.0.0.1:")
+    with urllib.request.urlopen(link, timeout=30) as response:
+        assert response.status == 200 and b"Dask" in response.read()
 
 
 def test_canonical_coordinates_come_back_to_the_original(first_run):
@@ -106,10 +119,60 @@ def test_asset_files_reopen_and_the_index_lists_every_asset(first_run):
     assert np.isfinite(row["chamfer_l1"]) and row["volume_ratio"] > 0
 
 
+def test_the_prefect_server_holds_logs_artifacts_and_asset_lineage(first_run):
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey, LogFilter, LogFilterTextSearch
+    from prefect.events.filters import EventFilter, EventNameFilter, EventResourceFilter
+    from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
+
+    from flows.observe import asset_key
+
+    APILogWorker.drain_all(timeout=15)
+    EventsWorker.drain_all(timeout=15)
+    catalog = first_run["catalog"]
+    with get_client(sync_client=True) as client:
+        keys = ["sms-chairs", "asset-quality-chairs", "report-chairs", "training-chairs"]
+        artifacts = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=keys)))
+        by_key = {a.key: a for a in artifacts}
+        assert set(by_key) == set(keys)
+        assert "Semantic Matching Score" in by_key["sms-chairs"].data
+        assert len(json.loads(by_key["asset-quality-chairs"].data)) == N_CHAIRS * TOP_K  # a row per asset
+        assert "(file://" in by_key["report-chairs"].data and "report.html" in by_key["report-chairs"].data
+        assert by_key["training-chairs"].type == "progress" and by_key["training-chairs"].data == 100.0
+        logs = client.read_logs(LogFilter(text=LogFilterTextSearch(query="canonicalize chairs")), limit=50)
+        assert any("round trip" in log.message for log in logs)  # the stage's summary, in its run log
+        store, library = catalog.store_path, catalog.layout.assets
+        model = Path(ModelManifest.read(store).checkpoint).parent
+        expected = {asset_key(p) for p in (store / "shapes", model, store / "canonical", store / "correspondence",
+                                           library, catalog.layout.report_page)}  # fmt: skip
+        mine = EventResourceFilter(id_prefix=[asset_key(catalog.store_path.parents[1])])  # this test's data root
+        done = EventNameFilter(name=["prefect.asset.materialization.succeeded"])
+        deadline = time.monotonic() + 30  # the server persists events in batches, a few seconds later
+        while not expected <= set(materialized := {e.resource.id: e for e in client.read_events(
+                EventFilter(event=done, resource=mine), limit=50).events}) and time.monotonic() < deadline:  # fmt: skip
+            time.sleep(1)
+    assert expected <= set(materialized)
+    upstream = {r.id for r in materialized[asset_key(library)].related if r.role == "asset"}
+    assert upstream == {asset_key(store / "canonical"), asset_key(model)}  # the lineage edges
+
+
+def test_the_report_shows_every_asset_and_every_file_is_readable_by_others(first_run):
+    catalog = first_run["catalog"]
+    page = catalog.layout.report_page.read_text()
+    assert len(re.findall(r'class="view-asset" data-view=', page)) == N_CHAIRS * TOP_K
+    assert "Shapes beside a template (correspondence) (" in page
+    data_root = catalog.layout.store.parents[1]
+    modes = {p: stat.S_IMODE(p.stat().st_mode) for p in data_root.rglob("*") if p.is_file()}
+    unreadable = sorted(str(p.relative_to(data_root)) for p, mode in modes.items() if mode & 0o044 != 0o044)
+    assert not unreadable and any(p.suffix == ".pt" for p in modes)  # checkpoints included
+
+
 def test_rerun_is_a_no_op_then_new_shapes_are_embedded_and_removed_ones_leave(first_run, dask_cluster):
     catalog, catalog_file, folder = first_run["catalog"], first_run["file"], first_run["folder"]
     again = run(catalog_file, dask_cluster)
     assert not any(again["did_work"].values()), again["did_work"]
+    assert first_run["run"]["dask"]["started"] and not again["dask"]["started"]  # no work, no cluster
 
     write_chair(folder, 11, name="newchair")  # one of 7: under the default retrain share of 25%
     grown = run(catalog_file, dask_cluster)
