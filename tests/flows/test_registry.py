@@ -38,9 +38,13 @@ def test_the_stage_list_is_written_once():
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["run", "tiny", "--preset", "huge"], "unknown preset 'huge'"),
-        (["train", "tiny", "--preset", "huge"], "unknown preset 'huge'"),
-        (["run", "tiny", "--stages", "preprocess,nope"], "unknown stage"),
+        (["run", "tiny", "--preset", "huge"], "invalid choice: 'huge' (choose from 'light', 'paper')"),
+        (["train", "tiny", "--preset", "huge"], "invalid choice: 'huge'"),
+        (["run", "tiny", "--stages", "preprocess,nope"], "unknown stage(s) ['nope']; valid stages are"),
+        (["run", "tiny", "--workers", "0"], "--workers: must be >= 1, got 0"),
+        (["preprocess", "tiny", "--workers", "two"], "--workers: not an integer"),
+        (["interpolate", "--variants", "divergence_free,nope"], "unknown variant(s) ['nope']"),
+        (["interpolate", "--frames", "1"], "--frames: must be >= 2"),
         (["reconstruct", "tiny", "--top-k", "0"], "top_k must be >= 1"),
         (["assets", "other"], "no catalog named 'other'"),
     ],
@@ -53,8 +57,24 @@ def test_bad_options_are_refused_before_any_server_starts(tmp_path, monkeypatch,
 
     monkeypatch.setattr(flows.runtime, "prefect_api", no_server)
     catalog_file = write_tiny_catalog(tmp_path)
-    assert cli.main([*argv, "--catalog-file", str(catalog_file)]) == 2
+    try:
+        code = cli.main([*argv, "--catalog-file", str(catalog_file)])
+    except SystemExit as exc:  # argparse's own refusals (usage and the valid values on stderr)
+        code = exc.code
+    assert code == 2
     assert message in capsys.readouterr().err
+
+
+def test_version_and_status_as_json(tmp_path, capsys):
+    import json
+
+    with pytest.raises(SystemExit) as exited:
+        cli.main(["--version"])
+    assert exited.value.code == 0 and capsys.readouterr().out.startswith("shapeflow ")
+    catalog_file, out = write_tiny_catalog(tmp_path), tmp_path / "status.json"
+    assert cli.main(["status", "tiny", "--catalog-file", str(catalog_file), "--json", "--summary-json", str(out)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed == json.loads(out.read_text()) and printed[0]["catalog"] == "tiny" and not printed[0]["exists"]
 
 
 def test_a_typo_in_a_late_stage_is_found_before_the_first(tmp_path):

@@ -29,3 +29,32 @@ def test_report_data_from_a_store(tiny_space):
     catalog.layout.sms_table.write_text("| a | b |\n|---|---|\n| 1 | 2 |\n")
     assert report.report_key(catalog, manifests) != key  # an embedded table changed: the page is redone
     catalog.layout.sms_table.unlink()
+
+
+def test_correspondence_error_is_shown_when_the_file_exists(tiny_space, tmp_path):
+    """Issue 11 writes 05_reports/<catalog>/correspondence.json for catalogs with ground truth; the report
+    shows its table and curves as soon as it exists (here a hand-made one)."""
+    import json
+
+    from flows.registry import load_catalog
+
+    catalog = load_catalog(tiny_space / "data_catalog.yaml", "tiny")
+    manifests = {stage: read_manifest(catalog.store_path, stage) for stage in STAGES}
+    assert report.correspondence_error_markdown(catalog) is None
+    key = report.report_key(catalog, manifests)
+    curve = {"threshold": [0.0, 0.1, 0.2], "share": [0.0, 0.8, 1.0]}
+    record = {"canonical": {"mean_error": 0.031, "within": {"0.02": 0.4, "0.05": 0.8, "0.1": 0.97}, "curve": curve},
+              "original": {"mean_error": 0.072, "within": {"0.02": 0.2, "0.05": 0.5, "0.1": 0.8}}}  # fmt: skip
+    catalog.layout.correspondence_error.parent.mkdir(parents=True, exist_ok=True)
+    catalog.layout.correspondence_error.write_text(json.dumps(record))
+    try:
+        assert report.report_key(catalog, manifests) != key  # the page is redone when the file appears
+        markdown = report.correspondence_error_markdown(catalog)
+        assert "| canonical | 0.0310 | 0.400 | 0.800 | 0.970 |" in markdown and "within 5%" in markdown
+        data = report.build_report_data(catalog, manifests)
+        assert data.correspondence_error == record
+        page = render_report_html(data)
+        assert "Correspondence error against ground truth" in page and 'id="corr-error"' in page
+        assert "correspondence error (JSON)" in dict(data.links)
+    finally:
+        catalog.layout.correspondence_error.unlink()
