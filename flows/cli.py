@@ -125,6 +125,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             catalog_name=args.catalog,
             catalog_file=args.catalog_file,
             show_progress=not args.no_progress,
+            queue=False,  # a busy catalog is refused at its store's lock, naming the run that holds it
             **{name: getattr(args, name) for name in options},
         )
     print()

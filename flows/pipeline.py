@@ -2,13 +2,16 @@
 
 Each stage is its own subflow, cached and restartable on its own, so a rerun with nothing changed
 finishes with no stage doing work. The catalog is parsed and every option checked before anything starts;
-one Dask cluster serves every stage of a run, started only when a stage first has work. A second run of
-the same catalog on the same Prefect server waits for the first (a Prefect concurrency limit per catalog,
-`flows.runtime.catalog_slot`), then finds the store's lock free.
+one Dask cluster serves every stage of a run, started only when a stage first has work. With `queue`
+(the default: deployments) a second run of the same catalog on the same Prefect server waits for the first
+(a Prefect concurrency limit per catalog, `flows.runtime.catalog_slot`), then takes the store's lock;
+without it (the CLI) the store's lock comes first and a busy catalog is refused, naming the run that
+holds it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import os
 import time
@@ -38,6 +41,7 @@ def pipeline_flow(
     fail_on_error: bool = False,
     retry_failed: bool = False,
     show_progress: bool = True,
+    queue: bool = True,
 ) -> dict[str, Any]:
     """Run the chosen stages on one catalog. Returns {stage: summary} plus the run's timing."""
     started = time.perf_counter()
@@ -50,11 +54,12 @@ def pipeline_flow(
     for stage in chosen:
         check(stage, catalog, options)
     summaries: dict[str, Any] = {}
-    with (
-        catalog_slot(catalog_name, get_run_logger()),
-        StoreLock(catalog.store_path, owner=f"pipeline run of {catalog_name}"),
-        dask_cluster(dask_address, workers) as cluster,
-    ):
+    with contextlib.ExitStack() as holds:
+        slot = catalog_slot(catalog_name, get_run_logger(), wait=queue)
+        lock = StoreLock(catalog.store_path, owner=f"pipeline run of {catalog_name}")
+        for hold in (slot, lock) if queue else (lock, slot):
+            holds.enter_context(hold)
+        cluster = holds.enter_context(dask_cluster(dask_address, workers))
         began = time.time()
         init_store(catalog.store_path)
         for stage in chosen:

@@ -77,13 +77,16 @@ def _drain_prefect_clients(timeout_s: float = 15.0) -> None:
 
 
 @contextlib.contextmanager
-def catalog_slot(catalog_name: str, logger=None) -> Iterator[None]:
+def catalog_slot(catalog_name: str, logger=None, wait: bool = True) -> Iterator[None]:
     """Hold the catalog's Prefect concurrency slot (a global limit of 1 named `shapeflow-catalog-<name>`)
     for this block: a second pipeline run of the same catalog on the same server waits here, queued, until
-    the first ends (its slot is a lease: a run killed with -9 frees it when the lease expires)."""
+    the first ends (its slot is a lease: a run killed with -9 frees it when the lease expires). With
+    `wait=False` a busy slot is refused at once (StoreError) instead."""
     from prefect.client.orchestration import get_client
     from prefect.concurrency.sync import concurrency
     from prefect.exceptions import ObjectAlreadyExists, ObjectNotFound
+
+    from pipeline.errors import StoreError
 
     name = f"shapeflow-catalog-{catalog_name}"
     with get_client(sync_client=True) as client:
@@ -91,10 +94,12 @@ def catalog_slot(catalog_name: str, logger=None) -> Iterator[None]:
             client.upsert_global_concurrency_limit_by_name(name, limit=1)
         with contextlib.suppress(ObjectNotFound):
             busy = client.read_global_concurrency_limit_by_name(name).active_slots
+            if busy and not wait:
+                raise StoreError(f"catalog {catalog_name}: another run holds its Prefect concurrency slot ({name})")
             if busy and logger is not None:
                 logger.info(f"catalog {catalog_name}: another run holds its slot ({name}); waiting for it to end")
     started = time.monotonic()
-    with concurrency(name, occupy=1, strict=True):
+    with concurrency(name, occupy=1, strict=True, timeout_seconds=None if wait else 30):
         if logger is not None and time.monotonic() - started > 1:
             logger.info(f"catalog {catalog_name}: slot taken after waiting {time.monotonic() - started:.0f} s")
         yield

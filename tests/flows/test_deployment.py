@@ -228,3 +228,28 @@ def test_deploy_worker_and_run_on_a_tiny_catalog(tmp_path, prefect_server):
     assert all(first["did_work"].values()) and not any(second["did_work"].values())
     assert second["window"][0] >= first["window"][1]  # the second held the catalog only after the first
     assert first["environment"]["OMP_WAIT_POLICY"] == "PASSIVE"  # from prefect.yaml's job_variables.env
+
+
+def test_a_busy_catalog_slot_is_waited_for_or_refused(prefect_server):
+    import threading
+
+    from flows.runtime import catalog_slot
+    from pipeline.errors import StoreError
+
+    got = []
+
+    def second():
+        with catalog_slot("slot-test"):
+            got.append(time.monotonic())
+
+    with catalog_slot("slot-test"):
+        with pytest.raises(StoreError, match="another run holds its Prefect concurrency slot"):
+            with catalog_slot("slot-test", wait=False):
+                pass
+        waiter = threading.Thread(target=second)
+        waiter.start()
+        time.sleep(3)
+        assert not got  # queued behind the holder
+        released = time.monotonic()
+    waiter.join(timeout=60)
+    assert got and got[0] >= released
