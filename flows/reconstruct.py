@@ -16,6 +16,7 @@ from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from tqdm import tqdm
 
+from flows import observe
 from flows.registry import load_catalog
 from flows.runner import run_stage
 from pipeline.catalog import Catalog
@@ -106,7 +107,8 @@ def reconstruct_flow(
                "embed_seconds": result["embed_seconds"], "failed": inputs.failures}  # fmt: skip
     reconstruct.write_record(tmp, key, model, settings, normalize if input_dir else None, per_obs, inputs, summary)
     replace_dir(tmp.folder, files.folder)
-    return summary | {"did_work": True, "seconds": time.perf_counter() - started}
+    return observe.publish("reconstruct", summary | {"did_work": True, "seconds": time.perf_counter() - started},
+                           describe)  # fmt: skip
 
 
 def describe(summary: dict[str, Any]) -> str:

@@ -42,7 +42,7 @@ import numpy as np
 import zarr
 
 from pipeline.errors import StoreError
-from pipeline.files import TMP_PREFIX, replace_dir
+from pipeline.files import TMP_PREFIX, atomic_write, replace_dir
 
 STAGE_GROUPS = ("shapes", "canonical", "correspondence", "assets", "failures")
 
@@ -140,8 +140,15 @@ def create_array(record: zarr.Group, group: str, name: str, value: np.ndarray) -
         array.attrs.update(attrs)
 
 
+def _stale_marker(store_path: Path) -> Path:
+    """A file beside the store that says records changed since the metadata was last consolidated."""
+    store_path = Path(store_path)
+    return store_path.with_name(store_path.name + ".stale")
+
+
 def consolidate(store_path: Path) -> None:
     """Rewrite the root's consolidated metadata (flows only, when a stage ends: see the module docstring)."""
+    _stale_marker(store_path).unlink(missing_ok=True)  # before: a record written meanwhile marks it again
     with warnings.catch_warnings():
         # zarr notes that consolidated metadata is not (yet) in the v3 spec; zarr and xarray read it.
         warnings.filterwarnings("ignore", message="Consolidated metadata", category=UserWarning)
@@ -150,6 +157,9 @@ def consolidate(store_path: Path) -> None:
 
 def init_store(store_path: Path) -> None:
     """Create the store and its stage groups if missing (called once by a flow before any task runs)."""
+    path = Path(store_path)
+    if all((path / name / "zarr.json").is_file() for name in ("", *STAGE_GROUPS)):
+        return  # nothing to create (and the root's consolidated tree need not be parsed)
     root = zarr.open_group(store_path, mode="a", use_consolidated=False)
     for name in STAGE_GROUPS:
         root.require_group(name)
@@ -168,10 +178,13 @@ def write_record(
     group_dir = Path(store_path) / group
     final_dir = group_dir / name
     tmp_name = f"{TMP_PREFIX}{name}-{uuid.uuid4().hex[:8]}"
-    record = zarr.open_group(store_path, mode="r+", use_consolidated=False).require_group(group).create_group(tmp_name)
+    # The group is opened at its own folder: the root's zarr.json holds the whole consolidated tree, and
+    # parsing it for every record would cost more than writing the record.
+    record = zarr.open_group(group_dir, mode="a").create_group(tmp_name)
     for key, value in arrays.items():
         create_array(record, group, key, value)
     record.attrs.update(json.loads(json.dumps(attrs)))  # plain JSON types only, fail here if not
+    _stale_marker(store_path).touch()
     replace_dir(group_dir / tmp_name, final_dir)
 
 
@@ -208,7 +221,9 @@ def list_records(store_path: Path, group: str) -> dict[str, dict[str, Any]]:
 
 
 def remove_record(store_path: Path, group: str, name: str) -> None:
-    shutil.rmtree(Path(store_path) / group / name, ignore_errors=True)
+    if (Path(store_path) / group / name).exists():
+        _stale_marker(store_path).touch()
+        shutil.rmtree(Path(store_path) / group / name, ignore_errors=True)
 
 
 def clean_temporaries(store_path: Path) -> int:
@@ -246,17 +261,26 @@ def list_failures(store_path: Path, stage: str | None = None) -> list[FailureRec
     return sorted(failures, key=lambda f: (f.stage, f.shape_id))
 
 
-def read_root_attrs(store_path: Path) -> dict[str, Any]:
+def _root_document(store_path: Path) -> dict[str, Any]:
+    # The root's zarr.json read as the JSON it is: zarr would parse the whole consolidated tree first (2 s
+    # for a demo-sized store, measured), and the manifests are one key of the root's attributes.
     _require_store(store_path)
-    return dict(zarr.open_group(store_path, mode="r").attrs)
+    return json.loads((Path(store_path) / "zarr.json").read_text())
+
+
+def read_root_attrs(store_path: Path) -> dict[str, Any]:
+    return dict(_root_document(store_path).get("attributes", {}))
 
 
 def write_manifest(store_path: Path, stage: str, manifest: dict[str, Any]) -> None:
-    """Store the stage's summary in the root attrs and consolidate the metadata (flows only, once per stage
+    """Store the stage's summary in the root attrs (the document replaced atomically, its consolidated
+    metadata kept), then consolidate when records changed since the last time (flows only, once per stage
     run)."""
-    root = zarr.open_group(store_path, mode="r+", use_consolidated=False)
-    root.attrs[stage] = json.loads(json.dumps(manifest))
-    consolidate(store_path)
+    document = _root_document(store_path)
+    document.setdefault("attributes", {})[stage] = json.loads(json.dumps(manifest))
+    atomic_write(Path(store_path) / "zarr.json", json.dumps(document, indent=2))
+    if _stale_marker(store_path).exists() or not document.get("consolidated_metadata"):
+        consolidate(store_path)
 
 
 def read_manifest(store_path: Path, stage: str) -> dict[str, Any]:

@@ -12,6 +12,7 @@ failures and the embedded files: an unchanged catalog rewrites nothing.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Sequence
 from dataclasses import asdict
@@ -23,6 +24,7 @@ import numpy as np
 from pipeline import store
 from pipeline.assets import canonical_colors, read_library_index
 from pipeline.catalog import Catalog
+from pipeline.errors import StoreError
 from pipeline.files import content_key, read_json
 from pipeline.records import (
     AssetsManifest,
@@ -152,24 +154,28 @@ def _library_section(catalog: Catalog, data: ReportData, assets: Manifest | None
         files = {fmt: _href(catalog, layout.assets / r[f"file_{fmt}"]) for fmt in ("ply", "glb") if r[f"file_{fmt}"]}
         table.append({**{k: r.get(k) for k in ASSET_COLUMNS}, "files": files})
     data.asset_table = table if has_index else None
-    store_path, shapes = catalog.store_path, {}
-    views = []
+    store_path, shapes, views = catalog.store_path, {}, []
+
+    def add(view: dict[str, Any], *shape_ids: str) -> None:
+        try:
+            for sid in shape_ids:
+                shapes.setdefault(sid, _mesh(store_path, sid))
+        except StoreError:
+            return  # a record gone since its stage ran: the view is left out, the page still renders
+        views.append(view)
+
     for r in rows:
-        for sid in (r["template"], r["target"]):
-            shapes.setdefault(sid, _mesh(store_path, sid))
-        arrays, _ = store.read_record(store_path, "assets", r["asset_id"], ["vertices", "labels"])
-        views.append({"kind": "asset", "name": r["asset_id"], "template": r["template"], "target": r["target"],
-                      "vertices": arrays["vertices"], "labels": arrays["labels"]})  # fmt: skip
+        with contextlib.suppress(StoreError):
+            arrays, _ = store.read_record(store_path, "assets", r["asset_id"], ["vertices", "labels"])
+            add({"kind": "asset", "name": r["asset_id"], "template": r["template"], "target": r["target"],
+                 "vertices": arrays["vertices"], "labels": arrays["labels"]}, r["template"], r["target"])  # fmt: skip
     if isinstance(correspond, CorrespondManifest):
         for sid in correspond.ready:
             template = next((t for t in correspond.templates if t != sid), None)
-            if template is None:
-                continue
-            maps, _ = store.read_record(store_path, "correspondence", sid, [f"{template}__vertex_labels"])
-            for s in (sid, template):
-                shapes.setdefault(s, _mesh(store_path, s))
-            views.append({"kind": "shape", "name": sid, "template": template,
-                          "labels": maps[f"{template}__vertex_labels"]})  # fmt: skip
+            with contextlib.suppress(StoreError):
+                maps, _ = store.read_record(store_path, "correspondence", sid, [f"{template}__vertex_labels"])
+                add({"kind": "shape", "name": sid, "template": template,
+                     "labels": maps[f"{template}__vertex_labels"]}, sid, template)  # fmt: skip
     if views:
         data.library = {"shapes": shapes, "views": views, "label_names": list(catalog.label_names)}
 
