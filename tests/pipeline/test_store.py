@@ -89,3 +89,25 @@ def test_lock_refuses_a_second_live_run_and_takes_over_a_dead_one(store_path):
             pass
         assert lock.path.exists()
     assert not lock.path.exists()
+
+
+def test_consolidated_metadata_follows_the_records_at_each_manifest(store_path):
+    import zarr
+
+    store.write_record(store_path, "shapes", "a", {"vertices": np.zeros((4, 3), np.float32)}, {"key": "k"})
+    store.write_manifest(store_path, "preprocess", {"ready": ["a"]})
+    view = zarr.open_consolidated(store_path)
+    assert list(view["shapes"].group_keys()) == ["a"]
+    assert view["shapes/a/vertices"].metadata.dimension_names == ("vertex", "xyz")
+    assert view["shapes/a/vertices"].attrs["frame"] == "normalised"
+    store.write_record(store_path, "shapes", "b", {"vertices": np.zeros((2, 3), np.float32)}, {"key": "k"})
+    assert list(zarr.open_consolidated(store_path)["shapes"].group_keys()) == ["a"]  # until the stage ends
+    store.write_manifest(store_path, "preprocess", {"ready": ["a", "b"]})
+    assert sorted(zarr.open_consolidated(store_path)["shapes"].group_keys()) == ["a", "b"]
+    stale = store_path.with_name(store_path.name + ".stale")
+    assert not stale.exists()
+    store.write_manifest(store_path, "train", {"checkpoint": "c"})  # nothing changed: the view is kept as is
+    assert store.read_manifest(store_path, "preprocess") == {"ready": ["a", "b"]}
+    assert sorted(zarr.open_consolidated(store_path)["shapes"].group_keys()) == ["a", "b"]
+    store.remove_record(store_path, "shapes", "b")
+    assert stale.exists()
