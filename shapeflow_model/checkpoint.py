@@ -52,6 +52,7 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     data = {"format": FORMAT, "torch_version": str(torch.__version__), **payload}
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o644)  # mkstemp creates 0600: a checkpoint is an output others read
         with os.fdopen(fd, "wb") as fh:
             torch.save(data, fh)
             fh.flush()

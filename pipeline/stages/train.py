@@ -19,7 +19,7 @@ import numpy as np
 
 from pipeline import store
 from pipeline.errors import CheckpointError, ConfigError
-from pipeline.files import content_key, file_sha256, make_readable
+from pipeline.files import content_key, file_sha256
 from pipeline.layout import CatalogLayout
 from pipeline.records import ModelManifest, ShapeInfo, latent_key, save_latent_table
 from pipeline.stages.base import now
@@ -129,7 +129,6 @@ def train_space(
         result = train_deformation_space(points, train_cfg, flow_cfg, run_dir, resume=resume, progress=progress)
     except CheckpointError as exc:
         raise CheckpointError(f"{exc}\n(cannot resume training: pass --retrain to start this run afresh)") from exc
-    make_readable(run_dir)  # checkpoints are written through mkstemp (0600): they are outputs like the others
     return result
 
 

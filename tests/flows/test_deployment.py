@@ -246,10 +246,12 @@ def test_a_busy_catalog_slot_is_waited_for_or_refused(prefect_server):
         with pytest.raises(StoreError, match="another run holds its Prefect concurrency slot"):
             with catalog_slot("slot-test", wait=False):
                 pass
-        waiter = threading.Thread(target=second)
+        waiter = threading.Thread(target=second, daemon=True)
         waiter.start()
         time.sleep(3)
         assert not got  # queued behind the holder
         released = time.monotonic()
-    waiter.join(timeout=60)
+    # Prefect polls a busy slot with a growing backoff: on a loaded machine the waiter may take a minute or
+    # more to notice the release (seen: over 60 s with five processes sharing 2 cores).
+    waiter.join(timeout=300)
     assert got and got[0] >= released
