@@ -70,6 +70,10 @@ class FlowConfig:
     activation: str = "elu"
     # Concatenate the raw input (x, z) again into every hidden layer, as IM-NET does.
     skip_input: bool = True
+    # The network sees s * x: on the unit cube |x| <= 0.5, so at a standard initialisation the field is
+    # nearly constant in space (a translation) until the x weights grow; a larger scale lets it bend space
+    # from the first steps (the pose experiment's frame of extent 8 does the same for figures).
+    input_scale: float = 1.0
     # Volume-conserving flow h = curl g (4-5x the cost of the plain flow).
     divergence_free: bool = False
     # Mirror symmetry of the field about a coordinate plane through the origin ("yz", "xz", "xy") or None.
@@ -137,6 +141,8 @@ class FlowConfig:
             )
         if self.steps < 1:
             raise ConfigError(f"FlowConfig.steps must be >= 1, got {self.steps}")
+        if not self.input_scale > 0:
+            raise ConfigError(f"FlowConfig.input_scale must be > 0, got {self.input_scale}")
         if not (self.rtol > 0 and self.atol > 0):
             raise ConfigError(f"FlowConfig.rtol and atol must be > 0, got {self.rtol}, {self.atol}")
 

@@ -210,7 +210,7 @@ class MLPLayout:
 
     def pack(self) -> Tensor:
         n = self.net
-        parts = [n.w_x.detach().reshape(-1)]
+        parts = [(n.w_x.detach() * n.input_scale).reshape(-1)]  # the engine sees x; the network s x
         nb = 0
         for k in range(1, len(n.widths)):
             w = n.w_h[k - 1].detach()
@@ -241,7 +241,7 @@ class MLPLayout:
             pos += count
             return out
 
-        g_wx = take(3 * n.fused_width).reshape(3, n.fused_width)
+        g_wx = take(3 * n.fused_width).reshape(3, n.fused_width) * n.input_scale
         g_wh, g_bh = [], []
         for k in range(1, len(n.widths)):
             g_wh.append(take(n.widths[k - 1] * n.widths[k]).reshape(n.widths[k - 1], n.widths[k]))

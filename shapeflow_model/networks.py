@@ -95,8 +95,10 @@ class FlowMLP(nn.Module):
         act: str,
         skip_input: bool = True,
         generator: torch.Generator | None = None,
+        input_scale: float = 1.0,
     ):
         super().__init__()
+        self.input_scale = float(input_scale)
         self.latent_size = int(latent_size)
         self.widths = tuple(int(w) for w in widths)
         self.act_name = str(act).lower()
@@ -162,6 +164,8 @@ class FlowMLP(nn.Module):
     def _hidden(self, x: Tensor, lat: Tensor, jac: bool):
         """Last hidden activation (B, N, w_L) and, if `jac`, its x-tangents (B, N, 3, w_L)."""
         grad = activation_grad(self.act_name) if jac else None
+        if self.input_scale != 1.0:
+            x = x * self.input_scale
         h = tang = None
         nb = 0
         for k, w in enumerate(self.widths):
@@ -180,11 +184,11 @@ class FlowMLP(nn.Module):
                 nb += 1
             if jac:
                 if k == 0:
-                    tpre = wx  # (3, w): d pre / d x, the same at every point
+                    tpre = wx * self.input_scale  # (3, w): d pre / d x, the same at every point
                 else:
                     tpre = torch.matmul(tang, self.w_h[k - 1])
                     if self.input_fed[k]:
-                        tpre = tpre + wx
+                        tpre = tpre + wx * self.input_scale
             h = self.act(pre)
             if jac:
                 tang = grad(pre).unsqueeze(-2) * tpre
@@ -218,7 +222,7 @@ class VelocityField(nn.Module):
 
     def __init__(self, cfg: FlowConfig, generator: torch.Generator | None = None):
         super().__init__()
-        self.net = FlowMLP(cfg.latent_size, cfg.widths, cfg.activation, cfg.skip_input, generator)
+        self.net = FlowMLP(cfg.latent_size, cfg.widths, cfg.activation, cfg.skip_input, generator, cfg.input_scale)
         self.divergence_free = bool(cfg.divergence_free)
         if self.divergence_free:
             activation_grad(cfg.activation)  # refuses ReLU / LeakyReLU with a clear message

@@ -51,6 +51,7 @@ def _compare(cfg: FlowConfig, b: int = 5, n: int = 37, seed: int = 0) -> None:
         {"pair_mode": "direct"},  # one solve with the sign network's scale
         {"symmetry_plane": "yz"},  # mirror-symmetric: the MLP at x and at its reflection
         {"symmetry_plane": "xy", "skip_input": True, "pair_mode": "direct"},
+        {"input_scale": 6.0, "skip_input": True},  # the network sees 6 x: folded into the x weights
     ],
 )
 def test_fused_leg_matches_torchdiffeq_rk4_values_and_gradients(overrides):

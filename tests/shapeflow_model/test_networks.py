@@ -34,10 +34,11 @@ def _autograd_jacobian(f, x):
     return torch.stack(rows, dim=-2)
 
 
+@pytest.mark.parametrize("scale", [1.0, 6.0])
 @pytest.mark.parametrize("skip", [True, False])
 @pytest.mark.parametrize("act", ["elu", "silu", "softplus"])
-def test_forward_mode_jacobian_matches_autograd(act, skip):
-    m = _model(activation=act, skip_input=skip)
+def test_forward_mode_jacobian_matches_autograd(act, skip, scale):
+    m = _model(activation=act, skip_input=skip, input_scale=scale)
     x, z = _points()
     a, _ = m.field.net.context(z, None)
     ref = _autograd_jacobian(lambda p: m.field.net(p, a), x)
