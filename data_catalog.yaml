@@ -34,3 +34,5 @@ catalogs:
   # my_chairs:
   #   source: {kind: directory, path: 01_raw/my_chairs, glob: "**/*", labels: auto}
   #   label_names: [seat, back, leg, arm]
+  #   preprocess: {label_overlap: first}          # a vertex under two parts keeps the first (or: last, error)
+  #   limits: {max_seconds: 600, max_memory_gb: 8}  # what one item may take; past it, it fails alone

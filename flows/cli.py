@@ -2,18 +2,23 @@
 interpolation and the status.
 
 Every subcommand checks its catalog (every section) and options first (argparse refuses an unknown stage,
-preset or variant and a worker count below 1 with the valid values listed), then gets a Prefect API (the
-user's, or a loopback server for the duration of the command) and, for Dask stages, a Dask cluster that
-starts when a stage first has work (a LocalCluster, or --dask-address).
+preset or variant and a worker count below 1 with the valid values listed); a command that writes the store
+then takes its writer lock (refused while another writer holds it, or queued with --wait), gets a Prefect
+API (the user's, or a loopback server of its own for the duration of the command, its database under the
+data root) and, for Dask stages, a Dask cluster that starts when a stage first has work (a LocalCluster,
+or --dask-address). Readers (status, verify) take no lock. Every error is one line naming the file and the
+reason.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from flows.runtime import apply_quiet_env
@@ -83,6 +88,35 @@ def _add_common(parser: argparse.ArgumentParser, dask: bool = True) -> None:
         )
         parser.add_argument("--workers", type=at_least(1), default=2, help="LocalCluster worker processes (>= 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--wait", action="store_true", help="queue behind a command writing the same store")
+
+
+def _prefect_home(catalog) -> Path:
+    """The catalog's PREFECT_HOME for the server this command may start, set before Prefect is imported (which
+    creates its home): nothing of this command touches the user's ~/.prefect. A server of the user's keeps it."""
+    home = catalog.layout.prefect_home
+    if not os.environ.get("PREFECT_API_URL"):
+        with contextlib.suppress(OSError):  # a read-only data root: the store lock says so, in one line
+            home.mkdir(parents=True, exist_ok=True)
+        os.environ["PREFECT_HOME"] = str(home)
+    return home
+
+
+@contextlib.contextmanager
+def _writer(args: argparse.Namespace, catalog) -> Iterator[None]:
+    """The store's writer lock for this command (refused, or with --wait queued, while another holds it)."""
+    from pipeline import store
+    from pipeline.files import remove_temporaries
+    from pipeline.lock import StoreLock
+
+    def waiting(message: str) -> None:
+        print(f"shapeflow {args.command}: {message}", file=sys.stderr, flush=True)
+
+    owner = f"shapeflow {args.command} {catalog.name}"
+    with StoreLock(catalog.store_path, owner=owner, wait=getattr(args, "wait", False), on_wait=waiting):
+        store.clean_temporaries(catalog.store_path)  # what a killed command left: no writer runs now
+        remove_temporaries(catalog.layout.assets, catalog.layout.reports)
+        yield
 
 
 def _write_summary(args: argparse.Namespace, summary: dict | list) -> None:
@@ -98,9 +132,12 @@ def cmd_stage(args: argparse.Namespace) -> int:
 
     stage = BY_NAME[args.command]
     options = {option.param: getattr(args, option.param) for option in stage.options}
-    check(stage, load_catalog(args.catalog_file, args.catalog), options)  # before any server starts
+    catalog = load_catalog(args.catalog_file, args.catalog)
+    home = _prefect_home(catalog)
+    check(stage, catalog, options)  # before any server starts
     run_flow = stage.load_flow()
-    with prefect_api(), dask_cluster(getattr(args, "dask_address", None), getattr(args, "workers", 1)) as cluster:
+    dask = (getattr(args, "dask_address", None), getattr(args, "workers", 1))
+    with _writer(args, catalog), prefect_api(home), dask_cluster(*dask) as cluster:
         if stage.dask:
             run_flow = run_flow.with_options(task_runner=dask_task_runner(cluster))
         summary = run_flow(
@@ -117,9 +154,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     from flows.runtime import prefect_api
 
     catalog = load_catalog(args.catalog_file, args.catalog)
+    home = _prefect_home(catalog)
     for name in parse_stages(args.stages):
         check(BY_NAME[name], catalog, {"preset": args.preset, "steps": args.steps})
-    with prefect_api():
+    with _writer(args, catalog), prefect_api(home):
         options = ("stages", "preset", "steps", "retrain", "dask_address", "workers", "fail_on_error", "retry_failed")
         run = pipeline_flow(
             catalog_name=args.catalog,
@@ -160,6 +198,21 @@ def cmd_interpolate(args: argparse.Namespace) -> int:
     print(describe(summary))
     _write_summary(args, summary)
     return 0
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    from flows.registry import load_catalog
+    from pipeline.verify import describe, repair_catalog, verify_catalog
+
+    catalog = load_catalog(args.catalog_file, args.catalog)
+    found = verify_catalog(catalog)  # a reader: no lock
+    if args.repair and not found.ok:
+        with _writer(args, catalog):
+            found = verify_catalog(catalog)  # again under the lock: a writer may have finished meanwhile
+            repair_catalog(catalog, found)
+    print(describe(found))
+    _write_summary(args, found.to_dict())
+    return 0 if found.ok or (args.repair and found.model is None) else 1
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -213,6 +266,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_interpolate)
 
+    p = sub.add_parser("verify", help="check every record of a catalog's store and its model against their checksums")
+    p.add_argument("catalog", help="catalog name in the catalog file")
+    p.add_argument("--catalog-file", default="data_catalog.yaml", help="path of data_catalog.yaml")
+    p.add_argument("--repair", action="store_true", help="remove damaged records: the next run recomputes them")
+    p.add_argument("--wait", action="store_true", help="with --repair: queue behind a command writing the store")
+    p.set_defaults(func=cmd_verify)
+
     p = sub.add_parser("status", help="per catalog: each stage's state, counts, failures and last run")
     p.add_argument("catalog", nargs="?", default=None, help="one catalog (default: every catalog)")
     p.add_argument("--catalog-file", default="data_catalog.yaml", help="path of data_catalog.yaml")
@@ -237,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _terminate)
     try:
         return args.func(args)
-    except ShapeFlowError as exc:
+    except (ShapeFlowError, OSError) as exc:  # an OSError names its file: "[Errno 13] Permission denied: '...'"
         print(f"shapeflow {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

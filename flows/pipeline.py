@@ -24,8 +24,9 @@ from flows.registry import BY_NAME, check, load_catalog, parse_stages
 from flows.runtime import QUIET_ENV, catalog_slot
 from pipeline.errors import ConfigError, ShapeFlowError
 from pipeline.files import write_json
+from pipeline.lock import StoreLock
 from pipeline.stages.base import now
-from pipeline.store import StoreLock, init_store
+from pipeline.store import init_store
 
 
 @flow(name="shapeflow-pipeline")
@@ -63,6 +64,7 @@ def pipeline_flow(
         began = time.time()
         init_store(catalog.store_path)
         for stage in chosen:
+            lock.note(stage=stage.name)  # `shapeflow status` shows where the run is
             t0 = time.perf_counter()
             run_flow = stage.load_flow()
             if stage.dask:

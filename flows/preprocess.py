@@ -17,8 +17,13 @@ from flows import observe
 from flows.registry import load_catalog
 from flows.runner import run_stage
 from pipeline import store
+from pipeline.catalog import Catalog
 from pipeline.errors import ShapeFlowError
 from pipeline.stages import preprocess
+
+
+def check(catalog: Catalog, **_: Any) -> None:
+    catalog.list_shapes()  # a missing or empty folder is refused before any server starts
 
 
 @flow(name="preprocess", log_prints=False)
@@ -56,6 +61,8 @@ def describe(summary: dict[str, Any]) -> str:
     ]
     if summary["shape_seconds"]:
         lines.append(f"  {sum(summary['shape_seconds']) / len(summary['shape_seconds']):.2f} s of work per shape")
+    lines += [f"  warning: {summary['warning']}"] if summary.get("warning") else []
+    lines += [f"  DAMAGED, recomputed: {damage}" for damage in summary.get("damaged", [])]
     lines += [f"  FAILED {f['source']}: {f['reason']}" for f in summary["failed"]]
     lines += [f"  gone (no longer in the catalog, data kept): {shape_id}" for shape_id in summary["gone"]]
     return "\n".join([*lines, f"  store: {summary['store']}"])

@@ -21,6 +21,7 @@ from pipeline.catalog import Catalog
 from pipeline.errors import CatalogError
 from pipeline.stages.assets import AssetsConfig
 from pipeline.stages.correspond import CorrespondConfig
+from pipeline.stages.limits import ItemLimits
 from pipeline.stages.preprocess import PreprocessConfig
 from pipeline.stages.reconstruct import ReconstructSettings
 from pipeline.stages.train import TrainSettings
@@ -103,15 +104,18 @@ STAGES: tuple[Stage, ...] = (
 BY_NAME = {stage.name: stage for stage in STAGES}
 PIPELINE = tuple(stage.name for stage in STAGES if stage.pipeline)
 SECTIONS = {stage.name: stage.config for stage in STAGES if stage.config is not None}
+# What a catalog entry may hold besides its source: the stage sections, and `limits:` (the time and memory
+# bounds one item of any stage runs under).
+CATALOG_SECTIONS = {**SECTIONS, "limits": ItemLimits}
 
 
 def load_catalog(catalog_file: str | Path, name: str) -> Catalog:
     """The catalog `name`, every section validated (parsed once per process and file content)."""
-    return catalog_io.load_catalog(catalog_file, name, SECTIONS)
+    return catalog_io.load_catalog(catalog_file, name, CATALOG_SECTIONS)
 
 
 def load_catalog_file(catalog_file: str | Path) -> dict[str, Catalog]:
-    return catalog_io.load_catalog_file(catalog_file, SECTIONS)
+    return catalog_io.load_catalog_file(catalog_file, CATALOG_SECTIONS)
 
 
 def parse_stages(stages: list[str] | str | None) -> list[str]:

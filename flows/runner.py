@@ -2,12 +2,13 @@
 failures, report progress (a bar on the terminal, lines in the run log). Every item stage runs through
 `run_stage`.
 
-The per-item work is `pipeline.stages.base.process_items` (plain Python, each item guarded), run here in
-one Prefect task per chunk on the flow's task runner (Dask). A chunk whose task dies (a crashed worker, a
-native abort) fails its items, recorded; the run goes on; a chunk task that raises an I/O error that may
-pass is retried by Prefect (`transient`), a bad input never is. Dask is started only when a stage submits
-its first chunk (flows/cluster.py). This is the place for what every stage's run shares: a lock for every
-writer, checksums verified on read, per-item time and memory bounds.
+The per-item work is `pipeline.stages.base.process_items` (plain Python, each item guarded and bounded by
+the catalog's `limits:`), run here in one Prefect task per chunk on the flow's task runner (Dask). A chunk
+whose task dies (a crashed worker) fails its items, recorded; the run goes on; a chunk task that raises an
+I/O error that may pass is retried by Prefect (`transient`), a bad input never is. Dask is started only when
+a stage submits its first chunk (flows/cluster.py). A record is current only when its key matches and its
+files pass their checksums (`plan_work`); damaged ones are recomputed and named in the summary. The
+store's writer lock is the command's (flows.cli) or the pipeline flow's.
 """
 
 from __future__ import annotations
@@ -31,10 +32,11 @@ from pipeline.stages.base import (
     crashed,
     finish_run,
     is_transient,
+    plan_work,
     process_items,
     record_outcome,
-    todo_items,
 )
+from pipeline.stages.limits import DEFAULT_LIMITS, ItemLimits
 
 LOG_EVERY_S = 10.0  # progress lines in the run log, at most this often
 
@@ -53,9 +55,9 @@ IO_RETRIES = {"retries": 2, "retry_delay_seconds": 2, "retry_condition_fn": tran
 
 
 @task(name="stage-chunk", cache_policy=NO_CACHE, **IO_RETRIES)
-def stage_chunk(stage: ItemStage, items: list[Item], context: Any) -> list[Outcome]:
-    """A chunk of a stage's items, each guarded (on a Dask worker)."""
-    return process_items(stage, items, context)
+def stage_chunk(stage: ItemStage, items: list[Item], context: Any, limits: ItemLimits) -> list[Outcome]:
+    """A chunk of a stage's items, each guarded and bounded (on a Dask worker)."""
+    return process_items(stage, items, context, limits)
 
 
 def chunked(items: Sequence, size: int) -> list[list]:
@@ -74,11 +76,13 @@ def run_stage(
 ) -> StageRun:
     """Do every item of `items` whose record is not current; returns what came of it (see the module doc)."""
     store_path = catalog.store_path
-    todo = todo_items(stage, store_path, items, retry_failed)
+    work = plan_work(stage, store_path, items, retry_failed)
+    todo = work.todo
     if todo and stage.check is not None:
         stage.check(context)
+    limits = catalog.settings.get("limits") or DEFAULT_LIMITS
     submit = stage_chunk.with_options(name=f"{stage.name}-chunk").submit
-    futures = {submit(stage, chunk, context): chunk for chunk in chunked(todo, chunk_size or stage.chunk_size)}
+    futures = {submit(stage, chunk, context, limits): chunk for chunk in chunked(todo, chunk_size or stage.chunk_size)}
     by_id = {item.id: item for item in todo}
     outcomes: list[Outcome] = []
     bar = tqdm(total=len(todo), desc=f"{stage.name} {catalog.name}", unit=stage.unit, disable=not show_progress)
@@ -95,7 +99,7 @@ def run_stage(
         bar.set_postfix(failed=sum(not o.ok for o in outcomes))
         log(outcomes)
     bar.close()
-    return finish_run(stage, store_path, items, todo, outcomes)
+    return finish_run(stage, store_path, items, todo, outcomes, work.damaged)
 
 
 def _progress_log(stage: str, catalog: str, total: int, todo: int):
@@ -121,4 +125,5 @@ def describe_counts(stage: str, summary: dict[str, Any], total: int) -> list[str
         f"{stage} {summary['catalog']}: {total} items, {summary['processed']} computed, "
         f"{summary['skipped']} up to date, {len(summary['failed'])} failed ({summary['seconds']:.1f} s)"
     ]
+    lines += [f"  DAMAGED, recomputed: {damage}" for damage in summary.get("damaged", [])]
     return lines + [f"  FAILED {f['shape_id']}: {f['reason'].splitlines()[0][:300]}" for f in summary["failed"]]

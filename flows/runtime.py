@@ -1,18 +1,22 @@
 """Where flows get their Prefect API (and, in flows/cluster.py, their Dask cluster): built in one place.
 
-Prefect: when PREFECT_API_URL is set the user's server is used. Otherwise `prefect_api()` starts a
-real server on loopback for the duration of the command (`flows.server`) and stops it (by PID)
-afterwards. Ephemeral mode is never used: combined with Dask each worker would start its own temporary
-server and task runs would go unrecorded (STACK.md).
+Prefect: when PREFECT_API_URL is set the user's server is used. Otherwise `prefect_api(home)` starts a
+real server on loopback for the duration of the command (`flows.server`), with its own PREFECT_HOME
+(the catalog's, under the data root; a temporary one without a catalog), and stops it (by PID)
+afterwards; it dies with the command even on kill -9. Ephemeral mode is never used: combined with
+Dask each worker would start its own temporary server and task runs would go unrecorded (STACK.md).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 # Quiet, offline-friendly defaults for every process we start (the flow, the server, Dask workers).
 QUIET_ENV = {
@@ -37,32 +41,49 @@ def apply_quiet_env() -> None:
 
 
 @contextlib.contextmanager
-def prefect_api() -> Iterator[str]:
-    """Yield a Prefect API URL: the user's (PREFECT_API_URL) or a loopback server living for this block."""
+def prefect_api(home: Path | None = None) -> Iterator[str]:
+    """Yield a Prefect API URL: the user's (PREFECT_API_URL) or a loopback server living for this block,
+    whose PREFECT_HOME is `home` (None: a temporary folder, removed afterwards)."""
     apply_quiet_env()
-    from prefect.settings import PREFECT_API_URL, temporary_settings
-
     existing = os.environ.get("PREFECT_API_URL")
     if existing:
+        from prefect.settings import PREFECT_API_URL, temporary_settings
+
         with temporary_settings({PREFECT_API_URL: existing}):
             yield existing
         return
-    print(
-        "PREFECT_API_URL is not set: starting a Prefect server on 127.0.0.1 for this run ...",
-        file=sys.stderr,
-        flush=True,
-    )
+    scratch = None if home is not None else Path(tempfile.mkdtemp(prefix="shapeflow-prefect-"))
+    try:
+        with _own_server(home or scratch) as api_url:
+            yield api_url
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _own_server(home: Path) -> Iterator[str]:
+    saved = {key: os.environ.get(key) for key in ("PREFECT_API_URL", "PREFECT_HOME")}
+    os.environ["PREFECT_HOME"] = str(home)  # before Prefect is first imported: it creates its home then
+    from prefect.settings import PREFECT_API_URL, PREFECT_HOME, temporary_settings
+
     from flows.server import start_prefect_server, stop_process
 
-    process, api_url = start_prefect_server()
-    # Dask workers are separate processes: they learn the URL from the environment they inherit.
+    print("PREFECT_API_URL is not set: starting a Prefect server on 127.0.0.1 for this run ...", file=sys.stderr,
+          flush=True)  # fmt: skip
+    process, api_url = start_prefect_server(home=home)
+    # Dask workers are separate processes: they learn the URL (and the home) from the environment they inherit.
     os.environ["PREFECT_API_URL"] = api_url
     try:
-        with temporary_settings({PREFECT_API_URL: api_url}):
+        with temporary_settings({PREFECT_API_URL: api_url, PREFECT_HOME: str(home)}):
             yield api_url
     finally:
         _drain_prefect_clients()
-        os.environ.pop("PREFECT_API_URL", None)
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
         stop_process(process)
 
 

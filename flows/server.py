@@ -1,4 +1,9 @@
-"""A Prefect server of our own on loopback: started in its own process group, health-checked, stopped by PID."""
+"""A Prefect server of our own on loopback: started in its own process group, health-checked, stopped by PID.
+
+It dies with the command that started it, also when that is killed with kill -9 (the kernel's parent-death
+signal, set by `pipeline.lifeline` before it becomes the server), and keeps its database in the PREFECT_HOME
+it is given (the catalog's, under the data root), never in the user's ~/.prefect.
+"""
 
 from __future__ import annotations
 
@@ -63,17 +68,22 @@ def stop_process(process: subprocess.Popen, timeout_s: float = 20.0) -> None:
 
 
 def start_prefect_server(
-    port: int | None = None, log_path: Path | None = None, timeout_s: float = 120.0
+    port: int | None = None, log_path: Path | None = None, timeout_s: float = 120.0, home: Path | None = None
 ) -> tuple[subprocess.Popen, str]:
-    """Start `prefect server start` on 127.0.0.1 in its own process group; returns (process, api_url)."""
+    """Start `prefect server start` on 127.0.0.1 in its own process group, with its database in `home`
+    (PREFECT_HOME; default: the inherited one); returns (process, api_url)."""
     apply_quiet_env()
     port = port or _free_port()
     api_url = f"http://127.0.0.1:{port}/api"
-    log_path = log_path or Path(tempfile.gettempdir()) / f"shapeflow-prefect-server-{port}.log"
-    log = open(log_path, "ab")  # noqa: SIM115 - handed to the child, closed with it
     env = {**os.environ, "PREFECT_API_URL": api_url}
+    if home is not None:
+        Path(home).mkdir(parents=True, exist_ok=True)
+        env["PREFECT_HOME"] = str(home)
+    default_log = Path(home) / "server.log" if home else Path(tempfile.gettempdir()) / f"shapeflow-prefect-{port}.log"
+    log = open(log_path or default_log, "ab")  # noqa: SIM115 - handed to the child, closed with it
     process = subprocess.Popen(
         [
+            sys.executable, "-m", "pipeline.lifeline", str(os.getpid()),  # dies with this process
             _prefect_executable(),
             "server",
             "start",

@@ -7,6 +7,7 @@ from typing import Any
 
 from flows.registry import PIPELINE, load_catalog, load_catalog_file
 from pipeline import store
+from pipeline.lock import read_holder
 from pipeline.records import read_manifest
 
 MAX_LISTED_FAILURES = 12
@@ -17,14 +18,13 @@ def catalog_status(catalog_file: str, name: str | None = None) -> list[dict[str,
     catalogs = [load_catalog(catalog_file, name)] if name is not None else load_catalog_file(catalog_file).values()
     out = []
     for catalog in catalogs:
-        lock = store.StoreLock(catalog.store_path)
         entry: dict[str, Any] = {
             "catalog": catalog.name,
             "store": str(catalog.store_path),
             "exists": (catalog.store_path / "zarr.json").is_file(),
             "stages": [],
             "failures": [],
-            "locked_by": lock._holder() if lock.path.exists() else None,
+            "locked_by": read_holder(catalog.store_path),  # reads the lock's file: never waits
         }
         out.append(entry)
         if not entry["exists"]:
@@ -50,7 +50,8 @@ def format_status(entries: list[dict[str, Any]]) -> str:
         lines.append(f"catalog {entry['catalog']}  ({entry['store']})")
         if entry["locked_by"]:
             holder = entry["locked_by"]
-            lines.append(f"  RUNNING: {holder.get('owner')} (pid {holder.get('pid')} since {holder.get('since')})")
+            at = f", stage {holder['stage']}" if holder.get("stage") else ""
+            lines.append(f"  RUNNING: {holder.get('owner')} (pid {holder.get('pid')} since {holder.get('since')}{at})")
         if not entry["exists"]:
             lines.append(f"  not preprocessed yet: run `shapeflow run {entry['catalog']}`")
             continue

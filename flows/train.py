@@ -84,8 +84,8 @@ def train_flow(
     key = train.config_key(train_cfg, flow_cfg)
     previous = ModelManifest.read(catalog.store_path)
     ready, pkeys = list(shapes.ready), shapes.keys
-    reusable = train.model_reusable(previous, key)
-    plan = train.plan_training(ready, pkeys, previous, reusable, retrain, settings.retrain_share)
+    state = train.model_state(previous, key, train_cfg.steps)
+    plan = train.plan_training(ready, pkeys, previous, state, retrain, settings.retrain_share)
     summary: dict[str, Any] = {"catalog": catalog.name, "shapes": len(ready), "changed": plan.changed,
                                "removed": plan.removed, "trained": False, "embedded": []}  # fmt: skip
     if plan.action == "none":
@@ -94,11 +94,11 @@ def train_flow(
         return observe.publish("train", summary, describe)
     if plan.action == "train":
         data_key = content_key(key, sorted((sid, pkeys[sid]) for sid in ready))
-        result = train_task(catalog, train_cfg, flow_cfg, ready, data_key, not retrain, show_progress)
+        result = train_task(catalog, train_cfg, flow_cfg, ready, data_key, plan.resume, show_progress)
         checkpoint = str(result.best_checkpoint)
         latents = dict(result.latents)
         origins = {sid: "train" if sid in result.train_ids else "validation" for sid in latents}
-        history = train.trained_history(result)
+        history = train.trained_history(result, train_cfg.steps)
         summary.update(trained=True, best=result.best, train_seconds=result.seconds, steps=result.steps_done,
                        reason=plan.reason)  # fmt: skip
     else:

@@ -19,6 +19,7 @@ File format (see data_catalog.yaml at the project root for the documented defaul
       NAME:
         source: {kind: procedural, family: chair, count: 40, seed: 0}
         # or   {kind: directory, path: 01_raw/my_chairs, glob: "**/*.obj", labels: auto}
+        #      (allow_empty: true to accept a folder with no mesh, with a warning)
         label_names: [seat, back, leg, arm]   # optional for procedural (the family's names)
         preprocess: {simplify_ratio: 0.1}     # optional, one section per stage that has options
         train: {...}
@@ -29,6 +30,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import re
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,10 +52,12 @@ NO_SECTIONS: Mapping[str, type] = MappingProxyType({})
 _TOP_KEYS = {"data_root", "layout", "catalogs"}
 _ENTRY_KEYS = {"source", "label_names", "description"}
 _SOURCE_KEYS = {
-    "directory": {"kind", "path", "glob", "labels"},
+    "directory": {"kind", "path", "glob", "labels", "allow_empty"},
     "procedural": {"kind", "family", "count", "seed"},
 }
 _SAFE_ID = re.compile(r"[^A-Za-z0-9_.-]+")
+# A shape id keeps the letters and digits of any script (`椅子1`), "_", "." and "-" of its file's path.
+_ID_UNSAFE = re.compile(r"[^\w.-]+")
 
 
 @dataclass(frozen=True)
@@ -67,6 +71,7 @@ class ShapeEntry:
     mesh_path: Path | None = None
     label_path: Path | None = None
     procedural: tuple[str, int, int] | None = None
+    refused: str = ""  # why the file is not read (a link out of the data root): the shape's failure
 
     @property
     def source(self) -> str:
@@ -83,7 +88,9 @@ class ShapeEntry:
         changes the hash.
         """
         digest = hashlib.sha256()
-        if self.mesh_path is not None:
+        if self.refused:
+            digest.update(f"<refused: {self.refused}>".encode())  # never read: it may lie anywhere
+        elif self.mesh_path is not None:
             for path in (self.mesh_path, self.label_path):
                 if path is None:
                     digest.update(b"<no file>")
@@ -124,7 +131,9 @@ class Catalog:
         return self.settings[section]
 
     def list_shapes(self) -> list[ShapeEntry]:
-        """Every shape of the catalog, sorted by id. Raises CatalogError for a missing folder or id clash."""
+        """Every shape of the catalog, sorted by id. Raises CatalogError for a missing folder, or an empty one
+        (unless `allow_empty`). Files whose names map to one id all get distinct ids (`_distinct_ids`); a
+        file (or label file) that is a link to outside the data root is listed, refused (its failure)."""
         if self.source["kind"] == "procedural":
             family, count, seed = self.source["family"], self.source["count"], self.source["seed"]
             return [
@@ -134,20 +143,45 @@ class Catalog:
         folder: Path = self.source["path"]
         if not folder.is_dir():
             raise CatalogError(f"catalog {self.name!r}: source folder {folder} does not exist")
-        entries: dict[str, ShapeEntry] = {}
-        for mesh_path in sorted(folder.glob(self.source["glob"])):
-            if not mesh_path.is_file() or mesh_path.suffix.lower() not in MESH_SUFFIXES:
-                continue
-            relative = mesh_path.relative_to(folder).with_suffix("")
-            shape_id = _SAFE_ID.sub("_", "__".join(relative.parts))
-            if shape_id in entries:
-                raise CatalogError(
-                    f"catalog {self.name!r}: {mesh_path} and {entries[shape_id].mesh_path} "
-                    f"map to the same shape id {shape_id!r}; rename one of them"
-                )
+        meshes = [
+            path for path in sorted(folder.glob(self.source["glob"]))
+            if path.suffix.lower() in MESH_SUFFIXES and not path.is_dir() and (path.is_file() or path.is_symlink())
+        ]  # fmt: skip
+        if not meshes and not self.source.get("allow_empty"):
+            raise CatalogError(
+                f"catalog {self.name!r}: no mesh file ({', '.join(MESH_SUFFIXES)}) in {folder} matches glob "
+                f"{self.source['glob']!r}; set `allow_empty: true` in its source if that is expected"
+            )
+        relatives = [path.relative_to(folder) for path in meshes]
+        entries = []
+        for shape_id, mesh_path in zip(_distinct_ids(relatives), meshes, strict=True):
             label_path = find_label_file(mesh_path) if self.source["labels"] == "auto" else None
-            entries[shape_id] = ShapeEntry(shape_id=shape_id, mesh_path=mesh_path, label_path=label_path)
-        return [entries[key] for key in sorted(entries)]
+            root = self.layout.root
+            refused = _outside_root(mesh_path, root, "the file") or _outside_root(label_path, root, "its label file")
+            entries.append(ShapeEntry(shape_id, mesh_path, label_path, refused=refused))
+        return sorted(entries, key=lambda entry: entry.shape_id)
+
+
+def _distinct_ids(relatives: list[Path]) -> list[str]:
+    """A shape id per file (its path inside the folder, "__" between folders). Files whose names map to
+    one id (`a.obj` and `a.ply`, `a b.obj` and `a_b.obj`) all get their file type appended (`a__obj`,
+    `a__ply`), and those that still clash a short hash of their path: ids stay distinct and stable."""
+    bases = [_ID_UNSAFE.sub("_", "__".join(rel.with_suffix("").parts)) for rel in relatives]
+    ids = list(bases)
+    for tag in (lambda rel: rel.suffix.lower().lstrip("."), lambda rel: hashlib.sha256(str(rel).encode()).hexdigest()):
+        counts = Counter(ids)
+        ids = [f"{bases[k]}__{tag(relatives[k])[:8]}" if counts[i] > 1 else i for k, i in enumerate(ids)]
+    return ids
+
+
+def _outside_root(path: Path | None, root: Path | None, what: str) -> str:
+    """Why `path` may not be read (a link, or a link of a folder, to outside the data root), or ""."""
+    if path is None or root is None:
+        return ""
+    resolved = path.resolve()
+    if resolved.is_relative_to(root):
+        return "" if resolved.exists() else f"{what} {path.name} is a link to {resolved}, which does not exist"
+    return f"{what} {path.name} is a link to {resolved}, outside the data root {root}: not read"
 
 
 def _require_mapping(value: Any, where: str) -> dict:
@@ -198,12 +232,23 @@ def _parse_source(raw: Any, where: str, data_root: Path) -> dict[str, Any]:
         raise CatalogError(f"{where}.source.path: a folder path (relative to the data root) is required")
     source["path"] = _inside(data_root / source["path"], data_root, f"{where}.source.path")
     source.setdefault("glob", "**/*")
-    if not isinstance(source["glob"], str) or ".." in Path(source["glob"]).parts:
-        raise CatalogError(f"{where}.source.glob: expected a glob inside the folder, got {source['glob']!r}")
+    glob = source["glob"]
+    if not isinstance(glob, str) or not glob or ".." in Path(glob).parts or Path(glob).is_absolute():
+        raise CatalogError(f"{where}.source.glob: expected a relative glob inside the folder, got {glob!r}")
+    if not isinstance(source.setdefault("allow_empty", False), bool):
+        raise CatalogError(f"{where}.source.allow_empty: expected true or false, got {source['allow_empty']!r}")
     source.setdefault("labels", "auto")
     if source["labels"] not in LABEL_MODES:
         raise CatalogError(f"{where}.source.labels: {source['labels']!r} is not one of {list(LABEL_MODES)}")
     return source
+
+
+def _layout_path(pattern: str, catalog: str, where: str) -> str:
+    try:
+        return pattern.format(catalog=catalog)
+    except (KeyError, IndexError, ValueError) as exc:
+        raise CatalogError(f"{where}: {pattern!r} is not a valid pattern ({type(exc).__name__}: {exc}); "
+                           "the one placeholder is {catalog}") from None  # fmt: skip
 
 
 def load_catalog_file(catalog_file: str | Path, sections: Mapping[str, type] = NO_SECTIONS) -> dict[str, Catalog]:
@@ -231,6 +276,8 @@ def _parse(shown: str, absolute: str, raw: bytes, sections: tuple[tuple[str, typ
     _check_keys(document, _TOP_KEYS, str(catalog_file))
 
     data_root = (Path(absolute).parent / str(document.get("data_root", "data"))).resolve()
+    if data_root == data_root.parent:
+        raise CatalogError(f"{catalog_file}: data_root {data_root} is a file system's root; give it a folder")
     layout = dict(DEFAULT_LAYOUT)
     custom_layout = _require_mapping(document.get("layout", {}), f"{catalog_file}: layout")
     _check_keys(custom_layout, set(DEFAULT_LAYOUT), f"{catalog_file}: layout")
@@ -264,14 +311,15 @@ def _parse(shown: str, absolute: str, raw: bytes, sections: tuple[tuple[str, typ
             for section, cls in section_classes.items()
         }
         folders = {
-            key: _inside(data_root / pattern.format(catalog=name), data_root, f"{where} (layout {key})")
+            key: _inside(data_root / _layout_path(pattern, name, f"{catalog_file}: layout {key}"), data_root,
+                         f"{where} (layout {key})")
             for key, pattern in layout.items()
-        }
+        }  # fmt: skip
         catalogs[name] = Catalog(
             name=name,
             source=source,
             label_names=tuple(label_names),
-            layout=CatalogLayout(**folders),
+            layout=CatalogLayout(**folders, root=data_root),
             settings=MappingProxyType(settings),
             description=str(entry.get("description", "")),
         )

@@ -14,6 +14,7 @@ __all__ = [
     "CatalogError",
     "CheckpointError",
     "ConfigError",
+    "DamagedRecordError",
     "InvalidMeshError",
     "ShapeFlowError",
     "StoreError",
@@ -36,3 +37,15 @@ class InvalidMeshError(ShapeFlowError):
 
 class StoreError(ShapeFlowError):
     """A Zarr store that is missing, locked by another run, or holds inconsistent data."""
+
+
+class DamagedRecordError(StoreError):
+    """A store record whose files fail their check (a chunk missing, truncated or failing its checksum).
+
+    A failure caused by one is retried on the next run: the stage that owns the record recomputes it first.
+    """
+
+    def __init__(self, record: str, problem: str):
+        self.record = record
+        self.problem = problem
+        super().__init__(f"damaged record {record}: {problem}")

@@ -17,8 +17,10 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-# Temporary names start with this (the store skips and cleans them; nothing else uses the prefix).
-TMP_PREFIX = ".tmp-"
+# Temporary names start with this (the store skips and cleans them). It holds a "~", which no shape or
+# asset id can hold (catalog ids keep letters, digits, "_", "." and "-"), so that no user file ever
+# takes a temporary's name: a mesh `.tmp-a.obj` is the shape `.tmp-a` like any other.
+TMP_PREFIX = ".~tmp-"
 # The mode of every file we write: what a plain open() gives under this process's umask (0644 under the
 # usual 022), also for files that a library wrote through mkstemp (0600): outputs are for other users too.
 _UMASK = os.umask(0o022)
@@ -70,6 +72,18 @@ def read_json(path: str | os.PathLike) -> Any | None:
         return json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError):
         return None
+
+
+def remove_temporaries(*folders: Path) -> int:
+    """Delete what killed writers left under temporary names in `folders` (call it holding the store's lock,
+    so that no writer of the catalog is running). Returns how many were removed."""
+    found = [p for folder in folders if Path(folder).is_dir() for p in Path(folder).rglob(f"{TMP_PREFIX}*")]
+    for path in sorted(found, reverse=True):  # deepest first
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+    return len(found)
 
 
 def replace_dir(new: Path, final: Path) -> None:

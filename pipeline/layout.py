@@ -82,10 +82,16 @@ class CatalogLayout:
     models: Path
     assets: Path
     reports: Path
+    root: Path | None = None  # the data root every folder lies in
 
     @property
     def store_lock(self) -> Path:
         return self.store.with_name(self.store.name + ".lock")
+
+    @property
+    def prefect_home(self) -> Path:
+        """PREFECT_HOME of the Prefect server a command on this catalog starts (its own database)."""
+        return (self.root or self.store.parent) / ".prefect" / self.store.name.removesuffix(".zarr")
 
     def model_run(self, key: str) -> Path:
         """The training run folder of a model keyed `key` (checkpoints, resumable)."""

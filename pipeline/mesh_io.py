@@ -29,6 +29,9 @@ __all__ = [
 
 LABEL_SUFFIXES = (".seg", ".json")
 DEFAULT_MAX_FACES = 5_000_000
+# What a vertex listed under two parts of a per-vertex (.json) label file gets: the part listed first in
+# the file, the one listed last, or the shape fails. Real segmentations overlap at part borders.
+LABEL_OVERLAP_RULES = ("first", "last", "error")
 
 
 @dataclass
@@ -63,14 +66,16 @@ def read_face_labels(
     n_vertices: int,
     label_names: list[str] | None = None,
     polygon_of_face: np.ndarray | None = None,
-) -> np.ndarray:
-    """Per-face label ids (F,) int32 from a ``.seg`` or ``.json`` label file.
+    overlap: str = "first",
+) -> tuple[np.ndarray, int]:
+    """(per-face label ids (F,) int32, vertices listed under two parts) from a ``.seg`` or ``.json`` file.
 
     ``.seg``: one integer per line, one line per face (per triangle, or per polygon of the file
     when ``polygon_of_face`` maps triangles to polygons); -1 = unlabelled; ids must be below
     ``len(label_names)`` when names are given. ``.json``: ``{label_name: [vertex ids]}``; a face takes
     the most frequent label of its labelled vertices (ties: the lower id; none: -1); names map to
-    ids by their position in ``label_names``. Every problem raises InvalidMeshError naming the label file.
+    ids by their position in ``label_names``; a vertex listed under two parts is resolved by ``overlap``
+    (`LABEL_OVERLAP_RULES`). Every problem raises InvalidMeshError naming the label file.
     """
     label_path = Path(label_path)
     src = str(label_path)
@@ -107,7 +112,7 @@ def read_face_labels(
                 src,
                 f"label id {int(labels.max())} has no name ({len(label_names)} label names: {label_names})",
             )
-        return labels.astype(np.int32)
+        return labels.astype(np.int32), 0
     if suffix == ".json":
         if label_names is None:
             raise InvalidMeshError(
@@ -120,6 +125,7 @@ def read_face_labels(
         if not isinstance(data, dict):
             raise InvalidMeshError(src, "label file must be a JSON object {label_name: [vertex ids]}")
         vertex_labels = np.full(n_vertices, -1, dtype=np.int64)
+        overlapping = np.zeros(n_vertices, dtype=bool)
         for name, ids in data.items():
             if name not in label_names:
                 raise InvalidMeshError(src, f"unknown label {name!r}; label names: {label_names}")
@@ -134,11 +140,14 @@ def read_face_labels(
                     src, f"label {name!r}: vertex id {bad} out of range for {n_vertices} vertices"
                 )
             lid = label_names.index(name)
-            clash = arr[(vertex_labels[arr] != -1) & (vertex_labels[arr] != lid)]
-            if len(clash):
-                raise InvalidMeshError(src, f"vertex {int(clash[0])} has two labels")
-            vertex_labels[arr] = lid
-        return _majority_face_labels(vertex_labels[faces], len(label_names))
+            taken = (vertex_labels[arr] != -1) & (vertex_labels[arr] != lid)
+            if taken.any() and overlap == "error":
+                other = label_names[int(vertex_labels[arr[taken][0]])]
+                raise InvalidMeshError(src, f"vertex {int(arr[taken][0])} is listed under {other!r} and {name!r} "
+                                            "(label_overlap: error; first or last resolve overlaps)")  # fmt: skip
+            overlapping[arr[taken]] = True
+            vertex_labels[arr[~taken] if overlap == "first" else arr] = lid
+        return _majority_face_labels(vertex_labels[faces], len(label_names)), int(overlapping.sum())
     raise InvalidMeshError(src, f"unknown label file type {suffix!r}; expected one of {LABEL_SUFFIXES}")
 
 
@@ -163,6 +172,7 @@ def load_mesh_file(
     label_names: list[str] | None = None,
     max_faces: int = DEFAULT_MAX_FACES,
     max_bytes: int = DEFAULT_MAX_BYTES,
+    label_overlap: str = "first",
 ) -> RawShape:
     """Read a triangle mesh (and optionally its part labels) from a file.
 
@@ -170,11 +180,13 @@ def load_mesh_file(
     polygons are fan-triangulated. Raises InvalidMeshError(path, reason) when the file is missing,
     empty, too large, of unknown format, unreadable or corrupt, holds no triangles (a point cloud,
     a text file), has non-finite coordinates or a face index out of range, or has more than
-    ``max_faces`` triangles; label file problems raise InvalidMeshError naming the label file.
+    ``max_faces`` triangles (counted before the parse where the format allows); label file problems raise
+    InvalidMeshError naming the label file. ``metadata["label_overlaps"]``: vertices that a per-vertex
+    label file listed under two parts, resolved by ``label_overlap``.
     """
     path = Path(path)
     src = str(path)
-    geom = read_mesh(path, max_bytes=max_bytes)
+    geom = read_mesh(path, max_bytes=max_bytes, max_faces=max_faces)
     vertices, faces, polygon_of_face = geom.vertices, geom.faces, geom.polygon_of_face
     if len(faces) > max_faces:
         raise InvalidMeshError(src, f"mesh is too large ({len(faces)} faces > limit {max_faces})")
@@ -188,9 +200,10 @@ def load_mesh_file(
         raise InvalidMeshError(src, f"face index {worst} out of range for {len(vertices)} vertices")
 
     face_labels = None
-    if label_path is not None:
-        face_labels = read_face_labels(label_path, faces, len(vertices), label_names, polygon_of_face)
     metadata = {"format": path.suffix.lower().lstrip("."), "file_bytes": int(path.stat().st_size)}
     if label_path is not None:
-        metadata["label_file"] = str(label_path)
+        face_labels, overlaps = read_face_labels(
+            label_path, faces, len(vertices), label_names, polygon_of_face, label_overlap
+        )
+        metadata.update(label_file=str(label_path), label_overlaps=overlaps)
     return RawShape(source=src, vertices=vertices, faces=faces, face_labels=face_labels, metadata=metadata)

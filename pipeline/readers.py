@@ -7,6 +7,9 @@ format: a mesh gives its vertices). OBJ goes through a small parser of our own t
 vertex and face order (label files refer to it) and knows which polygon every triangle came from; the
 other mesh formats go through trimesh with processing off (vertex order kept), scenes concatenated with
 their node transforms; XYZ (text, first three columns) and NPY ((N, >=3) arrays) are point clouds.
+Before a mesh is parsed, its size is counted cheaply (`count_elements`: OBJ lines counted in blocks, the
+PLY/OFF header, the STL triangle count), so that a mesh over the face limit is refused in a second, not
+after a parse that needs tens of GB.
 """
 
 from __future__ import annotations
@@ -37,27 +40,39 @@ class Geometry:
 
 
 def _read_obj(path: Path, colors: bool) -> Geometry:
-    """Vertices, fan-triangulated faces and the polygon index of every triangle."""
-    src = str(path)
-    text = path.read_bytes().decode("utf-8", errors="replace")
+    """Vertices, fan-triangulated faces and the polygon index of every triangle (the file streamed by line)."""
+    with open(path, "rb") as handle:
+        return _parse_obj_lines(str(path), _lines(handle))
+
+
+def _lines(handle):
+    """The file's lines, "\r" (old Mac) line ends included."""
+    for line in handle:
+        if b"\r" in line:
+            yield from line.splitlines()
+        else:
+            yield line
+
+
+def _parse_obj_lines(src: str, lines) -> Geometry:
     verts: list[list[float]] = []
     tris: list[tuple[int, int, int]] = []
     poly_of_tri: list[int] = []
     n_poly = 0
-    for lineno, line in enumerate(text.splitlines(), start=1):
+    for lineno, line in enumerate(lines, start=1):
         parts = line.split()
         if not parts:
             continue
-        if parts[0] == "v":
+        if parts[0] == b"v":
             if len(parts) < 4:
                 raise InvalidMeshError(src, f"line {lineno}: vertex with fewer than 3 coordinates")
             try:
                 verts.append([float(parts[1]), float(parts[2]), float(parts[3])])
             except ValueError:
                 raise InvalidMeshError(src, f"line {lineno}: vertex coordinates are not numbers") from None
-        elif parts[0] == "f":
+        elif parts[0] == b"f":
             try:
-                idx = [int(tok.split("/", 1)[0]) for tok in parts[1:]]
+                idx = [int(tok.split(b"/", 1)[0]) for tok in parts[1:]]
             except ValueError:
                 raise InvalidMeshError(src, f"line {lineno}: face indices are not integers") from None
             resolved = []
@@ -162,14 +177,86 @@ READERS: dict[str, Callable[[Path, bool], Geometry]] = {
 }
 
 
+def _count_lines(path: Path, starts: tuple[bytes, ...]) -> list[int]:
+    """How many lines of the file start with each of `starts` (each a keyword and a space), in 16 MB blocks."""
+    counts = [0] * len(starts)
+    previous = b"\n"
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 24), b""):
+            data = previous[-2:] + block  # a keyword split across two blocks is counted once
+            for k, start in enumerate(starts):
+                counts[k] += data.count(b"\n" + start) + data.count(b"\n" + start.replace(b" ", b"\t"))
+            previous = block
+    return counts
+
+
+def _header_words(path: Path, limit: int = 1 << 16) -> list[list[bytes]]:
+    with open(path, "rb") as handle:
+        head = handle.read(limit)
+    return [line.split() for line in head.splitlines() if line.strip() and not line.lstrip().startswith(b"#")]
+
+
+def _count_ply(path: Path) -> tuple[int, int] | None:
+    counts = {}
+    for words in _header_words(path):
+        if words[0] == b"end_header":
+            return counts.get(b"vertex", 0), counts.get(b"face", 0)
+        if words[0] == b"element" and len(words) == 3 and words[2].isdigit():
+            counts[words[1]] = int(words[2])
+    return None
+
+
+def _count_off(path: Path) -> tuple[int, int] | None:
+    words = [w for line in _header_words(path, 4096)[:2] for w in line]
+    if not words or not words[0].endswith(b"OFF"):
+        return None
+    numbers = [w for w in words[1:4] if w.isdigit()]
+    return (int(numbers[0]), int(numbers[1])) if len(numbers) >= 2 else None
+
+
+def _count_stl(path: Path) -> tuple[int, int] | None:
+    size = path.stat().st_size
+    with open(path, "rb") as handle:
+        head = handle.read(84)
+    if len(head) == 84 and 84 + 50 * int.from_bytes(head[80:84], "little") == size:
+        n = int.from_bytes(head[80:84], "little")
+        return 3 * n, n
+    if head.lstrip().lower().startswith(b"solid"):
+        (n,) = _count_lines(path, (b"facet ",))
+        return 3 * n, n
+    return None
+
+
+def count_elements(path: Path) -> tuple[int, int] | None:
+    """(vertices, faces) a mesh file declares or holds, counted without parsing it (polygons count as one
+    face); None for formats it cannot count cheaply (GLB/GLTF) or a header it does not understand."""
+    suffix = path.suffix.lower()
+    if suffix == ".obj":
+        return tuple(_count_lines(path, (b"v ", b"f ")))
+    counter = {".ply": _count_ply, ".off": _count_off, ".stl": _count_stl}.get(suffix)
+    return counter(path) if counter else None
+
+
+def _check_counts(path: Path, max_faces: int) -> None:
+    counts = count_elements(path)
+    if counts is None:
+        return
+    # Even a triangle soup of max_faces faces has no more than 3 x max_faces vertices.
+    for n, what, limit in ((counts[1], "faces", max_faces), (counts[0], "vertices", 3 * max_faces)):
+        if n > limit:
+            raise InvalidMeshError(str(path), f"mesh is too large ({n} {what} counted before parsing > limit {limit})")
+
+
 def read_geometry(
     path: str | Path,
     suffixes: tuple[str, ...] = tuple(READERS),
     what: str = "geometry",
     colors: bool = False,
     max_bytes: int = DEFAULT_MAX_BYTES,
+    max_faces: int | None = None,
 ) -> Geometry:
-    """Read any registered file (of `suffixes`); InvalidMeshError names the file and the reason."""
+    """Read any registered file (of `suffixes`); InvalidMeshError names the file and the reason.
+    `max_faces`: a mesh counted over it (`count_elements`) is refused before it is parsed."""
     path = Path(path)
     src = str(path)
     suffix = path.suffix.lower()
@@ -186,6 +273,8 @@ def read_geometry(
     if size > max_bytes:
         raise InvalidMeshError(src, f"file is too large ({size} bytes > limit {max_bytes})")
     try:
+        if max_faces is not None:
+            _check_counts(path, max_faces)
         return READERS[suffix](path, colors)
     except ShapeFlowError:
         raise
@@ -193,9 +282,11 @@ def read_geometry(
         raise InvalidMeshError(src, f"cannot be read: {type(exc).__name__}: {exc}") from exc
 
 
-def read_mesh(path: str | Path, colors: bool = False, max_bytes: int = DEFAULT_MAX_BYTES) -> Geometry:
+def read_mesh(
+    path: str | Path, colors: bool = False, max_bytes: int = DEFAULT_MAX_BYTES, max_faces: int | None = None
+) -> Geometry:
     """A triangle mesh (OBJ, OFF, PLY, STL, GLB/GLTF); a file without triangles is refused, saying what it holds."""
-    geom = read_geometry(path, MESH_SUFFIXES, "mesh", colors, max_bytes)
+    geom = read_geometry(path, MESH_SUFFIXES, "mesh", colors, max_bytes, max_faces)
     if len(geom.faces) == 0:
         src, n = str(path), len(geom.vertices)
         if Path(path).suffix.lower() == ".obj":

@@ -20,7 +20,7 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from pipeline import store
-from pipeline.errors import StoreError
+from pipeline.errors import CheckpointError, StoreError
 from pipeline.files import atomic_path, content_key, file_sha256
 
 M = TypeVar("M", bound="Manifest")
@@ -151,7 +151,22 @@ class ModelManifest(Manifest):
         model = cls.read(store_path)
         if model is None or not model.checkpoint:
             raise StoreError(f"catalog {catalog_name!r}: no trained model yet; run `shapeflow train {catalog_name}`")
+        damage = model.damage()  # checked on every use, also when no record needs recomputing
+        if damage:
+            raise CheckpointError(f"catalog {catalog_name!r}: {damage}; `shapeflow train {catalog_name}` trains anew")
         return model
+
+    def damage(self) -> str | None:
+        """None when the checkpoint and the latent table are the files recorded (sha256), else what is wrong."""
+        for what, path, sha in (("checkpoint", self.checkpoint, self.checkpoint_sha),
+                                ("latent table", self.latent_table, self.latent_table_sha)):  # fmt: skip
+            if not path:
+                continue
+            if not Path(path).is_file():
+                return f"the {what} {path} is missing"
+            if sha and file_sha256(path) != sha:
+                return f"the {what} {path} is damaged (its sha256 differs from the one recorded when it was written)"
+        return None
 
     def ids(self, origin: str) -> list[str]:
         return sorted(sid for sid, info in self.shapes.items() if info.origin == origin)

@@ -23,14 +23,15 @@ Frames: a shape's arrays are in its *normalised* frame (the unit cube: original 
 center; the record's attrs `frame.to_original` is that 4x4 matrix); canonical coordinates are in the
 *canonical* (hub) frame shared by every shape, in the same units; an asset's vertices are in its target's
 normalised frame.
+
+Every array carries a checksum and every record lists its chunk files (`pipeline.integrity`): a read
+checks them (`DamagedRecordError` names the file), and `record_problem` says whether a record is whole.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import socket
 import time
 import uuid
 import warnings
@@ -41,10 +42,12 @@ from typing import Any
 import numpy as np
 import zarr
 
-from pipeline.errors import StoreError
+from pipeline import integrity
+from pipeline.errors import DamagedRecordError, StoreError
 from pipeline.files import TMP_PREFIX, atomic_write, replace_dir
 
 STAGE_GROUPS = ("shapes", "canonical", "correspondence", "assets", "failures")
+UNCHECKED = "written without checksums (by an older version)"
 
 
 @dataclass(frozen=True)
@@ -57,6 +60,7 @@ class FailureRecord:
     reason: str
     key: str  # the item's cache key when it failed: the same key is not retried unless asked
     time: str = ""
+    retry: bool = False  # its cause was a damaged or missing input record: the next run retries it
 
 
 # Axis names of every stored array (xarray reads them from `dimension_names`): by array name, and for the
@@ -132,10 +136,11 @@ def to_original_matrix(center, scale: float) -> list[list[float]]:
 
 
 def create_array(record: zarr.Group, group: str, name: str, value: np.ndarray) -> None:
-    """One array of a record: chunked whole, with its dimension names and units/frame attrs."""
+    """One array of a record: chunked whole, with its checksum, its dimension names and units/frame attrs."""
     value = np.ascontiguousarray(value)
     chunks = value.shape if value.size else "auto"
-    array = record.create_array(name, data=value, chunks=chunks, dimension_names=dimension_names(name, value.ndim))
+    array = record.create_array(name, data=value, chunks=chunks, dimension_names=dimension_names(name, value.ndim),
+                                **integrity.ARRAY_CODECS)  # fmt: skip
     if attrs := array_attrs(group, name):
         array.attrs.update(attrs)
 
@@ -158,6 +163,8 @@ def consolidate(store_path: Path) -> None:
 def init_store(store_path: Path) -> None:
     """Create the store and its stage groups if missing (called once by a flow before any task runs)."""
     path = Path(store_path)
+    if path.exists() and not path.is_dir():
+        raise StoreError(f"{store_path} is a file, not a Zarr store folder: move it away or change the layout")
     if all((path / name / "zarr.json").is_file() for name in ("", *STAGE_GROUPS)):
         return  # nothing to create (and the root's consolidated tree need not be parsed)
     root = zarr.open_group(store_path, mode="a", use_consolidated=False)
@@ -166,6 +173,8 @@ def init_store(store_path: Path) -> None:
 
 
 def _require_store(store_path: Path) -> None:
+    if Path(store_path).is_file():
+        raise StoreError(f"{store_path} is a file, not a Zarr store folder: move it away or change the layout")
     if not (Path(store_path) / "zarr.json").is_file():
         raise StoreError(f"no store at {store_path}: run the preprocess stage first")
 
@@ -183,7 +192,8 @@ def write_record(
     record = zarr.open_group(group_dir, mode="a").create_group(tmp_name)
     for key, value in arrays.items():
         create_array(record, group, key, value)
-    record.attrs.update(json.loads(json.dumps(attrs)))  # plain JSON types only, fail here if not
+    attrs = json.loads(json.dumps(attrs))  # plain JSON types only, fail here if not
+    record.attrs.update({**attrs, integrity.INTEGRITY_ATTR: integrity.listing(group_dir / tmp_name)})
     _stale_marker(store_path).touch()
     replace_dir(group_dir / tmp_name, final_dir)
 
@@ -191,16 +201,30 @@ def write_record(
 def read_record(store_path: Path, group: str, name: str, keys: list[str] | None = None):
     """(arrays, attrs) of one record; `keys` limits which arrays are read. StoreError if it is missing."""
     _require_store(store_path)
+    record_dir = Path(store_path) / group / name
+    where = f"{group}/{name} of {store_path}"
     try:
-        record = zarr.open_group(Path(store_path) / group / name, mode="r")
+        record = zarr.open_group(record_dir, mode="r")
+        attrs = dict(record.attrs)
     except (FileNotFoundError, zarr.errors.GroupNotFoundError) as exc:
         raise StoreError(f"{store_path}: no record {group}/{name}") from exc
-    names = keys if keys is not None else sorted(record.array_keys())
-    try:
-        arrays = {key: record[key][...] for key in names}
-    except KeyError as exc:
-        raise StoreError(f"{store_path}: record {group}/{name} has no array {exc}") from exc
-    return arrays, dict(record.attrs)
+    except Exception as exc:  # unreadable metadata: zarr raises JSON, value and type errors
+        raise DamagedRecordError(where, f"{record_dir / 'zarr.json'}: {type(exc).__name__}: {exc}") from exc
+    names = keys if keys is not None else integrity.array_names(attrs) or sorted(record.array_keys())
+    problem = integrity.check_record(record_dir, attrs, names)
+    if problem:
+        raise DamagedRecordError(where, problem)
+    arrays = {}
+    for key in names:
+        try:
+            arrays[key] = record[key][...]
+        except KeyError as exc:
+            raise StoreError(f"{store_path}: record {group}/{name} has no array {exc}") from exc
+        except Exception as exc:  # a checksum that fails, bytes that do not decompress: name the chunk file
+            problem = integrity.check_record(record_dir, attrs, [key], deep=True)
+            raise DamagedRecordError(where, problem or f"{record_dir / key}: {type(exc).__name__}: {exc}") from exc
+    attrs.pop(integrity.INTEGRITY_ATTR, None)
+    return arrays, attrs
 
 
 def list_records(store_path: Path, group: str) -> dict[str, dict[str, Any]]:
@@ -214,10 +238,25 @@ def list_records(store_path: Path, group: str) -> dict[str, dict[str, Any]]:
         if child.name.startswith(TMP_PREFIX) or not meta.is_file():
             continue
         try:
-            records[child.name] = json.loads(meta.read_text()).get("attributes", {})
-        except (OSError, json.JSONDecodeError):
+            attrs = json.loads(meta.read_text()).get("attributes", {})
+        except (OSError, ValueError, AttributeError):
             continue  # unreadable metadata: treated as absent, so the stage redoes it
+        attrs.pop(integrity.INTEGRITY_ATTR, None)
+        records[child.name] = attrs
     return records
+
+
+def record_problem(store_path: Path, group: str, name: str, deep: bool = True) -> str | None:
+    """None when a record is whole (every chunk as written; `deep`: and its checksum holds), else what is
+    wrong with it, naming the file. A record written without checksums (an older version) is not whole."""
+    record_dir = Path(store_path) / group / name
+    try:
+        attrs = json.loads((record_dir / "zarr.json").read_bytes()).get("attributes", {})
+    except (OSError, ValueError, AttributeError) as exc:
+        return f"{record_dir / 'zarr.json'}: record metadata unreadable ({type(exc).__name__})"
+    if not integrity.has_listing(attrs):
+        return UNCHECKED
+    return integrity.check_record(record_dir, attrs, deep=deep)
 
 
 def remove_record(store_path: Path, group: str, name: str) -> None:
@@ -285,61 +324,3 @@ def write_manifest(store_path: Path, stage: str, manifest: dict[str, Any]) -> No
 
 def read_manifest(store_path: Path, stage: str) -> dict[str, Any]:
     return read_root_attrs(store_path).get(stage, {})
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-class StoreLock:
-    """An exclusive lock on a store for one pipeline run (a second run is refused, not interleaved).
-
-    The lock file holds the owner's host and PID; a lock left by a dead process on this host is taken over.
-    """
-
-    def __init__(self, store_path: Path, owner: str = "pipeline run"):
-        self.store_path = Path(store_path)
-        self.path = self.store_path.with_name(self.store_path.name + ".lock")
-        self.owner = owner
-        self.nested = False
-
-    def __enter__(self) -> StoreLock:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        info = {"pid": os.getpid(), "host": socket.gethostname(), "owner": self.owner,
-                "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-        for _ in range(2):
-            try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-            except FileExistsError:
-                holder = self._holder()
-                if holder and holder.get("host") == socket.gethostname() and holder.get("pid") == os.getpid():
-                    self.nested = True  # a stage flow inside a pipeline run that already holds it
-                    return self
-                if holder and (holder.get("host") != socket.gethostname() or _pid_alive(holder["pid"])):
-                    raise StoreError(
-                        f"{self.store_path}: another run holds this store ({holder.get('owner')}, pid "
-                        f"{holder.get('pid')} on {holder.get('host')} since {holder.get('since')}); "
-                        f"wait for it to finish, or delete {self.path} if that process is gone"
-                    ) from None
-                self.path.unlink(missing_ok=True)  # stale lock of a dead process
-                continue
-            with os.fdopen(fd, "w") as handle:
-                json.dump(info, handle)
-            return self
-        raise StoreError(f"could not take the lock {self.path}")
-
-    def _holder(self) -> dict[str, Any] | None:
-        try:
-            return json.loads(self.path.read_text())
-        except (OSError, json.JSONDecodeError):
-            return None
-
-    def __exit__(self, *exc_info) -> None:
-        if not self.nested:
-            self.path.unlink(missing_ok=True)

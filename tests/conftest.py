@@ -97,8 +97,9 @@ def tiny_space(tmp_path_factory):
     points = train.load_surface_points(catalog.store_path, ids)
     result = train.train_space(points, train_cfg, flow_cfg, catalog.layout.model_run("tiny" * 4), resume=False)
     keys = {item.id: item.key for item in items}
+    history = train.trained_history(result, train_cfg.steps)
     train.record_model(catalog.layout, str(result.best_checkpoint), result.latents, {sid: "train" for sid in ids},
-                       keys, train.config_key(train_cfg, flow_cfg), "light", train.trained_history(result))  # fmt: skip
+                       keys, train.config_key(train_cfg, flow_cfg), "light", history)  # fmt: skip
     model = ModelManifest.current(catalog.store_path, "tiny")
     context = canonicalize.Context(catalog.store_path, model.checkpoint, model.latent_table, 4096)
     run = run_items(canonicalize.SHAPES, catalog.store_path, canonicalize.plan(model), context)

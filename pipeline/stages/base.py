@@ -6,10 +6,12 @@ call the stage's pure function, write its record), and optionally how to do seve
 solve). This module is the plain-Python half of the stage runner (`flows.runner.run_stage` is the other,
 which chunks the work onto Dask and shows progress):
 
-- `todo_items`: the items whose record is missing or carries another cache key (an item that failed
-  with the same key is not retried unless asked);
-- `process_items`: one chunk, each item guarded: a failure is that item's outcome and the others go on;
-  a batch that fails is redone one item at a time, so that a bad item fails alone;
+- `plan_work` (`todo_items`): the items whose record is missing, carries another cache key or is damaged
+  (its files checked against their checksums: a damaged record is recomputed); an item that failed under
+  the same key is not retried unless asked, or unless an input record caused the failure;
+- `process_items`: one chunk, each item guarded and bounded in time and memory (`limits.run_bounded`):
+  a failure is that item's outcome and the others go on; a batch that fails is redone one item at a
+  time, so that a bad item fails alone;
 - `record_outcome` / `finish_run`: failure records kept or cleared, and what is ready afterwards.
 Tests call them directly, with no Prefect or Dask.
 """
@@ -24,6 +26,7 @@ from typing import Any
 
 from pipeline import store
 from pipeline.errors import ShapeFlowError
+from pipeline.stages.limits import DEFAULT_LIMITS, ItemLimits, failure_reason, retried, run_bounded
 from pipeline.store import FailureRecord
 
 
@@ -46,6 +49,7 @@ class Outcome:
     seconds: float = 0.0
     reason: str = ""
     info: dict[str, Any] = field(default_factory=dict)
+    retry: bool = False  # failed because of an input record (damaged, missing): retried by the next run
 
 
 @dataclass(frozen=True)
@@ -62,21 +66,47 @@ class ItemStage:
     unit: str = "shape"
 
 
-def failure_reason(exc: BaseException) -> str:
-    """One line for a failure record: our errors speak for themselves, others get their type."""
-    return str(exc) if isinstance(exc, ShapeFlowError) else f"{type(exc).__name__}: {exc}"
+def current_records(stage: ItemStage, store_path: Path, items: Sequence[Item]) -> tuple[set[str], dict[str, str]]:
+    """(ids whose record is current: its key and whole files, {id: what is wrong} for the damaged ones).
+
+    A record under the item's key is checked against its checksums before it is trusted (reads the
+    files, decompresses nothing); a damaged one, or one written without checksums, is not current."""
+    records = store.list_records(store_path, stage.group) if stage.group else {}
+    current, damaged = set(), {}
+    for item in items:
+        if records.get(item.id, {}).get("key") != item.key:
+            continue
+        problem = store.record_problem(store_path, stage.group, item.id)
+        if problem is None:
+            current.add(item.id)
+        else:
+            damaged[item.id] = problem
+    return current, damaged
+
+
+@dataclass(frozen=True)
+class Work:
+    """What a run of a stage has to do: the items, and the records found damaged (recomputed among them)."""
+
+    todo: list[Item]
+    damaged: dict[str, str]  # {item id: what is wrong with its record, naming the file}
+
+
+def plan_work(stage: ItemStage, store_path: Path, items: Sequence[Item], retry_failed: bool = False) -> Work:
+    """The items that need work: no current record under their key, and not known to fail with it."""
+    current, damaged = current_records(stage, store_path, items) if stage.group else (set(), {})
+    failed = {f.shape_id: f.key for f in store.list_failures(store_path, stage.name) if not f.retry}
+    todo = [
+        item
+        for item in items
+        if (stage.group is None or item.id not in current)
+        and (retry_failed or item.id in damaged or failed.get(item.id) != item.key)
+    ]
+    return Work(todo, damaged)
 
 
 def todo_items(stage: ItemStage, store_path: Path, items: Sequence[Item], retry_failed: bool = False) -> list[Item]:
-    """The items that need work: no current record under their key, and not known to fail with it."""
-    done = store.list_records(store_path, stage.group) if stage.group else {}
-    failed = {f.shape_id: f.key for f in store.list_failures(store_path, stage.name)}
-    return [
-        item
-        for item in items
-        if (stage.group is None or done.get(item.id, {}).get("key") != item.key)
-        and (retry_failed or failed.get(item.id) != item.key)
-    ]
+    return plan_work(stage, store_path, items, retry_failed).todo
 
 
 # OSErrors that another try cannot fix: the input is missing or forbidden, not the filesystem busy.
@@ -100,33 +130,35 @@ def run_retrying_io(run: Callable[[Item, Any], dict], item: Item, state: Any, tr
     return None
 
 
-def _guarded(run: Callable[[Item, Any], dict], item: Item, state: Any) -> Outcome:
+def _guarded(run: Callable[[Item, Any], dict], item: Item, state: Any, limits: ItemLimits) -> Outcome:
     started = time.perf_counter()
     try:
-        info = run_retrying_io(run, item, state)
+        info = run_bounded(lambda: run_retrying_io(run, item, state), limits)
     except Exception as exc:  # noqa: BLE001 - one bad item must never stop the others
-        return Outcome(item.id, False, time.perf_counter() - started, failure_reason(exc))
+        return Outcome(item.id, False, time.perf_counter() - started, failure_reason(exc), retry=retried(exc))
     return Outcome(item.id, True, time.perf_counter() - started, info=info or {})
 
 
-def process_items(stage: ItemStage, items: Sequence[Item], context: Any) -> list[Outcome]:
-    """Do a chunk of items, each guarded (see the module docstring); never raises for an item."""
+def process_items(
+    stage: ItemStage, items: Sequence[Item], context: Any, limits: ItemLimits = DEFAULT_LIMITS
+) -> list[Outcome]:
+    """Do a chunk of items, each guarded and bounded (see the module docstring); never raises for an item."""
     items = list(items)
     started = time.perf_counter()
     try:
         state = stage.prepare(context)
     except Exception as exc:  # noqa: BLE001 - what the chunk shares is broken: every item says so
         reason = f"{stage.name}: {failure_reason(exc)}"
-        return [Outcome(item.id, False, 0.0, reason) for item in items]
+        return [Outcome(item.id, False, 0.0, reason, retry=retried(exc)) for item in items]
     if stage.run_batch is not None and len(items) > 1:
         try:
-            infos = stage.run_batch(items, state)
+            infos = run_bounded(lambda: stage.run_batch(items, state), limits, scale=len(items))
         except Exception:  # noqa: BLE001, S110 - a bad item spoils a shared solve: redo them one by one
             pass
         else:
             each = (time.perf_counter() - started) / len(items)
             return [Outcome(item.id, True, each, info=info) for item, info in zip(items, infos, strict=True)]
-    return [_guarded(stage.run, item, state) for item in items]
+    return [_guarded(stage.run, item, state, limits) for item in items]
 
 
 def crashed(items: Sequence[Item], stage: str, exc: BaseException) -> list[Outcome]:
@@ -140,7 +172,8 @@ def record_outcome(stage: ItemStage, store_path: Path, item: Item, outcome: Outc
     if outcome.ok:
         store.remove_record(store_path, "failures", store.failure_name(stage.name, item.id))
     else:
-        failure = FailureRecord(stage.name, item.id, item.source or item.id, outcome.reason, item.key)
+        failure = FailureRecord(stage.name, item.id, item.source or item.id, outcome.reason, item.key,
+                                retry=outcome.retry)
         store.write_failure(store_path, failure)
 
 
@@ -155,6 +188,7 @@ class StageRun:
     records: dict[str, dict[str, Any]]  # attrs of the stage group's records after the run
     failures: list[FailureRecord]  # failure records of the current items
     stored: bool = True  # the stage keeps a record per item (else its outcomes are its results)
+    damaged: dict[str, str] = field(default_factory=dict)  # records found damaged, and recomputed
 
     @property
     def ready(self) -> list[str]:
@@ -175,22 +209,27 @@ class StageRun:
             "processed": sum(o.ok for o in self.outcomes),
             "skipped": len(self.items) - len(self.todo),
             "failed": [asdict(f) for f in self.failures],
+            "damaged": [f"{self.stage} {sid}: {problem}" for sid, problem in sorted(self.damaged.items())],
             "did_work": bool(self.outcomes),
         }
 
 
 def finish_run(
-    stage: ItemStage, store_path: Path, items: Sequence[Item], todo: Sequence[Item], outcomes: Sequence[Outcome]
+    stage: ItemStage, store_path: Path, items: Sequence[Item], todo: Sequence[Item], outcomes: Sequence[Outcome],
+    damaged: dict[str, str] | None = None,
 ) -> StageRun:
-    ids = {item.id for item in items}
+    records = store.list_records(store_path, stage.group) if stage.group else {}
+    # A failure record of an item whose record is current is stale (a run killed between the two writes).
+    ids = {item.id for item in items if records.get(item.id, {}).get("key") != item.key}
     return StageRun(
         stage=stage.name,
         items=list(items),
         todo=list(todo),
         outcomes=list(outcomes),
-        records=store.list_records(store_path, stage.group) if stage.group else {},
+        records=records,
         failures=[f for f in store.list_failures(store_path, stage.name) if f.shape_id in ids],
         stored=stage.group is not None,
+        damaged=dict(damaged or {}),
     )
 
 
@@ -199,13 +238,14 @@ def now() -> str:
 
 
 def run_items(
-    stage: ItemStage, store_path: Path, items: Sequence[Item], context: Any, retry_failed: bool = False
+    stage: ItemStage, store_path: Path, items: Sequence[Item], context: Any, retry_failed: bool = False,
+    limits: ItemLimits = DEFAULT_LIMITS,
 ) -> StageRun:
     """A whole stage run in this process, in one chunk: what `flows.runner.run_stage` does on Dask."""
-    todo = todo_items(stage, store_path, items, retry_failed)
-    if todo and stage.check is not None:
+    work = plan_work(stage, store_path, items, retry_failed)
+    if work.todo and stage.check is not None:
         stage.check(context)
-    outcomes = process_items(stage, todo, context) if todo else []
-    for item, outcome in zip(todo, outcomes, strict=True):
+    outcomes = process_items(stage, work.todo, context, limits) if work.todo else []
+    for item, outcome in zip(work.todo, outcomes, strict=True):
         record_outcome(stage, store_path, item, outcome)
-    return finish_run(stage, store_path, items, todo, outcomes)
+    return finish_run(stage, store_path, items, work.todo, outcomes, work.damaged)

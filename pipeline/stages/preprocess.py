@@ -28,7 +28,7 @@ from pipeline import store
 from pipeline.catalog import Catalog, ShapeEntry
 from pipeline.config import config_dict, load_config
 from pipeline.errors import ConfigError, InvalidMeshError, ShapeFlowError
-from pipeline.mesh_io import RawShape, load_mesh_file
+from pipeline.mesh_io import LABEL_OVERLAP_RULES, RawShape, load_mesh_file
 from pipeline.records import PreprocessManifest
 from pipeline.shapes.procedural import GENERATOR_VERSION, generate_shape
 from pipeline.stages.base import Item, ItemStage, StageRun, now
@@ -59,7 +59,10 @@ class PreprocessConfig:
     padding: float = 0.1
     """Uniform samples fill [-0.5 - padding/2, 0.5 + padding/2]^3 (OccNet)."""
     max_input_faces: int = 5_000_000
-    """Refuse meshes with more faces than this (InvalidMeshError)."""
+    """Refuse meshes with more faces than this (InvalidMeshError), counted before the parse where possible."""
+    label_overlap: str = "first"
+    """A vertex under two parts of a per-vertex (.json) label file: the part listed first keeps it, or the
+    one listed last (`last`), or the shape fails (`error`); the record counts them (metadata.label_overlaps)."""
     remesh_resolution: int = 96
     """Grid cells along the longest side for the winding-number remesh (last repair resort)."""
     union_overlaps: bool = True
@@ -86,6 +89,8 @@ class PreprocessConfig:
             problems.append("near_surface_sigma and padding must be >= 0, max_volume_change > 0")
         if self.seed < 0:
             problems.append(f"seed must be >= 0, got {self.seed}")
+        if self.label_overlap not in LABEL_OVERLAP_RULES:
+            problems.append(f"label_overlap must be one of {list(LABEL_OVERLAP_RULES)}, got {self.label_overlap!r}")
         if problems:
             raise ConfigError("invalid preprocess config: " + "; ".join(problems))
 
@@ -247,10 +252,13 @@ def shape_key(entry: ShapeEntry, cfg: PreprocessConfig, label_names: tuple[str, 
     return entry.content_hash(salt)
 
 
-def load_raw_shape(entry: ShapeEntry, label_names: tuple[str, ...]) -> RawShape:
+def load_raw_shape(entry: ShapeEntry, label_names: tuple[str, ...], cfg: PreprocessConfig) -> RawShape:
     if entry.procedural is not None:
         return generate_shape(*entry.procedural)
-    return load_mesh_file(entry.mesh_path, entry.label_path, list(label_names) or None)
+    if entry.refused:
+        raise InvalidMeshError(entry.source, entry.refused)
+    return load_mesh_file(entry.mesh_path, entry.label_path, list(label_names) or None,
+                          max_faces=cfg.max_input_faces, label_overlap=cfg.label_overlap)  # fmt: skip
 
 
 def to_record(processed: ProcessedShape) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -285,7 +293,7 @@ def plan(catalog: Catalog) -> tuple[list[Item], list[str]]:
 
 
 def _run(item: Item, ctx: Context) -> dict[str, Any]:
-    raw = load_raw_shape(item.data, ctx.label_names)
+    raw = load_raw_shape(item.data, ctx.label_names, ctx.cfg)
     arrays, attrs = to_record(preprocess_shape(raw, ctx.cfg))
     frame = {"name": store.NORMALISED, "to_original": store.to_original_matrix(attrs["center"], attrs["scale"])}
     attrs.update(key=item.key, source=item.source, label_names=list(ctx.label_names), metadata=raw.metadata,
@@ -311,6 +319,7 @@ def finish(catalog: Catalog, run: StageRun, gone: list[str], seconds: float) -> 
         "gone": gone,
         "seconds": seconds,
         "shape_seconds": [o.seconds for o in run.outcomes if o.ok],
+        "warning": f"the catalog lists no shape ({catalog.source.get('path')})" if not run.items else "",
     }
     PreprocessManifest(
         ready=tuple(run.ready),

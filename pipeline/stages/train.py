@@ -3,9 +3,12 @@
 The model is keyed by its configs and the preprocess keys of the shapes it was trained on. When shapes
 are added or changed after training they are embedded into the existing space (encoder-free: only their
 latents are optimised) instead of retraining, unless a retrain is asked for, no reusable model exists, or
-more than `retrain_share` of the catalog is new; removed shapes leave the latent table. `plan_training`
-decides (pure), `train_space` and `embed_new` do the work (shapeflow_model), `record_model` writes the
-latent table and the manifest that every later stage reads.
+more than `retrain_share` of the catalog is new; removed shapes leave the latent table. A model is
+reusable when it was trained with the same configs to the same step count and its files are the ones
+recorded (sha256): a higher step count continues training from the run's last checkpoint, a damaged
+checkpoint is trained anew (`model_state`). `plan_training` decides (pure), `train_space` and `embed_new`
+do the work (shapeflow_model), `record_model` writes the latent table and the manifest that every later
+stage reads.
 """
 
 from __future__ import annotations
@@ -66,12 +69,28 @@ def config_key(train_cfg: TrainConfig, flow_cfg: FlowConfig) -> str:
     return content_key(train_cfg.identity_dict(), flow_cfg.to_dict())
 
 
-def model_reusable(previous: ModelManifest | None, key: str) -> bool:
-    """Whether the current model was trained with these configs and its checkpoint is intact."""
+@dataclass(frozen=True)
+class ModelState:
+    """Whether the current model can be reused as it is; if not, why, and whether training may resume."""
+
+    reusable: bool
+    reason: str = ""
+    resume: bool = True  # a training run continues from its folder's last checkpoint (same configs)
+
+
+def model_state(previous: ModelManifest | None, key: str, steps: int) -> ModelState:
+    """The current model against these configs (`key`) and this step count (see the module doc)."""
     if previous is None or previous.config_key != key:
-        return False
-    checkpoint = Path(previous.checkpoint)
-    return checkpoint.is_file() and file_sha256(checkpoint) == previous.checkpoint_sha
+        return ModelState(False, "no model for this config yet")
+    damage = previous.damage()
+    if damage:
+        return ModelState(False, f"{damage}: trained anew", resume=False)
+    target = previous.history.get("steps_target", previous.history.get("steps"))
+    if target != steps:
+        if steps < previous.history.get("steps", 0):
+            return ModelState(False, f"the step count changed ({target} -> {steps}): trained anew", resume=False)
+        return ModelState(False, f"the step count changed ({target} -> {steps}): training continues")
+    return ModelState(True)
 
 
 @dataclass(frozen=True)
@@ -83,13 +102,14 @@ class TrainPlan:
     ready: list[str]
     changed: list[str]  # ready shapes the current model does not hold under their preprocess key
     removed: list[str]  # shapes the model holds that are no longer ready
+    resume: bool = True  # "train" continues from the last checkpoint of its run folder
 
 
 def plan_training(
     ready: list[str],
     preprocess_keys: dict[str, str],
     previous: ModelManifest | None,
-    reusable: bool,
+    state: ModelState,
     retrain: bool,
     retrain_share: float,
 ) -> TrainPlan:
@@ -98,9 +118,9 @@ def plan_training(
     removed = sorted(set(known) - set(ready))
     share_new = len(changed) / len(ready) if ready else 0.0
     if retrain:
-        return TrainPlan("train", "retrain requested", ready, changed, removed)
-    if not reusable:
-        return TrainPlan("train", "no reusable model for this config and step count", ready, changed, removed)
+        return TrainPlan("train", "retrain requested", ready, changed, removed, resume=False)
+    if not state.reusable:
+        return TrainPlan("train", state.reason, ready, changed, removed, resume=state.resume)
     if share_new > retrain_share:
         return TrainPlan("train", f"{share_new:.0%} of the catalog is new", ready, changed, removed)
     if changed or removed:
@@ -154,8 +174,9 @@ def embed_new(
     return {sid: vector.detach().cpu().numpy().astype(np.float32) for sid, vector in result.latents.items()}
 
 
-def trained_history(result: TrainResult) -> dict[str, Any]:
+def trained_history(result: TrainResult, steps_target: int) -> dict[str, Any]:
     return {
+        "steps_target": steps_target,  # the step count asked for (a time budget may stop it earlier)
         "loss_history": result.loss_history,
         "val_history": result.val_history,
         "best": result.best,

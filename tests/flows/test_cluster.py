@@ -19,7 +19,7 @@ from flows.pipeline import pipeline_flow
 from flows.registry import load_catalog
 from flows.runtime import WORKER_ENV
 from pipeline import store
-from pipeline.store import StoreLock
+from pipeline.lock import StoreLock
 from tests.flows.test_deployment import BIN, start_background, stop_and_assert_gone, write_tiny_catalog
 
 pytestmark = [pytest.mark.server, pytest.mark.slow]
@@ -150,9 +150,8 @@ def test_a_second_run_on_the_same_catalog_is_refused(tmp_path, prefect_server):
     finally:
         stop_and_assert_gone(first)
     assert second.returncode == 2, second.stdout + second.stderr
-    assert "another run holds this store" in second.stderr
-    assert f"pid {first.pid}" in second.stderr and "pipeline run of tiny" in second.stderr
-    # a lock left by a killed run is taken over by the next one (its process is gone)
+    assert f"held by shapeflow run tiny (pid {first.pid}" in second.stderr and "--wait" in second.stderr
+    # the lock of a stopped run is free for the next one
     with StoreLock(store_path, owner="next run"):
         assert lock.exists()
     assert not lock.exists()

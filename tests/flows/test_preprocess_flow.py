@@ -11,6 +11,7 @@ from flows.cluster import dask_task_runner
 from flows.preprocess import preprocess_flow
 from flows.registry import load_catalog
 from pipeline import store
+from pipeline.files import TMP_PREFIX
 from pipeline.shapes.procedural import LABEL_NAMES
 from tests.flows.catalogs import SMALL_PREPROCESS as SMALL
 from tests.flows.catalogs import write_folder_catalog as write_chairs
@@ -71,7 +72,7 @@ def test_procedural_catalog_resumes_after_a_kill(tmp_path, dask_cluster):
     # A killed run: one record missing, one half-written temporary left behind, no manifest update.
     catalog = load_catalog(catalog_file, "tiny")
     store.remove_record(catalog.store_path, "shapes", "table_0002")
-    (catalog.store_path / "shapes" / ".tmp-table_0002-dead").mkdir()
+    (catalog.store_path / "shapes" / f"{TMP_PREFIX}table_0002-dead").mkdir()
     resumed = run(catalog_file, "tiny", dask_cluster)
     assert resumed["attempted"] == 1 and resumed["processed"] == 1
-    assert not (catalog.store_path / "shapes" / ".tmp-table_0002-dead").exists()
+    assert not (catalog.store_path / "shapes" / f"{TMP_PREFIX}table_0002-dead").exists()

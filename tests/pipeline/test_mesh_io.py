@@ -10,7 +10,7 @@ import trimesh
 
 from pipeline import geometry as geo
 from pipeline.errors import InvalidMeshError
-from pipeline.mesh_io import MESH_SUFFIXES, find_label_file, load_mesh_file
+from pipeline.mesh_io import MESH_SUFFIXES, find_label_file, load_mesh_file, read_face_labels
 
 # A unit cube written with quads: 8 vertices, 6 polygons, 12 triangles.
 CUBE_OBJ = """# cube
@@ -96,6 +96,19 @@ def test_seg_labels_per_polygon_or_per_triangle(tmp_path):
     np.testing.assert_array_equal(raw.face_labels, np.arange(12) % 3)
 
 
+@pytest.mark.parametrize(("rule", "label_of_vertex_0"), [("first", 1), ("last", 0)])
+def test_a_vertex_under_two_parts_is_resolved_by_the_rule_and_counted(tmp_path, rule, label_of_vertex_0):
+    # Real segmentations overlap at part borders: vertices 0 and 4 are listed under both parts.
+    mesh = write(tmp_path / "cube.obj", CUBE_OBJ)
+    lab = write(tmp_path / "cube.json", json.dumps({"base": [0, 1, 2, 3, 4], "lid": [0, 4, 5, 6, 7]}))
+    raw = load_mesh_file(mesh, lab, ["lid", "base"], label_overlap=rule)
+    assert raw.metadata["label_overlaps"] == 2
+    labels, n = read_face_labels(lab, np.array([[0, 0, 0]]), 8, ["lid", "base"], overlap=rule)
+    assert n == 2 and labels[0] == label_of_vertex_0
+    with pytest.raises(InvalidMeshError, match="cube.json: vertex 0 is listed under 'base' and 'lid'"):
+        load_mesh_file(mesh, lab, ["lid", "base"], label_overlap="error")
+
+
 def test_json_vertex_labels_become_face_labels_by_majority(tmp_path):
     mesh = write(tmp_path / "cube.obj", CUBE_OBJ)
     assert find_label_file(mesh) is None
@@ -175,7 +188,6 @@ def test_missing_file_and_face_limit(tmp_path):
         ("m.seg", "0\n" * 11 + "-2\n", None, "negative"),
         ("m.json", json.dumps({"wing": [0]}), ["seat"], "unknown label 'wing'"),
         ("m.json", json.dumps({"seat": [0, 99]}), ["seat"], "out of range"),
-        ("m.json", json.dumps({"seat": [0], "back": [0]}), ["seat", "back"], "two labels"),
         ("m.json", "{not json", ["seat"], "not valid JSON"),
         ("m.json", json.dumps({"seat": [0]}), None, "needs the catalog's label names"),
     ],

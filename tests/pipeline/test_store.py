@@ -1,15 +1,12 @@
-"""The Zarr store: records land whole, keys survive, failures are kept, one run at a time."""
+"""The Zarr store: records land whole, keys survive, failures are kept (the lock: test_lock.py)."""
 
-import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from pipeline import store
 from pipeline.errors import StoreError
+from pipeline.files import TMP_PREFIX
 
 
 @pytest.fixture
@@ -36,7 +33,7 @@ def test_record_round_trip_and_overwrite(store_path):
 def test_half_written_records_are_invisible_and_cleaned(store_path):
     store.write_record(store_path, "shapes", "a", {"x": np.ones(3)}, {"key": "k"})
     # What a task killed mid-write leaves: a temporary group, and a folder without metadata.
-    (store_path / "shapes" / ".tmp-b-1234").mkdir()
+    (store_path / "shapes" / f"{TMP_PREFIX}b-1234").mkdir()
     (store_path / "shapes" / "c").mkdir()
     assert set(store.list_records(store_path, "shapes")) == {"a"}
     assert store.clean_temporaries(store_path) == 1
@@ -68,27 +65,6 @@ def test_manifest_in_root_attrs(store_path):
 def test_missing_store_is_a_clear_error(tmp_path):
     with pytest.raises(StoreError, match="run the preprocess stage first"):
         store.read_root_attrs(tmp_path / "nothing.zarr")
-
-
-def test_lock_refuses_a_second_live_run_and_takes_over_a_dead_one(store_path):
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
-    try:
-        lock_file = store_path.with_name(store_path.name + ".lock")
-        import socket
-
-        lock_file.write_text(json.dumps({"pid": holder.pid, "host": socket.gethostname(), "owner": "other"}))
-        with pytest.raises(StoreError, match=f"another run holds this store .*pid {holder.pid}"):
-            with store.StoreLock(store_path):
-                pass
-    finally:
-        holder.kill()
-        holder.wait()
-    with store.StoreLock(store_path) as lock:  # the holder is dead: its lock is stale
-        assert json.loads(lock.path.read_text())["pid"] == os.getpid()
-        with store.StoreLock(store_path):  # nested use inside the same run is allowed
-            pass
-        assert lock.path.exists()
-    assert not lock.path.exists()
 
 
 def test_consolidated_metadata_follows_the_records_at_each_manifest(store_path):

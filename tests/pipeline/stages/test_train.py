@@ -12,22 +12,25 @@ from pipeline.stages import train
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
+REUSABLE = train.ModelState(True)
+
+
 def _model(**keys) -> ModelManifest:
     return ModelManifest(checkpoint="c", shapes={s: ShapeInfo(k, "train", "z") for s, k in keys.items()})
 
 
 def test_plan_training_trains_reuses_or_embeds():
     keys = {"a": "1", "b": "2", "c": "3", "d": "4", "e": "5"}
-    fresh = train.plan_training(list(keys), keys, None, False, False, 0.25)
+    fresh = train.plan_training(list(keys), keys, None, train.ModelState(False, "no model"), False, 0.25)
     assert fresh.action == "train" and fresh.changed == list(keys)
     known = _model(a="1", b="2", c="3", d="4", e="5")
-    assert train.plan_training(list(keys), keys, known, True, False, 0.25).action == "none"
-    assert train.plan_training(list(keys), keys, known, True, True, 0.25).reason == "retrain requested"
-    grown = train.plan_training([*keys, "f"], {**keys, "f": "6"}, known, True, False, 0.25)
+    assert train.plan_training(list(keys), keys, known, REUSABLE, False, 0.25).action == "none"
+    assert train.plan_training(list(keys), keys, known, REUSABLE, True, 0.25).reason == "retrain requested"
+    grown = train.plan_training([*keys, "f"], {**keys, "f": "6"}, known, REUSABLE, False, 0.25)
     assert grown.action == "embed" and grown.changed == ["f"]
-    shrunk = train.plan_training(["a", "b", "c", "d"], keys, known, True, False, 0.25)
+    shrunk = train.plan_training(["a", "b", "c", "d"], keys, known, REUSABLE, False, 0.25)
     assert shrunk.action == "embed" and shrunk.removed == ["e"] and not shrunk.changed
-    many_new = train.plan_training(list(keys), {**keys, "a": "x", "b": "y"}, known, True, False, 0.25)
+    many_new = train.plan_training(list(keys), {**keys, "a": "x", "b": "y"}, known, REUSABLE, False, 0.25)
     assert many_new.action == "train" and many_new.reason == "40% of the catalog is new"
 
 

@@ -1,0 +1,124 @@
+"""`shapeflow verify CATALOG [--repair]`: every record of a catalog's store, and its model, checked.
+
+`verify_catalog` reads every chunk file of every record and checks the CRC32C it carries (nothing is
+decompressed, `pipeline.integrity`), parses every metadata file, and compares the current checkpoint and
+latent table with the sha256 recorded when they were written. It only reads: it takes no lock.
+
+`repair_catalog` (run under the store's writer lock) removes each damaged record and files a failure for
+it that names the damaged file and is retried by the next run: the stage that owns the record recomputes
+it (its inputs exist) and the failure goes; a record whose shape is no longer listed keeps its failure. A
+damaged root (the stage manifests) is rewritten empty: every stage then finds its records by their keys.
+A damaged model is trained anew by `shapeflow train` (it sees the damage itself).
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline import store
+from pipeline.catalog import Catalog
+from pipeline.errors import StoreError
+from pipeline.files import TMP_PREFIX, atomic_write, temporary_name
+from pipeline.records import ModelManifest
+
+# The stage that writes (and recomputes) each group's records.
+OWNER = {"shapes": "preprocess", "canonical": "canonicalize", "correspondence": "correspond", "assets": "assets"}
+ROOT = "(root)"
+EMPTY_ROOT = '{"zarr_format": 3, "node_type": "group", "attributes": {}}'
+
+
+@dataclass
+class Verification:
+    """What `verify_catalog` found: {"group/name": problem} for every damaged record, and the counts."""
+
+    catalog: str
+    store: str
+    checked: dict[str, int] = field(default_factory=dict)  # records checked per group
+    damaged: dict[str, str] = field(default_factory=dict)  # "group/name" (or ROOT) -> what is wrong
+    unchecked: list[str] = field(default_factory=list)  # written without checksums: recomputed by their stage
+    model: str | None = None  # what is wrong with the checkpoint or latent table
+    repaired: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.damaged and self.model is None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__} | {"ok": self.ok}
+
+
+def _records(group_dir: Path) -> list[str]:
+    if not group_dir.is_dir():
+        return []
+    return sorted(c.name for c in group_dir.iterdir() if c.is_dir() and not c.name.startswith(TMP_PREFIX))
+
+
+def verify_catalog(catalog: Catalog) -> Verification:
+    """Check every record of the catalog's store and its model (see the module doc); only reads."""
+    store_path = catalog.store_path
+    if not (store_path / "zarr.json").is_file():
+        raise StoreError(f"catalog {catalog.name!r}: no store at {store_path}; nothing to verify")
+    found = Verification(catalog.name, str(store_path))
+    try:
+        store.read_root_attrs(store_path)
+    except Exception as exc:  # noqa: BLE001 - unreadable root metadata, whatever zarr raises for it
+        found.damaged[ROOT] = f"{store_path / 'zarr.json'}: the stage manifests are unreadable ({type(exc).__name__})"
+    for group in store.STAGE_GROUPS:
+        names = _records(store_path / group)
+        found.checked[group] = len(names)
+        for name in names:
+            problem = store.record_problem(store_path, group, name, deep=True)
+            if problem == store.UNCHECKED:
+                found.unchecked.append(f"{group}/{name}")
+            elif problem:
+                found.damaged[f"{group}/{name}"] = problem
+    if ROOT not in found.damaged and (model := ModelManifest.read(store_path)) is not None:
+        found.model = model.damage()
+    return found
+
+
+def repair_catalog(catalog: Catalog, found: Verification) -> list[str]:
+    """Remove the damaged records found (their stages recompute them; see the module doc). Returns what it did.
+    Call it holding the store's writer lock."""
+    store_path, done = catalog.store_path, []
+    if ROOT in found.damaged:
+        atomic_write(store_path / "zarr.json", EMPTY_ROOT)
+        done.append(f"{ROOT}: rewritten empty; every stage rewrites its manifest on its next run")
+    for record, problem in sorted(found.damaged.items()):
+        if record == ROOT:
+            continue
+        group, name = record.split("/", 1)
+        trash = temporary_name(store_path / group / name, "damaged-")
+        (store_path / group / name).rename(trash)  # out of sight at once, then deleted
+        shutil.rmtree(trash, ignore_errors=True)
+        if group not in OWNER:  # a failure record: its item is retried anyway
+            done.append(f"{record}: removed")
+            continue
+        reason = (f"record {record} was damaged ({problem}) and removed by `shapeflow verify --repair`; "
+                  f"the next run of {OWNER[group]} recomputes it")  # fmt: skip
+        store.write_failure(store_path, store.FailureRecord(OWNER[group], name, problem.split(":", 1)[0], reason, "",
+                                                            retry=True))  # fmt: skip
+        done.append(f"{record}: removed; the next `shapeflow {OWNER[group]} {catalog.name}` recomputes it")
+    found.repaired = done
+    return done
+
+
+def describe(found: Verification) -> str:
+    """The CLI's report: counts, then one line per damaged record and what the repair did."""
+    checked = ", ".join(f"{group} {n}" for group, n in found.checked.items())
+    model = "model ok" if found.model is None else "model DAMAGED"
+    lines = [f"verify {found.catalog}: {sum(found.checked.values())} records checked ({checked}); "
+             f"{len(found.damaged)} damaged; {model}"]  # fmt: skip
+    lines += [f"  DAMAGED {record}: {problem}" for record, problem in sorted(found.damaged.items())]
+    if found.model:
+        lines.append(f"  DAMAGED model: {found.model}; `shapeflow train {found.catalog}` trains it anew")
+    if found.unchecked:
+        lines.append(f"  {len(found.unchecked)} record(s) written without checksums (an older version): "
+                     "their stages recompute them on the next run")  # fmt: skip
+    lines += [f"  repaired {line}" for line in found.repaired]
+    if found.damaged and not found.repaired:
+        lines.append(f"  `shapeflow verify {found.catalog} --repair` removes them for the next run to recompute")
+    return "\n".join(lines)

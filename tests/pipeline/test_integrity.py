@@ -1,0 +1,153 @@
+"""Store integrity (issue 12, cases 1, 2, 12): a corpus of damaged stores made here, in memory.
+
+A deleted chunk (it would read back as zeros), a truncated one, a flipped bit: each is found, named by
+its file, before its record is trusted; its stage recomputes it and the other shapes are untouched; a
+stage that reads a damaged input fails that item alone and retries it once the input is recomputed;
+`verify` reports every damaged record and `--repair` leaves the next run to recompute them; a damaged
+checkpoint is refused by every stage that uses the model, even when nothing needs recomputing.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import store
+from pipeline.errors import CheckpointError, DamagedRecordError
+from pipeline.records import ModelManifest
+from pipeline.stages import canonicalize, preprocess, train
+from pipeline.stages.base import run_items
+from pipeline.verify import repair_catalog, verify_catalog
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
+
+def chunk_of(catalog, shape_id: str, group: str = "shapes", array: str = "surface_points") -> Path:
+    (path,) = [p for p in (catalog.store_path / group / shape_id / array / "c").rglob("*") if p.is_file()]
+    return path
+
+
+def record_ids(catalog, group: str) -> dict[str, int]:
+    """{record: inode of its folder}: a record rewritten (recomputed) gets a new folder."""
+    return {p.name: p.stat().st_ino for p in (catalog.store_path / group).iterdir() if not p.name.startswith(".")}
+
+
+def preprocess_in_memory(catalog):
+    items, gone = preprocess.plan(catalog)
+    ctx = preprocess.Context(catalog.config("preprocess"), catalog.label_names, catalog.store_path)
+    run = run_items(preprocess.SHAPES, catalog.store_path, items, ctx)
+    preprocess.finish(catalog, run, gone, 0.0)
+    return run
+
+
+def canonicalize_in_memory(catalog):
+    model = ModelManifest.current(catalog.store_path, "tiny")
+    ctx = canonicalize.Context(catalog.store_path, model.checkpoint, model.latent_table, 4096)
+    return run_items(canonicalize.SHAPES, catalog.store_path, canonicalize.plan(model), ctx)
+
+
+def test_every_array_carries_a_checksum_and_every_record_its_file_listing(copy_space):
+    meta = json.loads((copy_space.store_path / "shapes" / "chair_0000" / "surface_points" / "zarr.json").read_text())
+    assert [codec["name"] for codec in meta["codecs"]][-2:] == ["zstd", "crc32c"]
+    attrs = json.loads((copy_space.store_path / "shapes" / "chair_0000" / "zarr.json").read_text())["attributes"]
+    assert attrs["_integrity"]["chunks"]["surface_points/c/0/0"] == chunk_of(copy_space, "chair_0000").stat().st_size
+    _, plain = store.read_record(copy_space.store_path, "shapes", "chair_0000", ["faces"])
+    assert "_integrity" not in plain  # callers see their own attrs
+
+
+@pytest.mark.parametrize("damage", ["delete", "truncate", "flip"])
+def test_a_damaged_chunk_is_named_and_its_shape_alone_recomputed(copy_space, damage):
+    """Case 1 (a deleted chunk read back as zeros and preprocess said unchanged) and case 2 (truncated)."""
+    catalog, path = copy_space, chunk_of(copy_space, "chair_0001")
+    before = record_ids(catalog, "shapes")
+    good = store.read_record(catalog.store_path, "shapes", "chair_0001", ["surface_points"])[0]["surface_points"]
+    data = path.read_bytes()
+    if damage == "delete":
+        path.unlink()
+    elif damage == "truncate":
+        path.write_bytes(data[:-7])
+    else:
+        path.write_bytes(data[:20] + bytes([data[20] ^ 0x10]) + data[21:])
+    with pytest.raises(DamagedRecordError, match=f"shapes/chair_0001 .*{path}"):
+        store.read_record(catalog.store_path, "shapes", "chair_0001", ["surface_points"])
+    assert str(path) in store.record_problem(catalog.store_path, "shapes", "chair_0001")
+
+    run = preprocess_in_memory(catalog)
+    assert [o.id for o in run.outcomes] == ["chair_0001"] and run.outcomes[0].ok
+    assert run.damaged and str(path) in run.damaged["chair_0001"]
+    after = record_ids(catalog, "shapes")
+    assert after.pop("chair_0001") != before.pop("chair_0001")
+    assert after == before  # the other shapes untouched
+    again = store.read_record(catalog.store_path, "shapes", "chair_0001", ["surface_points"])[0]["surface_points"]
+    np.testing.assert_array_equal(again, good)  # the same shape, recomputed: deterministic
+
+
+def test_a_stage_reading_a_damaged_input_fails_that_item_alone_and_retries_it_after_the_repair(copy_space):
+    """Case 2: canonicalize marked every shape of the batch failed with a bare Zstd error."""
+    catalog = copy_space
+    for sid in list(record_ids(catalog, "canonical")):
+        store.remove_record(catalog.store_path, "canonical", sid)
+    path = chunk_of(catalog, "chair_0002")
+    path.write_bytes(path.read_bytes()[:-5])
+
+    first = canonicalize_in_memory(catalog)
+    failed = {o.id: o for o in first.outcomes if not o.ok}
+    assert list(failed) == ["chair_0002"] and str(path) in failed["chair_0002"].reason
+    (failure,) = store.list_failures(catalog.store_path, "canonicalize")
+    assert failure.retry and "damaged record shapes/chair_0002" in failure.reason
+
+    preprocess_in_memory(catalog)  # the owner of the record recomputes it
+    second = canonicalize_in_memory(catalog)  # no --retry-failed needed: the failure was its input's
+    assert [o.id for o in second.outcomes] == ["chair_0002"] and second.outcomes[0].ok
+    assert not store.list_failures(catalog.store_path)
+
+
+def test_verify_reports_every_damaged_record_and_repair_leaves_them_to_be_recomputed(copy_space):
+    catalog = copy_space
+    chunk_of(catalog, "chair_0000").unlink()
+    canonical = chunk_of(catalog, "chair_0003", "canonical", "vertices_canonical")
+    canonical.write_bytes(b"\0" + canonical.read_bytes()[1:])
+    (catalog.store_path / "canonical" / "chair_0001" / "zarr.json").write_text("{not json")
+
+    found = verify_catalog(catalog)
+    assert set(found.damaged) == {"shapes/chair_0000", "canonical/chair_0003", "canonical/chair_0001"}
+    assert "checksum mismatch" in found.damaged["canonical/chair_0003"] and found.model is None
+    assert found.checked["shapes"] == 4 and not found.ok
+
+    repair_catalog(catalog, found)
+    assert verify_catalog(catalog).ok
+    failures = {(f.stage, f.shape_id) for f in store.list_failures(catalog.store_path)}
+    assert failures == {("preprocess", "chair_0000"), ("canonicalize", "chair_0003"), ("canonicalize", "chair_0001")}
+    assert [o.id for o in preprocess_in_memory(catalog).outcomes] == ["chair_0000"]
+    # chair_0000's canonical record was whole and its inputs' keys are the same: not redone
+    assert sorted(o.id for o in canonicalize_in_memory(catalog).outcomes) == ["chair_0001", "chair_0003"]
+    assert not store.list_failures(catalog.store_path) and verify_catalog(catalog).ok
+
+
+def test_a_record_without_checksums_is_recomputed_once(copy_space):
+    """Records of an older version (no listing) read as before and are rewritten, with checksums, once."""
+    meta = copy_space.store_path / "shapes" / "chair_0003" / "zarr.json"
+    doc = json.loads(meta.read_text())
+    doc["attributes"].pop("_integrity")
+    meta.write_text(json.dumps(doc))
+    store.read_record(copy_space.store_path, "shapes", "chair_0003")
+    assert "chair_0003" in [f.split("/")[1] for f in verify_catalog(copy_space).unchecked]
+    assert [o.id for o in preprocess_in_memory(copy_space).outcomes] == ["chair_0003"]
+    assert not preprocess_in_memory(copy_space).outcomes
+
+
+def test_a_truncated_checkpoint_is_refused_by_every_stage_and_trained_anew(copy_space):
+    """Case 12: later stages trusted the recorded hash when nothing needed recomputing."""
+    model = ModelManifest.current(copy_space.store_path, "tiny")
+    checkpoint = Path(model.checkpoint)
+    checkpoint.write_bytes(checkpoint.read_bytes()[:-100])
+    with pytest.raises(CheckpointError, match=f"checkpoint {checkpoint} is damaged.*shapeflow train tiny"):
+        ModelManifest.current(copy_space.store_path, "tiny")
+    previous = ModelManifest.read(copy_space.store_path)
+    train_cfg, flow_cfg = copy_space.config("train").configs()
+    state = train.model_state(previous, train.config_key(train_cfg, flow_cfg), train_cfg.steps)
+    assert not state.reusable and not state.resume and "damaged" in state.reason
+    assert verify_catalog(copy_space).model.startswith(f"the checkpoint {checkpoint} is damaged")
