@@ -6,7 +6,7 @@ one Dask cluster serves every stage of a run, started only when a stage first ha
 (the default: deployments) a second run of the same catalog on the same Prefect server waits for the first
 (a Prefect concurrency limit per catalog, `flows.runtime.catalog_slot`), then takes the store's lock;
 without it (the CLI) the store's lock comes first and a busy catalog is refused, naming the run that
-holds it.
+holds it. On the loopback server a command started for itself there is no slot: the lock alone serves.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from prefect import flow, get_run_logger
 
 from flows.cluster import dask_cluster, dask_task_runner
 from flows.registry import BY_NAME, check, load_catalog, parse_stages
-from flows.runtime import QUIET_ENV, catalog_slot
+from flows.runtime import QUIET_ENV, catalog_slot, private_server
 from pipeline.errors import ConfigError, ShapeFlowError
 from pipeline.files import write_json
 from pipeline.lock import StoreLock
@@ -56,7 +56,9 @@ def pipeline_flow(
         check(stage, catalog, options)
     summaries: dict[str, Any] = {}
     with contextlib.ExitStack() as holds:
-        slot = catalog_slot(catalog_name, get_run_logger(), wait=queue)
+        # A server of this command's own is no one else's: its store lock serialises the writers, and a slot
+        # held there by a command killed with -9 would refuse the next one until the slot's lease expired.
+        slot = contextlib.nullcontext() if private_server() else catalog_slot(catalog_name, get_run_logger(), queue)
         lock = StoreLock(catalog.store_path, owner=f"pipeline run of {catalog_name}")
         for hold in (slot, lock) if queue else (lock, slot):
             holds.enter_context(hold)

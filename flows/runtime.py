@@ -61,6 +61,15 @@ def prefect_api(home: Path | None = None) -> Iterator[str]:
             shutil.rmtree(scratch, ignore_errors=True)
 
 
+_OWN_API: list[str] = []  # the API URL of the server this process started and still runs, if any
+
+
+def private_server() -> bool:
+    """Whether the Prefect API in use is the loopback server this command started for itself (no one else's:
+    its store lock alone serialises the writers of a catalog, see flows/pipeline.py)."""
+    return bool(_OWN_API) and os.environ.get("PREFECT_API_URL") == _OWN_API[-1]
+
+
 @contextlib.contextmanager
 def _own_server(home: Path) -> Iterator[str]:
     saved = {key: os.environ.get(key) for key in ("PREFECT_API_URL", "PREFECT_HOME")}
@@ -74,10 +83,12 @@ def _own_server(home: Path) -> Iterator[str]:
     process, api_url = start_prefect_server(home=home)
     # Dask workers are separate processes: they learn the URL (and the home) from the environment they inherit.
     os.environ["PREFECT_API_URL"] = api_url
+    _OWN_API.append(api_url)
     try:
         with temporary_settings({PREFECT_API_URL: api_url, PREFECT_HOME: str(home)}):
             yield api_url
     finally:
+        _OWN_API.remove(api_url)
         _drain_prefect_clients()
         for key, value in saved.items():
             if value is None:
