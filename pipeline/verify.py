@@ -13,7 +13,6 @@ A damaged model is trained anew by `shapeflow train` (it sees the damage itself)
 
 from __future__ import annotations
 
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,7 @@ from typing import Any
 from pipeline import store
 from pipeline.catalog import Catalog
 from pipeline.errors import StoreError
-from pipeline.files import TMP_PREFIX, atomic_write, temporary_name
+from pipeline.files import TMP_PREFIX, atomic_write
 from pipeline.records import ModelManifest
 
 # The stage that writes (and recomputes) each group's records.
@@ -91,9 +90,7 @@ def repair_catalog(catalog: Catalog, found: Verification) -> list[str]:
         if record == ROOT:
             continue
         group, name = record.split("/", 1)
-        trash = temporary_name(store_path / group / name, "damaged-")
-        (store_path / group / name).rename(trash)  # out of sight at once, then deleted
-        shutil.rmtree(trash, ignore_errors=True)
+        store.remove_record(store_path, group, name)
         if group not in OWNER:  # a failure record: its item is retried anyway
             done.append(f"{record}: removed")
             continue

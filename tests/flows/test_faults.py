@@ -116,7 +116,7 @@ def test_kill_9_at_random_points_in_each_stage_then_rerun(tmp_path):
                "--no-progress", "--summary-json", str(tmp_path / "summary.json")]  # fmt: skip
     rng = random.Random(SEED)
     log = tmp_path / "runs.log"
-    figures = []
+    figures, most = [], 0
     for stage, within in KILL_WITHIN.items():
         before = finished_records(catalog.store_path) if catalog.store_path.is_dir() else {}
         started = time.monotonic()
@@ -124,14 +124,16 @@ def test_kill_9_at_random_points_in_each_stage_then_rerun(tmp_path):
         assert code == -signal.SIGKILL, f"the run ended ({code}) before its kill in {stage}: {log.read_text()[-3000:]}"
         left = still_alive(seen)
         assert not left, f"left behind by the run killed in {killed_in}: {left}"
-        assert len(seen) >= 3  # it had started its Prefect server and its Dask workers
+        assert seen  # its own Prefect server at least (Dask starts with a stage's first chunk)
         found = verify_catalog(catalog)
         assert found.ok, found.damaged
         after = finished_records(catalog.store_path)
         assert {r: after.get(r) for r in before} == before, "a record finished before the run was redone"
         figures.append(f"{stage}: killed in {killed_in} after {time.monotonic() - started:.0f} s, "
                        f"{len(after)} records, {len(seen)} processes gone")  # fmt: skip
+        most = max(most, len(seen))
 
+    assert most >= 3  # some kill hit a run with its server, its Dask workers and their items' processes
     before = finished_records(catalog.store_path)
     code, _, seen = run_until(command, env, log, catalog.store_path, None, 0)
     assert code == 0, log.read_text()[-3000:]
