@@ -1,4 +1,4 @@
-"""Benchmarks of the ShapeFlow deformer: training-step cost and inference speed, or training quality.
+"""Benchmarks of the ShapeFlow deformer: training-step cost and inference speed.
 
     python bench/bench_train.py speed [--full] [--out bench/results/train.md]
         Seconds per training step and NFE (forward / backward) for the light and paper presets, batch
@@ -17,10 +17,7 @@
         Adam; as ../shared/bench/plain_step.py), and a 2048^3 matmul for the ceiling. Prints medians,
         the ratio, GFLOP/s and % of the ceiling, and the s/step of train_deformation_space itself.
 
-    python bench/bench_train.py quality [--data shapes.npz | --data module:function] [--minutes 5]
-        Trains the light preset for N minutes and prints the held-out Chamfer ratio to the identity map
-        over time. --data: an .npz of {shape_id: (N, 3) points}, or a callable returning such a dict;
-        without it, 40 procedural chairs (MODEL.md calibration-like) are generated.
+    Training quality (held-out ratio, SMS gain, per recipe change): bench/ablate_train.py.
 
 Thread count: torch's default (all cores) unless --threads is given.
 """
@@ -28,8 +25,6 @@ Thread count: torch's default (all cores) unless --threads is given.
 from __future__ import annotations
 
 import argparse
-import importlib
-import json
 import os
 import platform
 import sys
@@ -285,131 +280,6 @@ def run_speed(args) -> str:
     return "\n".join(lines) + "\n"
 
 
-# ------------------------------------------------------------------------------------------ quality
-def procedural_chairs(n: int = 40, points: int = 2048, seed: int = 0) -> dict[str, np.ndarray]:
-    """Chairs made of boxes (seat, back, optional arms) and cylinder legs, area-weighted surface samples,
-    each scaled into the unit cube (longest side 1, centred)."""
-    rng = np.random.default_rng(seed)
-    chairs = {}
-    for k in range(n):
-        sw, sd, st = rng.uniform(0.4, 0.6), rng.uniform(0.35, 0.55), rng.uniform(0.04, 0.08)
-        lh, lr = rng.uniform(0.35, 0.55), rng.uniform(0.02, 0.035)
-        bh, bt, tilt = rng.uniform(0.3, 0.6), rng.uniform(0.03, 0.06), rng.uniform(-0.05, 0.3)
-        parts = [
-            ("box", (0, lh + st / 2, 0), (sw / 2, st / 2, sd / 2), 0.0),
-            ("box", (0, lh + st + bh / 2, -sd / 2 + bt / 2), (sw / 2, bh / 2, bt / 2), tilt),
-        ]
-        for sx in (-1, 1):
-            for sz in (-1, 1):
-                parts.append(("cyl", (sx * (sw / 2 - lr), lh / 2, sz * (sd / 2 - lr)), (lr, lh / 2), 0.0))
-        if k % 3 == 0:
-            ah = rng.uniform(0.15, 0.25)
-            for sx in (-1, 1):
-                parts.append(("box", (sx * (sw / 2 - 0.02), lh + st + ah, 0), (0.02, 0.02, sd / 2), 0.0))
-                parts.append(("cyl", (sx * (sw / 2 - 0.02), lh + st + ah / 2, sd / 2 - 0.03), (0.015, ah / 2), 0.0))
-        areas = []
-        for kind, _, size, _ in parts:
-            if kind == "box":
-                a, b, c = size
-                areas.append(8 * (a * b + b * c + a * c))
-            else:
-                r, h = size
-                areas.append(2 * np.pi * r * 2 * h)
-        counts = rng.multinomial(points, np.array(areas) / np.sum(areas))
-        pts = []
-        for (kind, centre, size, tilt), m in zip(parts, counts, strict=True):
-            if m == 0:
-                continue
-            if kind == "box":
-                half = np.array(size)
-                face_area = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]] * 2)
-                face = rng.choice(6, m, p=face_area / face_area.sum())
-                p = rng.uniform(-1, 1, (m, 3)) * half
-                axis = face % 3
-                p[np.arange(m), axis] = np.where(face < 3, 1, -1) * half[axis]
-                if tilt:  # rotate the back about x through its bottom edge
-                    c, s = np.cos(tilt), np.sin(tilt)
-                    y, z = p[:, 1] + half[1], p[:, 2]
-                    p[:, 1], p[:, 2] = c * y - s * z - half[1], s * y + c * z - s * half[1]
-            else:
-                r, h = size
-                th = rng.uniform(0, 2 * np.pi, m)
-                p = np.stack((r * np.cos(th), rng.uniform(-h, h, m), r * np.sin(th)), axis=1)
-            pts.append(p + np.array(centre))
-        x = np.concatenate(pts)
-        lo, hi = x.min(0), x.max(0)
-        chairs[f"chair_{k:03d}"] = ((x - (lo + hi) / 2) / (hi - lo).max()).astype(np.float32)
-    return chairs
-
-
-def load_shapes(spec: str | None) -> dict[str, np.ndarray]:
-    if spec is None:
-        return procedural_chairs()
-    if spec.endswith(".npz"):
-        with np.load(spec) as data:
-            return {k: np.asarray(data[k], np.float32) for k in data.files}
-    module, _, func = spec.partition(":")
-    return dict(getattr(importlib.import_module(module), func)())
-
-
-def _overrides(items: list[str] | None) -> dict:
-    """["lr_net=2e-3", "widths=[32,32]"] -> {"lr_net": 0.002, "widths": [32, 32]} (JSON values, else strings)."""
-    out = {}
-    for item in items or []:
-        key, _, value = item.partition("=")
-        try:
-            out[key] = json.loads(value)
-        except ValueError:
-            out[key] = value
-    return out
-
-
-def run_quality(args) -> str:
-    shapes = load_shapes(args.data)
-    flow_cfg = FlowConfig.preset(args.preset, **_overrides(args.flow))
-    cfg = TrainConfig.preset(
-        args.preset,
-        steps=10**7,
-        max_seconds=args.minutes * 60.0,
-        val_every=args.val_every,
-        checkpoint_every=10**6,
-        seed=args.seed,
-        **_overrides(args.train),
-    )
-    marks: list[tuple[float, int, float]] = []  # (wall s, step, held-out ratio)
-    t0 = time.perf_counter()
-
-    def progress(step: int, loss: float, val: float | None) -> None:
-        if val is not None:
-            marks.append((time.perf_counter() - t0, step, val))
-            print(
-                f"  {marks[-1][0]:7.1f} s  step {step:6d}  loss {loss:.5f}  held-out / identity {val:.3f}",
-                flush=True,
-            )
-
-    with tempfile.TemporaryDirectory() as tmp:
-        res = train_deformation_space(shapes, cfg, flow_cfg, Path(tmp), resume=False, progress=progress)
-    val_s = sum(v["seconds"] for v in res.val_history)
-    lines = [
-        f"# Training quality ({args.preset} preset, {len(shapes)} shapes: {len(res.train_ids)} train, "
-        f"{len(res.val_ids)} held out; {args.minutes} min budget)",
-        "",
-        f"- data: {args.data or 'procedural chairs (bench/bench_train.py)'}; device {default_device()}, "
-        f"overrides train {_overrides(args.train)} flow {_overrides(args.flow)}, "
-        f"threads {torch.get_num_threads()}",
-        f"- {res.steps_done} steps in {res.seconds:.0f} s ({val_s:.0f} s of it validating: held-out latents "
-        f"fitted {cfg.val_fit_steps} Adam steps with the network frozen, init {cfg.embed_init!r}); "
-        f"Chamfer {cfg.chamfer!r} on {cfg.val_points} fixed points per shape, {cfg.val_pairs} pairs both ways",
-        "- training pairs: the same score on fixed training pairs with their trained latents (diagnostic)",
-        "",
-        "| wall s | step | held-out Chamfer / identity | training pairs / identity |",
-        "|---|---|---|---|",
-    ]
-    train_ratio = {v["step"]: v.get("train_ratio", float("nan")) for v in res.val_history}
-    lines += [f"| {t:.0f} | {s} | {v:.3f} | {train_ratio.get(s, float('nan')):.3f} |" for t, s, v in marks]
-    return "\n".join(lines) + "\n"
-
-
 # ------------------------------------------------------------------------------------------ compare
 class _PlainMLP(torch.nn.Module):
     """The plain baseline's network: nn.Linear layers on [x, z] per point (3 x 64 ELU, latent 32)."""
@@ -593,20 +463,10 @@ def main(argv: list[str] | None = None) -> None:
     sc.add_argument("--train-steps", type=int, default=40, help="steps of the train_deformation_space timing")
     sc.add_argument("--out", default=str(Path(__file__).parent / "results" / "train_compare.md"))
     sc.add_argument("--threads", type=int)
-    sq = sub.add_parser("quality")
-    sq.add_argument("--data", help=".npz of {id: (N, 3)} or module:callable returning such a dict")
-    sq.add_argument("--minutes", type=float, default=5.0)
-    sq.add_argument("--preset", default="light")
-    sq.add_argument("--val-every", type=int, default=100)
-    sq.add_argument("--seed", type=int, default=0)
-    sq.add_argument("--train", nargs="*", metavar="KEY=VALUE", help="TrainConfig overrides (JSON values)")
-    sq.add_argument("--flow", nargs="*", metavar="KEY=VALUE", help="FlowConfig overrides (JSON values)")
-    sq.add_argument("--out", help="also write the table to this Markdown file")
-    sq.add_argument("--threads", type=int)
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    text = {"speed": run_speed, "compare": run_compare, "quality": run_quality}[args.mode](args)
+    text = {"speed": run_speed, "compare": run_compare}[args.mode](args)
     print()
     print(text)
     if args.out:

@@ -12,6 +12,7 @@ Presets by name: `FlowConfig.preset("light" | "paper")`, `TrainConfig.preset("li
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
@@ -27,6 +28,7 @@ SYMMETRY_PLANES: dict[str, int] = {"yz": 0, "xz": 1, "xy": 2}  # plane -> index 
 PAIR_MODES: tuple[str, ...] = ("hub", "direct")
 CHAMFER_KINDS: tuple[str, ...] = ("squared", "l1")
 EMBED_INITS: tuple[str, ...] = ("nearest", "random")
+LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")
 
 
 def _from_dict(cls: type, data: dict[str, Any]) -> Any:
@@ -185,6 +187,21 @@ class TrainConfig:
     lr_latents: float = 1e-2
     # Standard deviation of the N(0, std^2) initial latent codes (paper: 0.1).
     latent_init_std: float = 0.1
+    # Learning-rate schedule of both groups, a pure function of the step (nothing to checkpoint):
+    # "constant", or "cosine" (half a cosine from the base rates down to lr_final_factor x them at `steps`).
+    # Either starts with a linear warm-up over `warmup_steps`. With "cosine" the horizon is `steps`, so
+    # resuming with a raised `steps` continues on the longer schedule (a jump up from where it had decayed).
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    lr_final_factor: float = 0.0
+    # Latent prior (auto-decoder, as DeepSDF): adds latent_reg x mean ||z||^2 over the batch's rows to the
+    # loss (a Gaussian prior on the codes: keeps the latent table compact so that held-out shapes, fitted
+    # with few steps from a nearby code, land among the training codes).
+    latent_reg: float = 0.0
+    # Hub prior: adds this x the mean squared distance a training point travels to the hub (Phi_i0(x) - x).
+    # Without it the hub is wherever the legs meet, possibly far from every shape, and canonical-space
+    # neighbours need not be semantic ones; with it the hub is the collection's closest common shape.
+    hub_displacement_weight: float = 0.0
     # Write last.pt every this many steps (and at the end).
     checkpoint_every: int = 100
     # Validate on the held-out shapes every this many steps (0: only at the end).
@@ -258,7 +275,7 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ConfigError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("val_every", "val_fit_steps", "edge_loss_weight"):
+        for name in ("val_every", "val_fit_steps", "edge_loss_weight", "warmup_steps", "latent_reg", "hub_displacement_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.val_refs < 1:
@@ -268,6 +285,12 @@ class TrainConfig:
         for name in ("lr_net", "lr_latents", "latent_init_std", "embed_lr", "embed_init_std"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(
+                f"TrainConfig.lr_schedule: unknown schedule {self.lr_schedule!r}; valid are {list(LR_SCHEDULES)}"
+            )
+        if not 0.0 <= self.lr_final_factor <= 1.0:
+            raise ConfigError(f"TrainConfig.lr_final_factor must be in [0, 1], got {self.lr_final_factor}")
         if self.chamfer not in CHAMFER_KINDS:
             raise ConfigError(f"TrainConfig.chamfer: unknown kind {self.chamfer!r}; valid are {list(CHAMFER_KINDS)}")
         if self.embed_init not in EMBED_INITS:
@@ -290,6 +313,17 @@ class TrainConfig:
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)
+
+    def lr_factor(self, step: int) -> float:
+        """Multiplier of the base learning rates for the update that makes step `step` + 1 (step from 0)."""
+        factor = 1.0
+        if self.warmup_steps and step < self.warmup_steps:
+            factor = (step + 1) / self.warmup_steps
+        if self.lr_schedule == "cosine":
+            span = max(1, self.steps - self.warmup_steps)
+            progress = min(1.0, max(0.0, (step - self.warmup_steps) / span))
+            factor *= self.lr_final_factor + (1.0 - self.lr_final_factor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+        return factor
 
     def identity_dict(self) -> dict[str, Any]:
         """The fields that define what is trained (a resume must match them exactly)."""

@@ -232,7 +232,8 @@ def _sample_pairs(n: int, count: int, gen: torch.Generator) -> tuple[Tensor, Ten
     return i, j
 
 
-def _step_loss(run: _Run, bank: PointBank, edges: _EdgeBank | None) -> Tensor:
+def _step_loss(run: _Run, bank: PointBank, edges: _EdgeBank | None) -> tuple[Tensor, Tensor]:
+    """(data loss: Chamfer [+ edge term], the recorded figure; objective: data loss + hub and latent priors)."""
     cfg, gen = run.cfg, run.gen
     i, j = _sample_pairs(len(run.train_ids), cfg.batch_pairs, gen)
     rows = torch.cat((i, j))
@@ -251,7 +252,13 @@ def _step_loss(run: _Run, bank: PointBank, edges: _EdgeBank | None) -> Tensor:
     if edges is not None:
         ea, eb = edges.sample(rows, cfg.edges_per_shape, gen)
         state = torch.cat((xs, ea, eb), dim=1)  # edge endpoints ride along in the same solve
-    out = run.model.pair(state, z_src, z_dst)
+    hub = None
+    if cfg.hub_displacement_weight > 0:
+        hub = run.model.to_hub(state, z_src)  # the pair's own first leg (hub mode), one more solve (direct)
+    if hub is not None and run.flow_cfg.pair_mode == "hub":
+        out = run.model.from_hub(hub, z_dst)
+    else:
+        out = run.model.pair(state, z_src, z_dst)
     # Mean over pairs of C(Phi_ij X_i, X_j) + C(X_i, Phi_ji X_j) (Chamfer is symmetric in its arguments).
     loss = 2.0 * chamfer(out[:, :n], targets, cfg.chamfer).mean()
     if edges is not None:
@@ -259,7 +266,14 @@ def _step_loss(run: _Run, bank: PointBank, edges: _EdgeBank | None) -> Tensor:
         da = out[:, n : n + e] - out[:, n + e :]
         before = torch.linalg.vector_norm(ea - eb, dim=-1)
         loss = loss + cfg.edge_loss_weight * (torch.linalg.vector_norm(da, dim=-1) - before).abs().mean()
-    return loss
+    objective = loss
+    if hub is not None:
+        # Mean squared distance each point travels to the hub: the hub becomes the shape the collection is
+        # closest to (an atlas), not wherever the legs happen to meet; parts then meet parts there.
+        objective = objective + cfg.hub_displacement_weight * ((hub[:, :n] - xs) ** 2).sum(-1).mean()
+    if cfg.latent_reg > 0:
+        objective = objective + cfg.latent_reg * (z_src * z_src).sum(-1).mean()
+    return loss, objective
 
 
 class _Validator:
@@ -396,20 +410,23 @@ def train_deformation_space(
 
     stopped_early = False
     while run.step < cfg.steps:
-        loss = _step_loss(run, bank, edges)
+        loss, objective = _step_loss(run, bank, edges)
         step = run.step + 1
-        if not bool(torch.isfinite(loss)):
+        if not bool(torch.isfinite(objective)):
             raise TrainingError(
-                f"non-finite loss {float(loss.detach())} at step {step}; "
+                f"non-finite loss {float(objective.detach())} at step {step}; "
                 f"{last_path} keeps the last good state (step {saved_step})"
             )
         run.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        objective.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(params, float("inf"))
         if not bool(torch.isfinite(gnorm)):
             raise TrainingError(
                 f"non-finite gradient at step {step}; {last_path} keeps the last good state (step {saved_step})"
             )
+        factor = cfg.lr_factor(run.step)
+        for group, base in zip(run.optimizer.param_groups, (cfg.lr_net, cfg.lr_latents), strict=True):
+            group["lr"] = base * factor
         run.optimizer.step()
         run.step = step
         run.loss_history.append(float(loss.detach()))
