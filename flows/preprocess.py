@@ -1,8 +1,9 @@
 """Prefect flow `preprocess`: every shape of a catalog into the catalog's Zarr store, on Dask.
 
-The stage itself is `pipeline.stages.preprocess` (keys by content, the pure `preprocess_shape`, records);
-this flow runs it: new or changed shapes only, each guarded, a run killed midway resumes with the shapes it
-had not finished, and failures are recorded in the store (file and reason) and never stop the run.
+The stage itself is `pipeline.stages.preprocess` (a survey of every shape, the catalog's frames, then the
+pure `preprocess_shape` in each shape's frame; keys by content); this flow runs it: new or changed shapes
+only, each guarded, a run killed midway resumes with the shapes it had not finished, and failures are
+recorded in the store (file and reason) and never stop the run.
 """
 
 from __future__ import annotations
@@ -40,12 +41,14 @@ def preprocess_flow(
     catalog = load_catalog(catalog_file, catalog_name)
     store.init_store(catalog.store_path)
     store.clean_temporaries(catalog.store_path)
-    items, gone = preprocess.plan(catalog)
-    context = preprocess.Context(catalog.config("preprocess"), catalog.label_names, catalog.store_path)
-    run = run_stage(preprocess.SHAPES, catalog, items, context, retry_failed, chunk_size, show_progress)
-    summary = preprocess.finish(catalog, run, gone, time.perf_counter() - started)
+
+    def runner(stage, items, context):
+        return run_stage(stage, catalog, items, context, retry_failed, chunk_size, show_progress)
+
+    run, frames, gone = preprocess.preprocess_catalog(catalog, runner)
+    summary = preprocess.finish(catalog, run, frames, gone, time.perf_counter() - started)
     observe.materialize(catalog.store_path / "shapes", f"shapes {catalog.name}", "preprocessed shapes (Zarr)",
-                        [Path(catalog_file)], {"ready": len(run.ready), "failed": len(run.failures)})  # fmt: skip
+                        [Path(catalog_file)], {"ready": len(run.ready), "failed": len(summary["failed"])})  # fmt: skip
     observe.publish("preprocess", summary, describe)
     if fail_on_error and summary["failed"]:
         lines = "\n".join(f"  {f['source']}: {f['reason']}" for f in summary["failed"])
@@ -61,6 +64,11 @@ def describe(summary: dict[str, Any]) -> str:
     ]
     if summary["shape_seconds"]:
         lines.append(f"  {sum(summary['shape_seconds']) / len(summary['shape_seconds']):.2f} s of work per shape")
+    turned = summary.get("alignment", {}).get("turned", {})
+    if turned and summary["alignment"].get("aligned"):
+        named = ", ".join(f"{sid} {turn}" for sid, turn in list(turned.items())[:8])
+        more = f" and {len(turned) - 8} more" if len(turned) > 8 else ""
+        lines.append(f"  aligned to {summary['alignment']['reference']}: {len(turned)} shape(s) turned ({named}{more})")
     lines += [f"  warning: {summary['warning']}"] if summary.get("warning") else []
     lines += [f"  DAMAGED, recomputed: {damage}" for damage in summary.get("damaged", [])]
     lines += [f"  FAILED {f['source']}: {f['reason']}" for f in summary["failed"]]

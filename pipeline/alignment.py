@@ -7,8 +7,9 @@ rigidly, before training, onto a common reference: the catalog's medoid shape. F
 
 1. the best of the 24 proper axis-aligned rotations (the rotation group of the cube: every choice of up
    axis and facing, never a mirror), scored by the symmetric Chamfer distance to the reference;
-2. a small refinement of the facing: a turn about the up axis (default y) within +-30 degrees, searched
-   on a 2-degree grid. Only about the up axis: objects stand on the ground, and a free rigid refinement
+2. a small refinement of the facing: a turn about the up axis (default y) within +-50 degrees, searched
+   on a 2-degree grid (a little over half the step between two cube rotations: any turn about the up
+   axis is recovered). Only about the up axis: objects stand on the ground, and a free rigid refinement
    (ICP) between two DIFFERENT shapes tilts them by several degrees to match, say, a more reclined back
    (measured on the procedural chairs: 6-9 degree spurious tilts for a 6% lower Chamfer).
 Each step is kept only when it lowers the Chamfer distance clearly (KEEP_MARGIN, REFINE_MARGIN), so a
@@ -110,7 +111,7 @@ def align_to(
     points: np.ndarray,
     reference: np.ndarray,
     up_axis: str = "y",
-    max_turn_deg: float = 30.0,
+    max_turn_deg: float = 50.0,
     turn_step_deg: float = 2.0,
 ) -> AlignResult:
     """Turn `points` (N, 3) onto `reference` (M, 3), both centred: the best cube rotation, then the best turn
@@ -136,14 +137,67 @@ def align_to(
     return AlignResult(rotation=r, candidate=best, chamfer_as_is=as_is, chamfer_aligned=aligned)
 
 
-def medoid(point_sets: Sequence[np.ndarray]) -> int:
-    """Index of the set with the smallest summed symmetric Chamfer distance to all others."""
-    trees = [cKDTree(np.asarray(p, dtype=np.float64)) for p in point_sets]
+#: Share of corresponding points (the best-matching ones) a turn is fitted to and scored on: an articulated
+#: body's moved limbs are left out, its torso and the limbs that stayed decide its facing.
+TRIM = 0.7
+
+
+def _trimmed_distance(p: np.ndarray, q: np.ndarray) -> float:
+    d = np.sort(np.linalg.norm(p - q, axis=1))
+    return float(d[: max(1, int(TRIM * len(d)))].mean())
+
+
+def _best_turn(p: np.ndarray, q: np.ndarray, up: int) -> np.ndarray:
+    """The turn about axis `up` that best takes corresponding points p onto q (both (N, 3), centred),
+    fitted on the best-matching TRIM share of the points (three rounds)."""
+    a, b = (k for k in range(3) if k != up)
+    keep = np.arange(len(p))
+    turn = np.eye(3)
+    for _ in range(3):
+        pk, qk = p[keep], q[keep]
+        angle = np.degrees(np.arctan2((pk[:, a] * qk[:, b] - pk[:, b] * qk[:, a]).sum(),
+                                      (pk[:, a] * qk[:, a] + pk[:, b] * qk[:, b]).sum()))  # fmt: skip
+        turn = min((about_axis(up, angle), about_axis(up, -angle)), key=lambda t: _trimmed_distance(pk @ t.T, qk))
+        residual = np.linalg.norm(p @ turn.T - q, axis=1)
+        keep = np.argsort(residual)[: max(3, int(TRIM * len(p)))]
+    return turn
+
+
+def align_corresponding(points: np.ndarray, reference: np.ndarray, up_axis: str = "y") -> AlignResult:
+    """Turn `points` (N, 3) onto `reference` (N, 3) when point k of one corresponds to point k of the other
+    (shapes that share connectivity): for every cube rotation, the best turn about the up axis, fitted to
+    the corresponding points (`_best_turn`); scored by their trimmed mean distance. Kept only when clearly
+    better than leaving the shape as it is (KEEP_MARGIN), like `align_to`."""
+    if up_axis not in AXES:
+        raise ValueError(f"up_axis must be one of {sorted(AXES)}, got {up_axis!r}")
+    p = np.asarray(points, np.float64) - np.mean(points, axis=0)
+    q = np.asarray(reference, np.float64) - np.mean(reference, axis=0)
+    if p.shape != q.shape:
+        raise ValueError(f"corresponding point sets differ in shape: {p.shape} vs {q.shape}")
+    up = AXES[up_axis]
+    cands = [_best_turn(p @ c.T, q, up) @ c for c in cube_rotations()]
+    scores = [_trimmed_distance(p @ r.T, q) for r in cands]
+    as_is = _trimmed_distance(p, q)
+    best = int(np.argmin(scores))
+    if scores[best] > KEEP_MARGIN * as_is:
+        return AlignResult(np.eye(3), 0, as_is, as_is)
+    return AlignResult(cands[best], nearest_cube_rotation(cands[best]), as_is, scores[best])
+
+
+def medoid(point_sets: Sequence[np.ndarray], corresponding: bool = False) -> int:
+    """Index of the set with the smallest summed distance to all others: symmetric Chamfer, or (sets of
+    corresponding points) the mean distance between corresponding points, each set centred."""
     n = len(point_sets)
+    if corresponding:
+        centred = [np.asarray(p, np.float64) - np.mean(p, axis=0) for p in point_sets]
+        dist = lambda i, j: float(np.linalg.norm(centred[i] - centred[j], axis=1).mean())  # noqa: E731
+    else:
+        trees = [cKDTree(np.asarray(p, dtype=np.float64)) for p in point_sets]
+        dist = lambda i, j: _chamfer(point_sets[i], trees[j], point_sets[j], trees[i])  # noqa: E731
     total = np.zeros(n)
     for i in range(n):
         for j in range(i + 1, n):
-            d = _chamfer(point_sets[i], trees[j], point_sets[j], trees[i])
+            d = dist(i, j)
             total[i] += d
             total[j] += d
     return int(np.argmin(total))
@@ -180,21 +234,31 @@ def align_catalog(
     n_points: int = 1024,
     medoid_pool: int = 32,
     seed: int = 0,
+    reference: str | None = None,
+    corresponding: bool = False,
 ) -> CatalogAlignment:
     """Rotations that turn every shape onto the catalog's medoid shape, in the majority's frame.
 
-    The medoid is chosen among at most `medoid_pool` shapes (seeded) as they come. Every shape is aligned to
-    it; then the whole catalog is turned so that the orientation most shapes came in is kept: when the medoid
+    With `corresponding`, point k of every set corresponds to point k of every other (shapes that share
+    connectivity: the same vertices of each): shapes are turned by `align_corresponding`, which cannot
+    confuse the front and the back of a near-symmetric body as the Chamfer distance can; otherwise by
+    `align_to` (Chamfer).
+
+    The medoid is chosen among at most `medoid_pool` shapes (seeded) as they come, unless `reference` names
+    the shape to align to (a catalog keeps its reference from run to run). Every shape is aligned to it;
+    then the whole catalog is turned so that the orientation most shapes came in is kept: when the medoid
     itself came in a minority orientation (a z-up chair among y-up ones), the majority stays as it was and
     the minority, the medoid included, is turned."""
     ids = sorted(point_sets)
     if not ids:
         return CatalogAlignment(reference="", shapes={})
+    # the same draw for sets of the same size: corresponding points stay corresponding
     pts = {sid: subsample(point_sets[sid], n_points, seed) for sid in ids}
     rng = np.random.default_rng(seed)
     pool = ids if len(ids) <= medoid_pool else sorted(rng.choice(ids, medoid_pool, replace=False).tolist())
-    ref = pool[medoid([pts[s] for s in pool])]
-    results = {sid: align_to(pts[sid], pts[ref], up_axis) for sid in ids}
+    ref = reference if reference in pts else pool[medoid([pts[s] for s in pool], corresponding)]
+    align = align_corresponding if corresponding else align_to
+    results = {sid: align(pts[sid], pts[ref], up_axis) for sid in ids}
     classes = [nearest_cube_rotation(r.rotation) for r in results.values()]
     counts = np.bincount(classes, minlength=24)
     frame = cube_rotations()[int(np.argmax(counts))].T  # undo the majority's turn (ties: the lowest index)

@@ -118,6 +118,9 @@ class PreprocessManifest(Manifest):
     gone: tuple[str, ...] = ()  # records kept in the store for shapes no longer in the catalog
     label_names: tuple[str, ...] = ()
     config: dict[str, Any] = field(default_factory=dict)
+    # the catalog's frames (pipeline.normalisation.CatalogFrames.to_dict), what they were computed from
+    # ("key") and the reference shape's survey key: the next run reuses them, or keeps the reference
+    alignment: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

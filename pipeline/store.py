@@ -6,7 +6,9 @@ go, and every array carries ``dimension_names`` and ``units``/``frame`` attrs, s
 ``xarray.open_zarr(STORE, group="canonical/<id>")`` opens any record as a Dataset)::
 
     STORE/                      root group; its attrs hold one manifest per stage (written by flows only)
-      shapes/<shape_id>/        preprocessed shape: vertices, faces, samples, occupancy, labels, transform
+      survey/<shape_id>/        what deciding the catalog's frames needs of each input mesh (preprocess)
+      shapes/<shape_id>/        preprocessed shape: vertices, faces, samples, occupancy, labels, transform,
+                                and the input mesh in the same frame (original_vertices, original_faces)
       canonical/<shape_id>/     shape deformed to the hub
       correspondence/<shape_id>/ dense maps to the reference templates
       assets/<asset_id>/        per-vertex maps of a deformed asset
@@ -46,7 +48,7 @@ from pipeline import integrity
 from pipeline.errors import DamagedRecordError, StoreError
 from pipeline.files import TMP_PREFIX, atomic_write, replace_dir
 
-STAGE_GROUPS = ("shapes", "canonical", "correspondence", "assets", "failures")
+STAGE_GROUPS = ("survey", "shapes", "canonical", "correspondence", "assets", "failures")
 UNCHECKED = "written without checksums (by an older version)"
 
 
@@ -76,12 +78,19 @@ DIMENSIONS: dict[str, tuple[str, ...]] = {
     "occupancy": ("query",),
     "surface_canonical": ("point", "xyz"),
     "vertices_canonical": ("vertex", "xyz"),
+    "original_vertices": ("original_vertex", "xyz"),
+    "original_faces": ("original_face", "corner"),
+    "original_face_labels": ("original_face",),
+    "original_canonical": ("original_vertex", "xyz"),
+    "points": ("point", "xyz"),
+    "hull": ("hull_point", "xyz"),
+    "centroid": ("xyz",),
     "canonical": ("vertex", "xyz"),
     "labels": ("vertex",),
     "target_vertex": ("vertex",),
     "target_distance": ("vertex",),
 }
-_MAP_DIMENSIONS = {"vertex": ("vertex",), "sample": ("point",)}
+_MAP_DIMENSIONS = {"vertex": ("vertex",), "sample": ("point",), "original": ("original_vertex",)}
 NORMALISED = "normalised"  # the shape's unit cube (record attrs frame.to_original maps it back)
 CANONICAL = "canonical"  # the hub frame every shape is deformed to
 TARGET = "target normalised"  # an asset's target's normalised frame
@@ -92,10 +101,17 @@ ARRAY_ATTRS: dict[tuple[str, str], dict[str, str]] = {
     ("shapes", "surface_points"): {"units": _LENGTH, "frame": NORMALISED},
     ("shapes", "occupancy_points"): {"units": _LENGTH, "frame": NORMALISED},
     ("shapes", "surface_normals"): {"units": "unit vector", "frame": NORMALISED},
+    ("shapes", "original_vertices"): {"units": _LENGTH, "frame": NORMALISED},
+    ("shapes", "original_faces"): {"units": "original vertex index"},
+    ("survey", "points"): {"units": "source units", "frame": "original"},
+    ("survey", "hull"): {"units": "source units", "frame": "original"},
+    ("survey", "centroid"): {"units": "source units", "frame": "original"},
+    ("survey", "vertices"): {"units": "source units", "frame": "original"},
     ("shapes", "faces"): {"units": "vertex index"},
     ("shapes", "occupancy"): {"units": "inside (boolean)"},
     ("canonical", "surface_canonical"): {"units": _LENGTH, "frame": CANONICAL},
     ("canonical", "vertices_canonical"): {"units": _LENGTH, "frame": CANONICAL},
+    ("canonical", "original_canonical"): {"units": _LENGTH, "frame": CANONICAL},
     ("assets", "vertices"): {"units": _LENGTH, "frame": TARGET},
     ("assets", "canonical"): {"units": _LENGTH, "frame": CANONICAL},
     ("assets", "target_vertex"): {"units": "target vertex index"},

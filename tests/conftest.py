@@ -79,7 +79,6 @@ def tiny_space(tmp_path_factory):
     import torch
 
     from flows.registry import load_catalog
-    from pipeline import store
     from pipeline.records import ModelManifest
     from pipeline.stages import canonicalize, preprocess, train
     from pipeline.stages.base import run_items
@@ -88,15 +87,12 @@ def tiny_space(tmp_path_factory):
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("tiny_space")
     catalog = load_catalog(write_tiny_catalog(root), "tiny")
-    store.init_store(catalog.store_path)
-    items, gone = preprocess.plan(catalog)
-    context = preprocess.Context(catalog.config("preprocess"), catalog.label_names, catalog.store_path)
-    preprocess.finish(catalog, run_items(preprocess.SHAPES, catalog.store_path, items, context), gone, 0.0)
-    ids = [item.id for item in items]
+    run, _ = preprocess.run_in_memory(catalog)
+    ids = run.ready
     train_cfg, flow_cfg = catalog.config("train").configs()
     points = train.load_surface_points(catalog.store_path, ids)
     result = train.train_space(points, train_cfg, flow_cfg, catalog.layout.model_run("tiny" * 4), resume=False)
-    keys = {item.id: item.key for item in items}
+    keys = run.keys
     history = train.trained_history(result, train_cfg.steps)
     train.record_model(catalog.layout, str(result.best_checkpoint), result.latents, {sid: "train" for sid in ids},
                        keys, train.config_key(train_cfg, flow_cfg), "light", history)  # fmt: skip

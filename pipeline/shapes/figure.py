@@ -39,6 +39,11 @@ _BONES = (
     ("shin_r", "knee_r", "thigh_r"),
 )
 JOINTS = tuple(j for _, j, _ in _BONES)
+# Body parts (per-vertex labels): the bones, with the hands and feet apart from the forearms and shins.
+PART_NAMES = (
+    "torso", "head", "upper_arm_l", "forearm_l", "hand_l", "upper_arm_r", "forearm_r", "hand_r",
+    "thigh_l", "shin_l", "foot_l", "thigh_r", "shin_r", "foot_r",
+)  # fmt: skip
 
 # Rest pose: arms 25 degrees below horizontal and legs 5 degrees apart, so that no limb is near another
 # and Euclidean-nearest labels never leak across the body.
@@ -69,6 +74,7 @@ class Figure:
     skeleton: Skeleton
     weights: np.ndarray  # (V, B) skinning weights, non-negative, rows sum to 1
     labels: np.ndarray  # (V,) int, the bone each vertex is nearest to (before smoothing)
+    parts: np.ndarray  # (V,) int, the body part (PART_NAMES) each vertex is nearest to
 
 
 @dataclass(frozen=True)
@@ -78,6 +84,7 @@ class _Capsule:
     r: float
     bone: str
     flatten: float = 1.0  # z is multiplied by this before the distance (an elliptic cross-section)
+    part: str = ""  # its body part (PART_NAMES) when not the bone's own name (hands, feet)
 
 
 def _proportions(seed: int) -> dict[str, float]:
@@ -119,12 +126,13 @@ def _layout(seed: int) -> tuple[list[_Capsule], dict[str, np.ndarray]]:
         sh = np.array([s * p["shoulder_x"], p["shoulder_y"], 0.0])
         wr = limb(sh, d, ("upper_arm", "forearm"), ("arm_r", "forearm_r"), (f"shoulder_{side}", f"elbow_{side}"))
         hand = wr + 0.03 * d
-        caps.append(_Capsule(tuple(hand), tuple(hand + 0.01 * d), p["hand_r"], f"forearm_{side}"))
+        caps.append(_Capsule(tuple(hand), tuple(hand + 0.01 * d), p["hand_r"], f"forearm_{side}", part=f"hand_{side}"))
         d = np.array([s * math.sin(_LEG_SPREAD), -math.cos(_LEG_SPREAD), 0.0])
         hip = np.array([s * p["hip_x"], p["hip_y"], 0.0])
         an = limb(hip, d, ("thigh", "shin"), ("thigh_r", "shin_r"), (f"hip_{side}", f"knee_{side}"))
         heel = an + np.array([0.0, -0.035, -0.01])
-        caps.append(_Capsule(tuple(heel), tuple(heel + np.array([0.0, -0.005, 0.09])), 0.03, f"shin_{side}"))
+        toe = heel + np.array([0.0, -0.005, 0.09])
+        caps.append(_Capsule(tuple(heel), tuple(toe), 0.03, f"shin_{side}", part=f"foot_{side}"))
     return caps, joints
 
 
@@ -246,9 +254,12 @@ def make_figure(n_faces_target: int = 4000, seed: int = 0, blend_width: float = 
         heads=_readonly(np.array([joint_pos[j] for j in JOINTS])),
     )
     cap_bone = np.array([index[c.bone] for c in caps])
-    labels = cap_bone[np.argmin(_capsule_distances(caps, vertices), axis=1)]
+    nearest = np.argmin(_capsule_distances(caps, vertices), axis=1)
+    labels = cap_bone[nearest]
+    parts = np.array([PART_NAMES.index(c.part or c.bone) for c in caps])[nearest]
     weights = _skinning_weights(vertices, faces, labels, len(bones), blend_width)
-    return Figure(_readonly(vertices), _readonly(faces), skeleton, _readonly(weights), _readonly(labels))
+    return Figure(_readonly(vertices), _readonly(faces), skeleton, _readonly(weights), _readonly(labels),
+                  _readonly(parts))
 
 
 def _check_pose(pose: Mapping[str, object]) -> dict[str, np.ndarray]:

@@ -1,4 +1,5 @@
-"""Procedural man-made shapes: parametric chairs and tables, in the spirit of CAD model families.
+"""Procedural shapes: parametric chairs and tables, in the spirit of CAD model families, and the family of
+articulated figures (`pipeline.shapes.figure_family`: one connectivity, known dense correspondence).
 
 Each shape is a set of labelled solid parts (boxes, cylinders) placed by continuous parameters
 (proportions, tilt, thickness) and discrete ones (leg style, back style, arms, stretchers) drawn
@@ -20,15 +21,18 @@ import numpy as np
 
 from pipeline.errors import CatalogError
 from pipeline.mesh_io import RawShape
+from pipeline.shapes.figure import PART_NAMES
 
-__all__ = ["FAMILIES", "LABEL_NAMES", "GENERATOR_VERSION", "generate_shape", "label_id"]
+__all__ = ["FAMILIES", "LABEL_NAMES", "GENERATOR_VERSION", "generate_shape", "generator_version", "label_id"]
 
 # Bump whenever the output for some (family, index, seed) changes: it is part of cache keys.
 GENERATOR_VERSION = "2"
+FIGURE_VERSION = "1"  # the figure family's own (pipeline.shapes.figure_family)
 
 LABEL_NAMES: dict[str, list[str]] = {
     "chair": ["seat", "back", "leg", "arm"],
     "table": ["top", "leg", "support"],
+    "figure": list(PART_NAMES),
 }
 
 # Segments around a cylinder: legs and columns, and the larger round parts.
@@ -301,25 +305,35 @@ def _union_with_labels(parts: list[_Part], family: str) -> tuple[np.ndarray, np.
     return vertices, faces, labels, int(union.genus())
 
 
+def generator_version(family: str) -> str:
+    """The version of a family's generator (part of its shapes' cache keys)."""
+    return FIGURE_VERSION if family == "figure" else GENERATOR_VERSION
+
+
 def generate_shape(family: str, index: int, seed: int = 0) -> RawShape:
     """Shape number ``index`` of a procedural family, deterministic in (family, index, seed).
 
     Returns a RawShape whose mesh is one closed manifold with a part label (ids into
-    LABEL_NAMES[family]) on every face and the generating parameters in ``metadata``.
+    LABEL_NAMES[family]) on every face and the generating parameters in ``metadata``. The members of the
+    `figure` family share one connectivity (vertex v of one is vertex v of every other).
     """
-    if family not in FAMILIES:
-        raise CatalogError(f"unknown procedural family {family!r}; valid families: {sorted(FAMILIES)}")
+    if family not in LABEL_NAMES:
+        raise CatalogError(f"unknown procedural family {family!r}; valid families: {sorted(LABEL_NAMES)}")
     if int(index) < 0 or int(seed) < 0:
         raise CatalogError(f"procedural {family}: index and seed must be >= 0 (got {index}, {seed})")
+    metadata = {"family": family, "index": int(index), "seed": int(seed),
+                "generator_version": generator_version(family), "label_names": list(LABEL_NAMES[family])}  # fmt: skip
+    if family == "figure":
+        from pipeline.shapes.figure_family import figure_member
+
+        member = figure_member(index, seed)
+        metadata |= {"genus": 0, "n_parts": len(PART_NAMES), "params": member.params}
+        vertices, faces, labels = member.vertices, member.faces, member.face_labels
+        return RawShape(f"procedural:figure/{int(index)}?seed={int(seed)}", vertices, faces, labels, metadata)
     rng = np.random.default_rng([int(seed), int(index), _FAMILY_CODES[family]])
     parts, params = FAMILIES[family](rng)
     vertices, faces, labels, genus = _union_with_labels(parts, family)
-    metadata = {
-        "family": family,
-        "index": int(index),
-        "seed": int(seed),
-        "generator_version": GENERATOR_VERSION,
-        "label_names": list(LABEL_NAMES[family]),
+    metadata |= {
         "genus": genus,
         "n_parts": len(parts),
         "params": {k: (round(v, 6) if isinstance(v, float) else v) for k, v in params.items()},

@@ -15,7 +15,6 @@ from flows.registry import load_catalog
 from pipeline import readers, store
 from pipeline.errors import CatalogError, InvalidMeshError
 from pipeline.stages import preprocess
-from pipeline.stages.base import run_items
 from pipeline.stages.preprocess import PreprocessConfig
 
 TETRA = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
@@ -38,9 +37,7 @@ def preprocess_all(catalog_file: Path):
     catalog = load_catalog(catalog_file, "mine")
     store.init_store(catalog.store_path)
     store.clean_temporaries(catalog.store_path)
-    items, _ = preprocess.plan(catalog)
-    ctx = preprocess.Context(catalog.config("preprocess"), catalog.label_names, catalog.store_path)
-    return catalog, run_items(preprocess.SHAPES, catalog.store_path, items, ctx)
+    return catalog, preprocess.run_in_memory(catalog)[0]
 
 
 def test_a_file_named_like_a_temporary_is_a_shape_like_any_other(tmp_path):

@@ -36,11 +36,7 @@ def record_ids(catalog, group: str) -> dict[str, int]:
 
 
 def preprocess_in_memory(catalog):
-    items, gone = preprocess.plan(catalog)
-    ctx = preprocess.Context(catalog.config("preprocess"), catalog.label_names, catalog.store_path)
-    run = run_items(preprocess.SHAPES, catalog.store_path, items, ctx)
-    preprocess.finish(catalog, run, gone, 0.0)
-    return run
+    return preprocess.run_in_memory(catalog)[0]
 
 
 def canonicalize_in_memory(catalog):

@@ -14,7 +14,7 @@ from flows.registry import load_catalog
 from pipeline import store
 from pipeline.errors import ConfigError, StoreError
 from pipeline.stages import preprocess
-from pipeline.stages.base import Item, ItemStage, process_items, run_items
+from pipeline.stages.base import Item, ItemStage, process_items
 from pipeline.stages.limits import ItemFailed, ItemLimits, run_bounded
 
 TIGHT = ItemLimits(max_seconds=2.0, max_memory_gb=0.5)
@@ -74,10 +74,8 @@ def test_a_single_polygon_of_100000_vertices_fails_on_the_time_bound(tmp_path):
     )
     catalog = load_catalog(tmp_path / "data_catalog.yaml", "hostile")
     store.init_store(catalog.store_path)
-    items, _ = preprocess.plan(catalog)
-    ctx = preprocess.Context(catalog.config("preprocess"), catalog.label_names, catalog.store_path)
     started = time.monotonic()
-    run = run_items(preprocess.SHAPES, catalog.store_path, items, ctx, limits=catalog.config("limits"))
+    run, _ = preprocess.run_in_memory(catalog, limits=catalog.config("limits"))
     assert time.monotonic() - started < 60
     assert run.ready == ["tetra"]
     (failure,) = run.failures

@@ -171,20 +171,17 @@ def test_stage_runs_in_memory_caches_by_content_and_isolates_a_bad_file(tmp_path
     from flows.registry import load_catalog
     from pipeline import store
     from pipeline.stages import preprocess
-    from pipeline.stages.base import run_items
     from tests.flows.catalogs import write_folder_catalog
 
     catalog_file, folder = write_folder_catalog(tmp_path, 2)
     (folder / "broken.obj").write_text("v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n")
     catalog = load_catalog(catalog_file, "chairs")
     store.init_store(catalog.store_path)
-    context = preprocess.Context(catalog.config("preprocess"), catalog.label_names, catalog.store_path)
-    items, gone = preprocess.plan(catalog)
-    run = run_items(preprocess.SHAPES, catalog.store_path, items, context)
-    assert sorted(run.ready) == ["chair0", "chair1"] and not gone
+    run, summary = preprocess.run_in_memory(catalog)
+    assert sorted(run.ready) == ["chair0", "chair1"] and not summary["gone"]
     (failure,) = run.failures
     assert failure.shape_id == "broken" and "non-finite" in failure.reason and failure.source.endswith("broken.obj")
-    again = run_items(preprocess.SHAPES, catalog.store_path, preprocess.plan(catalog)[0], context)
+    assert failure.stage == "preprocess"  # its survey found it: one failure, filed under the stage
+    again, summary = preprocess.run_in_memory(catalog)
     assert not again.todo and again.counts()["skipped"] == 3  # the known failure is not retried either
-    summary = preprocess.finish(catalog, again, [], 0.0)
     assert summary["listed"] == 3 and [f["shape_id"] for f in summary["failed"]] == ["broken"]
