@@ -22,8 +22,8 @@ from pipeline.stages import correspond
 
 
 @task(name="semantic-matching-score", cache_policy=NO_CACHE, **IO_RETRIES)
-def sms_task(store_path: Path, shape_ids: list[str], cfg: correspond.CorrespondConfig) -> dict[str, Any]:
-    return correspond.sms_scores({sid: correspond.load_canonical_shape(store_path, sid) for sid in shape_ids}, cfg)
+def scores_task(store_path: Path, shape_ids: list[str], cfg: correspond.CorrespondConfig):
+    return correspond.score(store_path, shape_ids, cfg)
 
 
 @flow(name="correspond")
@@ -41,11 +41,12 @@ def correspond_flow(
     run = run_stage(correspond.SHAPES, catalog, items, context, retry_failed, shapes_per_task, show_progress)
     cfg = catalog.config("correspond")
     previous = CorrespondManifest.read(catalog.store_path)
-    if previous is not None and previous.sms_key == correspond.sms_key(run, cfg):
-        sms = previous.sms
+    if previous is not None and previous.sms_key == correspond.scores_key(run, cfg):
+        sms, errors = previous.sms, previous.correspondence_error or None
     else:
-        sms = correspond.write_sms(catalog, sms_task(catalog.store_path, run.ready, cfg))
-    summary = correspond.finish(catalog, run, context.templates, sms, time.perf_counter() - started)
+        sms, errors = scores_task(catalog.store_path, run.ready, cfg)
+        correspond.write_scores(catalog, sms, errors)
+    summary = correspond.finish(catalog, run, context.templates, sms, errors, time.perf_counter() - started)
     observe.materialize(catalog.store_path / "correspondence", f"correspondence {catalog.name}",
                         "dense maps to the reference templates (Zarr)", [catalog.store_path / "canonical"],
                         {"templates": list(context.templates), "sms": summary["sms"]})  # fmt: skip
@@ -57,4 +58,8 @@ def correspond_flow(
 def describe(summary: dict[str, Any]) -> str:
     lines = describe_counts("correspond", summary, summary["shapes"])
     lines[0] += f"; templates {', '.join(summary['templates'])}"
-    return "\n".join([*lines, summary["sms_markdown"]])
+    lines.append(summary["sms_markdown"])
+    if summary.get("correspondence_error"):
+        lines += ["correspondence error against ground truth (share of the target's bounding-box diagonal):",
+                  correspond.error_markdown(summary["correspondence_error"])]  # fmt: skip
+    return "\n".join(lines)

@@ -100,7 +100,7 @@ def train_flow(
         origins = {sid: "train" if sid in result.train_ids else "validation" for sid in latents}
         history = train.trained_history(result, train_cfg.steps)
         summary.update(trained=True, best=result.best, train_seconds=result.seconds, steps=result.steps_done,
-                       reason=plan.reason)  # fmt: skip
+                       reason=plan.reason, trained_on=len(result.train_ids), held_out=len(result.val_ids))  # fmt: skip
     else:
         checkpoint, history = previous.checkpoint, previous.history
         latents = {sid: v for sid, v in previous.latents().items() if sid in ready and sid not in plan.changed}
@@ -125,8 +125,11 @@ def describe(summary: dict[str, Any]) -> str:
     if summary.get("note"):
         return f"train {name}: {summary['note']} ({summary['shapes']} shapes)\n  checkpoint: {summary['checkpoint']}"
     if summary["trained"]:
-        lines = [f"train {name}: trained on {summary['shapes']} shapes ({summary['reason']}), "
-                 f"{summary['steps']} steps in {summary['train_seconds']:.0f} s"]  # fmt: skip
+        lines = [f"train {name}: trained on {summary['trained_on']} shapes, {summary['held_out']} held out for "
+                 f"validation ({summary['reason']}), {summary['steps']} steps in {summary['train_seconds']:.0f} s"]
+        if summary["held_out"]:
+            lines.append(f"  the {summary['held_out']} held-out shapes are embedded (their latents fitted at the best "
+                         "checkpoint): canonicalised, mapped and retrievable like the others")  # fmt: skip
         best = summary.get("best") or {}
         if best:
             lines.append(f"  best held-out Chamfer {best.get('chamfer'):.5f} = {best.get('ratio'):.3f} x the "

@@ -9,7 +9,8 @@ distance from the matched vertex to the true one, as a fraction of B's bounding-
 reported as the mean and the share of vertices within 2%, 5% and 10% (and as a cumulative curve, the
 Princeton correspondence benchmark's convention, with Euclidean instead of geodesic distance). Two maps are
 compared: nearest neighbours in the canonical (hub) space, and nearest neighbours in the original
-(normalised) space, the baseline.
+(normalised) space, the baseline. The error is invariant to a similarity transform of B: B's normalised
+frame gives the same fractions as its source coordinates.
 """
 
 from __future__ import annotations
@@ -86,3 +87,13 @@ def pair_errors(
     canon = map_errors(original_b, nearest_map(canonical_a, canonical_b, workers))
     base = map_errors(original_b, nearest_map(original_a, original_b, workers))
     return canon, base
+
+
+def error_record(canonical: Sequence[np.ndarray], original: Sequence[np.ndarray], n_pairs: int) -> dict:
+    """The correspondence error file (layout `correspondence_error`): for the canonical-space map and the
+    original-space nearest neighbour, {"mean_error", "within", "n" (vertices), "pairs", "curve"}."""
+    out = {}
+    for name, errors in (("canonical", canonical), ("original", original)):
+        e = np.concatenate([np.asarray(x, np.float64).ravel() for x in errors]) if errors else np.zeros(0)
+        out[name] = {**summarise(e), "pairs": int(n_pairs), "curve": cumulative_curve(e)}
+    return out

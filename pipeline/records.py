@@ -193,8 +193,11 @@ class CorrespondManifest(Manifest):
     STAGE: ClassVar[str] = "correspond"
 
     templates: tuple[str, ...] = ()
-    sms_key: str = ""
+    sms_key: str = ""  # the key of the scores: the SMS and the correspondence error
     sms: dict[str, Any] = field(default_factory=dict)
+    # against ground truth (shapes sharing connectivity): {"canonical"|"original": {mean_error, within, n,
+    # pairs}}; empty without ground truth. The curves are in the catalog's correspondence.json.
+    correspondence_error: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -21,8 +21,9 @@ one, and the record's own attrs (its cache key) are the truth a restarted run re
 written by one flow at the end of a stage, never by tasks, and the flow consolidates the metadata then
 (records added later are on disk at once but in the consolidated view only after their stage's manifest).
 
-Frames: a shape's arrays are in its *normalised* frame (the unit cube: original = normalised / scale +
-center; the record's attrs `frame.to_original` is that 4x4 matrix); canonical coordinates are in the
+Frames: a shape's arrays are in its *normalised* frame (the unit cube, after the catalog's rigid
+pre-alignment: original = R^T (normalised / scale + center); the record's attrs `frame.to_original` is that
+4x4 matrix, `rotation`, `center` and `scale` its parts: pipeline.normalisation); canonical coordinates are in the
 *canonical* (hub) frame shared by every shape, in the same units; an asset's vertices are in its target's
 normalised frame.
 
@@ -82,6 +83,9 @@ DIMENSIONS: dict[str, tuple[str, ...]] = {
     "original_faces": ("original_face", "corner"),
     "original_face_labels": ("original_face",),
     "original_canonical": ("original_vertex", "xyz"),
+    "original_labels": ("original_vertex",),
+    "original_target_vertex": ("original_vertex",),
+    "original_target_distance": ("original_vertex",),
     "points": ("point", "xyz"),
     "hull": ("hull_point", "xyz"),
     "centroid": ("xyz",),
@@ -116,6 +120,10 @@ ARRAY_ATTRS: dict[tuple[str, str], dict[str, str]] = {
     ("assets", "canonical"): {"units": _LENGTH, "frame": CANONICAL},
     ("assets", "target_vertex"): {"units": "target vertex index"},
     ("assets", "target_distance"): {"units": _LENGTH, "frame": CANONICAL},
+    ("assets", "original_vertices"): {"units": _LENGTH, "frame": TARGET},
+    ("assets", "original_canonical"): {"units": _LENGTH, "frame": CANONICAL},
+    ("assets", "original_target_vertex"): {"units": "target input-mesh vertex index"},
+    ("assets", "original_target_distance"): {"units": _LENGTH, "frame": CANONICAL},
 }
 
 
@@ -140,15 +148,6 @@ def array_attrs(group: str, name: str) -> dict[str, str]:
     if name.endswith("_distance"):
         return {"units": _LENGTH, "frame": CANONICAL}
     return {}
-
-
-def to_original_matrix(center, scale: float) -> list[list[float]]:
-    """The 4x4 matrix (row-major, column vectors) taking normalised coordinates back to the original ones:
-    original = normalised / scale + center."""
-    m = np.eye(4)
-    m[:3, :3] /= float(scale)
-    m[:3, 3] = np.asarray(center, dtype=np.float64)
-    return m.tolist()
 
 
 def create_array(record: zarr.Group, group: str, name: str, value: np.ndarray) -> None:

@@ -29,7 +29,7 @@ LIBRARY_COLUMNS = {
     "file_ply": str,
     "file_glb": str,
 }
-FILE_COLUMNS = ("file_ply", "file_glb")  # relative to the index's folder
+FILE_COLUMNS = ("file_ply", "file_glb", "file_full_ply", "file_full_glb")  # relative to the index's folder
 
 
 def _columns(rows: Sequence[Mapping[str, Any]]) -> list[str]:

@@ -4,10 +4,13 @@ For each target shape, its top-k templates (nearest in latent space) are deforme
 own mesh (its style: connectivity, details) moved by Phi_template->target (the target's structure).
 `build_asset` (pure) gives the deformed mesh, every vertex annotated with its canonical coordinates (also
 as RGB colour), the part label transferred from the target and the index of its corresponding target
-vertex, and its quality figures. Each asset is written as PLY and GLB, its per-vertex maps go to the store
-(`assets/<asset_id>`), and an index of the library (CSV + Parquet) lists every asset. An asset's key is
-its (template, target, model) and the options that change its files (formats, quality samples, frame), so
-that raising `top_k` builds only the new assets.
+vertex, and its quality figures. Beside it, at full resolution (`build_full_asset`, when preprocessing kept
+the input meshes): the template's input mesh moved the same way, each vertex annotated likewise against
+the target's input mesh (its `target_vertex` indexes the target's input vertices). Each asset is written as
+PLY and GLB (`<asset_id>.ply`, and `<asset_id>.full.ply` at full resolution), its per-vertex maps go to the
+store (`assets/<asset_id>`), and an index of the library (CSV + Parquet) lists every asset. An asset's key
+is its (template, target, model) and the options that change its files (formats, quality samples, frame,
+full resolution), so that raising `top_k` builds only the new assets.
 
 The library is portable: the index names each file relative to the index's own folder, and each file
 carries what it needs to be read alone (template, target, label names, its frame and the 4x4 transforms
@@ -55,6 +58,8 @@ class AssetsConfig:
     frame: str = "normalised"
     """Frame of the asset files: "normalised" (the target's unit cube, as in the store) or "original"
     (the target's own coordinates); either way each file names its frame and the transforms to both."""
+    full_resolution: bool = True
+    """Also the template's input mesh moved into the target (where preprocessing kept the input meshes)."""
 
     def __post_init__(self) -> None:
         bad = sorted(set(self.formats) - set(FORMATS))
@@ -109,6 +114,22 @@ def build_asset(
     return Asset(mesh, quality, float((labels == template.vertex_labels).mean()))
 
 
+def build_full_asset(model: Any, latents: dict[str, np.ndarray], template_id: str, template: CanonicalShape,
+                     target_id: str, target: CanonicalShape) -> AnnotatedMesh | None:  # fmt: skip
+    """The template's input mesh moved into the target, annotated against the target's input mesh (its
+    canonical coordinates, the target's label and input vertex it corresponds to); None when either shape's
+    input mesh was not kept."""
+    from shapeflow_model import deform_points
+
+    if template.original_canonical is None or target.original_canonical is None:
+        return None
+    name = f"{asset_id(template_id, target_id)} (full resolution)"
+    deformed = deform_points(model, latents, template.original_vertices, template_id, target_id)
+    index, distance = nearest_correspondence(template.original_canonical, target.original_canonical, name=name)
+    labels = transfer_labels(index, target.original_labels).astype(np.int32)
+    return AnnotatedMesh(deformed, template.original_faces, template.original_canonical, labels, index, distance)
+
+
 def index_row(aid: str, template: str, target: str, asset: Asset, files: dict[str, str]) -> dict[str, Any]:
     """The asset's row of the library index (LIBRARY_COLUMNS, then extras); `files` relative to the index."""
     q = asset.quality
@@ -119,6 +140,8 @@ def index_row(aid: str, template: str, target: str, asset: Asset, files: dict[st
         **{k: q[k] for k in ("chamfer_l1", "volume_ratio", "degenerate_faces", "self_intersects", "n_vertices")},
         "file_ply": files.get("ply", ""),
         "file_glb": files.get("glb", ""),
+        "file_full_ply": files.get("full.ply", ""),
+        "file_full_glb": files.get("full.glb", ""),
         "normal_consistency": q.get("normal_consistency"),
         "label_agreement_with_template": asset.label_agreement_with_template,
     }
@@ -128,7 +151,7 @@ def file_metadata(template: str, target: str, target_attrs: dict[str, Any], fram
                   label_names: tuple[str, ...]) -> tuple[dict[str, Any], np.ndarray | None]:  # fmt: skip
     """What every asset file says about itself, and the 4x4 matrix that takes the stored (normalised)
     vertices into the file's frame (None: the file is in the normalised frame)."""
-    to_original = np.asarray(store.to_original_matrix(target_attrs["center"], target_attrs["scale"]))
+    to_original = np.asarray(target_attrs["frame"]["to_original"])  # its rotation included
     to_file = to_original if frame == "original" else None
     meta = {
         "template": template,
@@ -149,6 +172,20 @@ def transformed(mesh: AnnotatedMesh, matrix: np.ndarray | None) -> AnnotatedMesh
     if matrix is None:
         return mesh
     return dataclasses.replace(mesh, vertices=mesh.vertices @ matrix[:3, :3].T + matrix[:3, 3])
+
+
+def _write_files(ctx: Context, aid: str, target: str, mesh: AnnotatedMesh, meta: dict, prefix: str = "") -> dict:
+    """The asset's files in the configured formats ({"<prefix>ply": path relative to the index, ...})."""
+    files = {}
+    for fmt in ctx.cfg.formats:
+        path = ctx.layout.asset_file(target, aid, prefix + fmt)
+        if fmt == "ply":
+            comments = [f"template {meta['template']}", f"target {target}", f"resolution {meta['resolution']}"]
+            write_asset_ply(path, mesh, comments, meta)
+        else:
+            write_asset_glb(path, mesh, meta, aid)
+        files[prefix + fmt] = os.path.relpath(path, ctx.layout.library_index.parent)
+    return files
 
 
 @dataclass(frozen=True)
@@ -173,7 +210,8 @@ def plan(catalog: Catalog, model: ModelManifest) -> tuple[list[Item], Context]:
         raise StoreError(f"catalog {catalog.name!r}: assets need at least 2 canonical shapes")
     latents = model.latents()
     active = {sid: latents[sid] for sid in shape_ids}
-    files_key = {"formats": list(cfg.formats), "quality_samples": cfg.quality_samples, "frame": cfg.frame}
+    files_key = {"formats": list(cfg.formats), "quality_samples": cfg.quality_samples, "frame": cfg.frame,
+                 "full_resolution": cfg.full_resolution}  # fmt: skip
     items = []
     for target in shape_ids:
         for template in nearest_in_latent(active, target, cfg.top_k):
@@ -208,13 +246,15 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
         state["frames"][target_id] = store.read_record(ctx.layout.store, "shapes", target_id, [])[1]
     meta, to_file = file_metadata(template_id, target_id, state["frames"][target_id], ctx.cfg.frame,
                                   ctx.checkpoint_sha, ctx.label_names)  # fmt: skip
-    mesh, files = transformed(asset.mesh, to_file), {}
-    comments = [f"template {template_id}", f"target {target_id}"]
-    writers = {"ply": lambda path: write_asset_ply(path, mesh, comments, meta),
-               "glb": lambda path: write_asset_glb(path, mesh, meta, item.id)}  # fmt: skip
-    for fmt in ctx.cfg.formats:
-        path = writers[fmt](ctx.layout.asset_file(target_id, item.id, fmt))
-        files[fmt] = os.path.relpath(path, ctx.layout.library_index.parent)
+    full = None
+    if ctx.cfg.full_resolution:
+        full = build_full_asset(state["model"], state["latents"], template_id, shapes[template_id], target_id,
+                                shapes[target_id])  # fmt: skip
+    simplified = {**meta, "resolution": "simplified"}
+    files = _write_files(ctx, item.id, target_id, transformed(asset.mesh, to_file), simplified)
+    if full is not None:
+        own = {**meta, "resolution": "full"}
+        files |= _write_files(ctx, item.id, target_id, transformed(full, to_file), own, "full.")
     row = index_row(item.id, template_id, target_id, asset, files)
     m = asset.mesh
     arrays = {
@@ -224,9 +264,11 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
         "target_vertex": m.target_vertex,
         "target_distance": m.target_distance,
     }
-    target_attrs = state["frames"][target_id]
-    to_original = store.to_original_matrix(target_attrs["center"], target_attrs["scale"])
-    frame = {"name": store.TARGET, "to_original": to_original}
+    if full is not None:
+        arrays.update(original_vertices=full.vertices, original_canonical=full.canonical,
+                      original_labels=full.labels, original_target_vertex=full.target_vertex,
+                      original_target_distance=full.target_distance)  # fmt: skip
+    frame = {"name": store.TARGET, "to_original": state["frames"][target_id]["frame"]["to_original"]}
     attrs = {"key": item.key, "row": row, "frame": frame, "label_names": list(ctx.label_names)}
     store.write_record(ctx.layout.store, "assets", item.id, arrays, attrs)
     return {}

@@ -1,4 +1,5 @@
-"""Stage `canonicalize`: every shape deformed to the hub (surface samples and mesh vertices).
+"""Stage `canonicalize`: every shape deformed to the hub (surface samples, mesh vertices, and the vertices of
+the input mesh at full resolution when preprocessing kept it).
 
 `canonicalize_shapes(model, shapes, latents)` is the pure function: many shapes per solve (batched), and
 for each the round-trip error |Phi_0i(Phi_i0(x)) - x| of its samples, the integrator's quality figure
@@ -29,6 +30,7 @@ class ShapeSamples:
 
     surface_points: np.ndarray  # (N, 3)
     vertices: np.ndarray  # (V, 3)
+    original_vertices: np.ndarray | None = None  # (V0, 3) the input mesh's vertices, when kept
 
 
 @dataclass(frozen=True)
@@ -39,6 +41,7 @@ class Canonical:
     vertices_canonical: np.ndarray  # (V, 3)
     round_trip_mean: float
     round_trip_max: float
+    original_canonical: np.ndarray | None = None  # (V0, 3)
 
 
 def canonicalize_shapes(
@@ -50,11 +53,24 @@ def canonicalize_shapes(
     samples_hub = deform_many(model, [s.surface_points for s in shapes], latents, "to_hub", chunk_points)
     vertices_hub = deform_many(model, [s.vertices for s in shapes], latents, "to_hub", chunk_points)
     back = deform_many(model, [h[:ROUND_TRIP_POINTS] for h in samples_hub], latents, "from_hub", chunk_points)
+    full = [k for k, s in enumerate(shapes) if s.original_vertices is not None]
+    originals = {}
+    if full:
+        inputs = [shapes[k].original_vertices for k in full]
+        deformed = deform_many(model, inputs, [latents[k] for k in full], "to_hub", chunk_points)
+        originals = dict(zip(full, deformed, strict=True))
     out = []
-    for shape, s_hub, v_hub, s_back in zip(shapes, samples_hub, vertices_hub, back, strict=True):
+    for k, (shape, s_hub, v_hub, s_back) in enumerate(zip(shapes, samples_hub, vertices_hub, back, strict=True)):
         error = np.linalg.norm(s_back - shape.surface_points[:ROUND_TRIP_POINTS], axis=1)
-        out.append(Canonical(s_hub, v_hub, float(error.mean()), float(error.max())))
+        out.append(Canonical(s_hub, v_hub, float(error.mean()), float(error.max()), originals.get(k)))
     return out
+
+
+def read_samples(store_path: Path, shape_id: str) -> ShapeSamples:
+    """A shape's samples and vertices, and its input mesh's vertices when preprocessing kept them."""
+    _, attrs = store.read_record(store_path, "shapes", shape_id, [])
+    names = ["surface_points", "vertices"] + (["original_vertices"] if "connectivity" in attrs else [])
+    return ShapeSamples(**store.read_record(store_path, "shapes", shape_id, names)[0])
 
 
 def canonical_keys(model: ModelManifest) -> dict[str, str]:
@@ -92,10 +108,7 @@ def _prepare(ctx: Context) -> tuple[Any, dict[str, np.ndarray], Context]:
 
 def _run_batch(items: list[Item], state) -> list[dict[str, Any]]:
     model, latents, ctx = state
-    shapes = [
-        ShapeSamples(**store.read_record(ctx.store_path, "shapes", it.id, ["surface_points", "vertices"])[0])
-        for it in items
-    ]
+    shapes = [read_samples(ctx.store_path, it.id) for it in items]
     done = canonicalize_shapes(model, shapes, [latents[it.id] for it in items], ctx.chunk_points)
     infos = []
     for item, canonical in zip(items, done, strict=True):
@@ -106,6 +119,8 @@ def _run_batch(items: list[Item], state) -> list[dict[str, Any]]:
             "round_trip_max": canonical.round_trip_max,
         }
         arrays = {"surface_canonical": canonical.surface_canonical, "vertices_canonical": canonical.vertices_canonical}
+        if canonical.original_canonical is not None:
+            arrays["original_canonical"] = canonical.original_canonical
         store.write_record(ctx.store_path, "canonical", item.id, arrays, attrs)
         infos.append({"round_trip_mean": canonical.round_trip_mean})
     return infos

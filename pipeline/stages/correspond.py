@@ -1,14 +1,23 @@
-"""Stage `correspond`: dense correspondence maps, label transfer and the Semantic Matching Score.
+"""Stage `correspond`: dense correspondence maps, label transfer, the Semantic Matching Score, and the
+correspondence error against ground truth.
 
 Maps psi(shape -> template) by nearest neighbours in canonical space are materialised for every shape
-and each reference template (by default the shapes nearest the hub), for mesh vertices and surface
-samples, as index + distance arrays (`correspond_shape`, pure); any other pair is computed on demand by
-the same function (`pipeline.correspondence.nearest_correspondence`). A record is keyed by the canonical
-keys of both ends; the SMS table is keyed by every record's key and the config.
+and each reference template (by default the shapes nearest the hub), for mesh vertices, surface samples
+and the input mesh's own vertices (full resolution, when preprocessing kept them), as index + distance
+arrays (`correspond_shape`, pure); any other pair is computed on demand by the same function
+(`pipeline.correspondence.nearest_correspondence`). A record is keyed by the canonical keys of both ends;
+the scores (SMS table, correspondence error) by every record's key and the config.
+
+Where shapes share one connectivity (the input meshes of a registered or posed collection: vertex v of one
+is vertex v of the other), the true dense correspondence is known, and `correspondence_errors` measures the
+maps against it on random pairs (`pipeline.correspondence_error`): canonical space against the
+original-space nearest neighbour, written to the catalog's `correspondence.json`.
 """
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,7 +27,8 @@ import numpy as np
 from pipeline import store
 from pipeline.catalog import Catalog
 from pipeline.config import config_dict
-from pipeline.correspondence import nearest_correspondence, sms_markdown, sms_table, transfer_labels
+from pipeline.correspondence import nearest_correspondence, random_pairs, sms_markdown, sms_table, transfer_labels
+from pipeline.correspondence_error import error_record, pair_errors
 from pipeline.errors import ConfigError, StoreError
 from pipeline.files import atomic_write, content_key, write_json
 from pipeline.records import CanonicalManifest, CorrespondManifest, ModelManifest
@@ -38,11 +48,13 @@ class CorrespondConfig:
     """Random labelled pairs the Semantic Matching Score is averaged over."""
     sms_points: int = 4096
     """Points per shape the SMS uses."""
+    error_pairs: int = 200
+    """Random pairs of shapes sharing connectivity the correspondence error is measured on (both ways)."""
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.n_templates < 1 or self.sms_pairs < 0 or self.sms_points < 1:
-            raise ConfigError("n_templates and sms_points must be >= 1, sms_pairs >= 0")
+        if self.n_templates < 1 or self.sms_pairs < 0 or self.sms_points < 1 or self.error_pairs < 0:
+            raise ConfigError("n_templates and sms_points must be >= 1, sms_pairs and error_pairs >= 0")
 
 
 def vertex_labels_from_faces(faces: np.ndarray, face_labels: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -67,29 +79,46 @@ class CanonicalShape:
     surface_normals: np.ndarray  # (N, 3)
     surface_labels: np.ndarray  # (N,) int32
     surface_canonical: np.ndarray  # (N, 3)
+    # the input mesh at full resolution (its own vertex order), when preprocessing kept it
+    original_vertices: np.ndarray | None = None  # (V0, 3) normalised
+    original_faces: np.ndarray | None = None  # (F0, 3)
+    original_labels: np.ndarray | None = None  # (V0,) int32, from its face labels
+    original_canonical: np.ndarray | None = None  # (V0, 3)
+    connectivity: str = ""  # equal for shapes whose input meshes share one connectivity
 
 
-def load_canonical_shape(store_path: Path, shape_id: str) -> CanonicalShape:
+def load_canonical_shape(store_path: Path, shape_id: str, original: bool = True) -> CanonicalShape:
+    """A shape in both frames; `original`: with its input mesh at full resolution when it was kept."""
     names = ["vertices", "faces", "face_labels", "surface_points", "surface_normals", "surface_labels"]
+    _, attrs = store.read_record(store_path, "shapes", shape_id, [])
+    full = original and "connectivity" in attrs
+    if full:
+        names += ["original_vertices", "original_faces", "original_face_labels"]
     shape, _ = store.read_record(store_path, "shapes", shape_id, names)
-    canonical, _ = store.read_record(store_path, "canonical", shape_id, ["vertices_canonical", "surface_canonical"])
+    canonical_names = ["vertices_canonical", "surface_canonical"] + (["original_canonical"] if full else [])
+    canonical, _ = store.read_record(store_path, "canonical", shape_id, canonical_names)
     labels = vertex_labels_from_faces(shape["faces"], shape.pop("face_labels"), len(shape["vertices"]))
-    return CanonicalShape(vertex_labels=labels, **shape, **canonical)
+    if full:
+        faces, face_labels = shape["original_faces"], shape.pop("original_face_labels")
+        shape["original_labels"] = vertex_labels_from_faces(faces, face_labels, len(shape["original_vertices"]))
+    return CanonicalShape(vertex_labels=labels, connectivity=attrs.get("connectivity", ""), **shape, **canonical)
 
 
 def correspond_shape(
     shape: CanonicalShape, templates: dict[str, CanonicalShape], name: str = "shape"
 ) -> tuple[dict[str, np.ndarray], dict[str, float | None]]:
-    """Maps of `shape` to each template, vertices and samples: index, distance and transferred labels as
-    arrays "<template>__<vertex|sample>_<index|distance|labels>", and per template the share of labelled
-    samples whose transferred label agrees with their own (None without labels)."""
+    """Maps of `shape` to each template, vertices and samples (and input-mesh vertices, when both have them):
+    index, distance and transferred labels as arrays "<template>__<vertex|sample|original>_<index|distance|
+    labels>", and per template the share of labelled samples whose transferred label agrees with their own
+    (None without labels)."""
     arrays: dict[str, np.ndarray] = {}
     agreement: dict[str, float | None] = {}
     for template, ref in templates.items():
-        for part, canon, ref_canon, ref_labels in (
-            ("vertex", shape.vertices_canonical, ref.vertices_canonical, ref.vertex_labels),
-            ("sample", shape.surface_canonical, ref.surface_canonical, ref.surface_labels),
-        ):
+        parts = [("vertex", shape.vertices_canonical, ref.vertices_canonical, ref.vertex_labels),
+                 ("sample", shape.surface_canonical, ref.surface_canonical, ref.surface_labels)]  # fmt: skip
+        if shape.original_canonical is not None and ref.original_canonical is not None:
+            parts.append(("original", shape.original_canonical, ref.original_canonical, ref.original_labels))
+        for part, canon, ref_canon, ref_labels in parts:
             index, distance = nearest_correspondence(canon, ref_canon, name=f"{name}->{template} {part}s")
             transferred = transfer_labels(index, ref_labels).astype(np.int32)
             arrays.update({f"{template}__{part}_index": index, f"{template}__{part}_distance": distance})
@@ -104,6 +133,40 @@ def sms_scores(shapes: dict[str, CanonicalShape], cfg: CorrespondConfig) -> dict
     """The SMS table (ShapeFlow's canonical space against the original-space baseline) over `shapes`."""
     points = {sid: (s.surface_points, s.surface_canonical, s.surface_labels) for sid, s in shapes.items()}
     return sms_table(points, cfg.sms_pairs, seed=cfg.seed, n_points=cfg.sms_points)
+
+
+def error_pairs(connectivity: dict[str, str], n_pairs: int, seed: int) -> list[tuple[str, str]]:
+    """Random distinct pairs of shapes that share connectivity ({id: its connectivity key}; "" for none),
+    shared out over the groups of one connectivity in proportion to their pairs; sorted ids, seeded."""
+    groups: dict[str, list[str]] = {}
+    for sid in sorted(connectivity):
+        if connectivity[sid]:
+            groups.setdefault(connectivity[sid], []).append(sid)
+    sizes = {key: len(ids) * (len(ids) - 1) // 2 for key, ids in groups.items()}
+    total = sum(sizes.values())
+    pairs = []
+    for key, ids in sorted(groups.items()):
+        count = int(round(n_pairs * sizes[key] / total)) if total else 0
+        pairs += [(ids[i], ids[j]) for i, j in random_pairs(len(ids), count, seed)]
+    return pairs
+
+
+def correspondence_errors(
+    pairs: list[tuple[str, str]], load: Callable[[str], CanonicalShape]
+) -> dict[str, Any] | None:
+    """The correspondence error against ground truth of the maps between every pair, both ways (the
+    error file's content: `pipeline.correspondence_error.error_record`); None without pairs."""
+    if not pairs:
+        return None
+    canonical, original = [], []
+    for a, b in pairs:
+        sa, sb = load(a), load(b)
+        for src, dst in ((sa, sb), (sb, sa)):
+            c, o = pair_errors(src.original_vertices, dst.original_vertices, src.original_canonical,
+                               dst.original_canonical)  # fmt: skip
+            canonical.append(c)
+            original.append(o)
+    return error_record(canonical, original, len(pairs))
 
 
 def choose_reference_templates(cfg: CorrespondConfig, latents: dict[str, np.ndarray], where: str) -> list[str]:
@@ -154,18 +217,50 @@ def _run(item: Item, state) -> dict[str, Any]:
 SHAPES = ItemStage(name=STAGE, group="correspondence", prepare=_prepare, run=_run, chunk_size=8)
 
 
-def sms_key(run: StageRun, cfg: CorrespondConfig) -> str:
+def scores_key(run: StageRun, cfg: CorrespondConfig) -> str:
+    """What the scores (SMS table, correspondence error) depend on: every map's key and the config."""
     return content_key("sms", sorted(run.keys.items()), config_dict(cfg))
 
 
-def write_sms(catalog: Catalog, sms: dict[str, Any]) -> dict[str, Any]:
-    """The SMS table as JSON and Markdown in the catalog's reports (the HTML report embeds the Markdown)."""
+def score(store_path: Path, shape_ids: list[str], cfg: CorrespondConfig) -> tuple[dict[str, Any], dict | None]:
+    """(the SMS table, the correspondence error against ground truth or None) over `shape_ids`."""
+    shapes = {sid: load_canonical_shape(store_path, sid, original=False) for sid in shape_ids}
+    pairs = error_pairs({sid: s.connectivity for sid, s in shapes.items()}, cfg.error_pairs, cfg.seed)
+    full = functools.lru_cache(maxsize=64)(lambda sid: load_canonical_shape(store_path, sid))
+    return sms_scores(shapes, cfg), correspondence_errors(pairs, full)
+
+
+def write_scores(catalog: Catalog, sms: dict[str, Any], errors: dict[str, Any] | None) -> None:
+    """The SMS table as JSON and Markdown in the catalog's reports (the HTML report embeds the Markdown), and
+    the correspondence error file when there is ground truth (else no such file)."""
     write_json(catalog.layout.sms_json, sms)
     atomic_write(catalog.layout.sms_table, sms_markdown(sms) + "\n")
-    return sms
+    if errors is None:
+        catalog.layout.correspondence_error.unlink(missing_ok=True)
+    else:
+        write_json(catalog.layout.correspondence_error, errors)
 
 
-def finish(catalog: Catalog, run: StageRun, templates: tuple[str, ...], sms: dict, seconds: float) -> dict:
+def error_summary(errors: dict[str, Any] | None) -> dict[str, Any]:
+    """The correspondence error without its curves (the manifest's and the summary's)."""
+    return {k: {f: v for f, v in e.items() if f != "curve"} for k, e in (errors or {}).items()}
+
+
+def error_markdown(errors: dict[str, Any]) -> str:
+    """A Markdown table of the correspondence error (mean and shares within, per map)."""
+    thresholds = list(next(iter(errors.values()))["within"])
+    names = {"canonical": "ShapeFlow, canonical space", "original": "Nearest neighbour, original space"}
+    lines = ["| map | mean error | " + " | ".join(f"within {float(t):.0%}" for t in thresholds) + " | pairs |",
+             "|---|---:|" + "---:|" * (len(thresholds) + 1)]  # fmt: skip
+    for key in ("original", "canonical"):
+        e = errors[key]
+        cells = [f"{e['within'][t]:.3f}" for t in thresholds]
+        lines.append(f"| {names[key]} | {e['mean_error']:.4f} | " + " | ".join(cells) + f" | {e['pairs']} |")
+    return "\n".join(lines) + "\n"
+
+
+def finish(catalog: Catalog, run: StageRun, templates: tuple[str, ...], sms: dict, errors: dict | None,
+           seconds: float) -> dict:  # fmt: skip
     """Write the stage's manifest; returns its summary."""
     summary = {
         "catalog": catalog.name,
@@ -174,14 +269,16 @@ def finish(catalog: Catalog, run: StageRun, templates: tuple[str, ...], sms: dic
         **run.counts(),
         "sms": {k: sms[k] for k in ("canonical", "baseline")},
         "sms_markdown": sms_markdown(sms),
+        "correspondence_error": error_summary(errors),
         "seconds": seconds,
     }
     CorrespondManifest(
         ready=tuple(run.ready),
         keys=run.keys,
         templates=tuple(templates),
-        sms_key=sms_key(run, catalog.config(STAGE)),
+        sms_key=scores_key(run, catalog.config(STAGE)),
         sms={k: v for k, v in sms.items() if k != "pairs"} | {"pairs": []},
+        correspondence_error=error_summary(errors),
         last_run=now(),
         processed=summary["processed"],
         seconds=seconds,

@@ -205,13 +205,14 @@ def _prepare(gt_store: Path) -> Path:
 SCORING = ItemStage(name=STAGE, group=None, prepare=_prepare, run=_score, chunk_size=2, unit="shape")
 
 
-def training_shapes(store_path: Path, model: ModelManifest, latents: dict[str, np.ndarray]):
-    """(latents, surface points, Templates) of the model's training shapes, the ones retrieved."""
+def member_shapes(store_path: Path, model: ModelManifest, latents: dict[str, np.ndarray]):
+    """(latents, surface points, Templates) of the shapes retrieved: every shape of the space, those trained
+    on, those held out for validation and those embedded later (each has its fitted latent)."""
     from shapeflow_model.reconstruction import Template
 
-    train_ids = model.ids("train")
+    train_ids = sorted(model.shapes)
     if not train_ids:
-        raise StoreError("the current model lists no training shapes to retrieve from")
+        raise StoreError("the current model lists no shapes to retrieve from")
     points, templates = {}, {}
     for sid in train_ids:
         arrays, _ = store.read_record(store_path, "shapes", sid, ["vertices", "faces", "surface_points"])
@@ -234,7 +235,7 @@ def reconstruct_all(
     from shapeflow_model.reconstruction import embed_observations, nearest_by_chamfer, reconstruct
 
     net, _, _ = load_model(model.checkpoint)
-    train_lat, train_points, templates = training_shapes(store_path, model, model.latents())
+    train_lat, train_points, templates = member_shapes(store_path, model, model.latents())
     emb = embed_observations(net, train_lat, train_points, observations, rec_cfg)
     shared = (net, train_lat, train_points, templates, observations)
     runs = {"shapeflow": reconstruct(*shared, rec_cfg.replace(finetune_iterations=0), embedding=emb)}

@@ -54,4 +54,5 @@ def test_one_corrupt_shape_fails_alone(copy_space):
     (failure,) = run.failures
     assert failure.shape_id == bad and failure.stage == "correspond" and "non-finite" in failure.reason
     maps, attrs = store.read_record(catalog.store_path, "correspondence", run.ready[0])
-    assert attrs["templates"] == list(context.templates) and len(maps) == 6 * len(context.templates)
+    assert attrs["templates"] == list(context.templates)
+    assert len(maps) == 9 * len(context.templates)  # vertices, samples, input vertices: index, distance, labels
