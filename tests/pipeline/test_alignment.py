@@ -1,4 +1,5 @@
-"""Rigid pre-alignment: known rotations of a shape are recovered; a mixed catalog ends in its majority's frame."""
+"""Rigid pre-alignment: known rotations of a shape are recovered (by Chamfer, and by corresponding points); a mixed
+catalog ends in its majority's frame; the figure family's turns are undone."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ from scipy.spatial.transform import Rotation
 
 from pipeline import alignment as A
 from pipeline.geometry import normalise_to_unit_cube, sample_surface
+from pipeline.normalisation import catalog_frames, survey_mesh
+from pipeline.shapes.figure_family import figure_member
 from pipeline.shapes.procedural import generate_shape
 
 
@@ -98,3 +101,27 @@ def test_describe_rotation():
     assert A.describe_rotation(np.eye(3)) == "none"
     assert A.describe_rotation(Rotation.from_rotvec([np.pi / 2, 0, 0]).as_matrix()) == "90 deg about x"
     assert A.describe_rotation(Rotation.from_rotvec([0, -np.pi / 2, 0]).as_matrix()) == "-90 deg about y"
+
+
+@pytest.mark.parametrize("rotvec_deg", [(0, 180, 0), (0, 37, 0), (0, -120, 0), (90, 0, 0), (0, 180 - 7, 0)])
+def test_corresponding_points_recover_any_turn_front_from_back(rotvec_deg):
+    # a standing body is near front/back symmetric (the Chamfer distance confuses a 180 degree turn on posed
+    # figures); corresponding vertices do not
+    body = figure_member(1).vertices
+    turn = Rotation.from_rotvec(np.radians(rotvec_deg)).as_matrix()
+    res = A.align_corresponding(body @ turn.T + 0.3, body)
+    assert A.rotation_angle_deg(res.rotation @ turn) < 0.5
+    np.testing.assert_array_equal(A.align_corresponding(body, body).rotation, np.eye(3))
+
+
+def test_catalog_frames_undo_the_turns_of_the_figure_family():
+    members = {f"f{k}": figure_member(k) for k in range(12)}
+    surveys = {sid: survey_mesh(m.vertices, m.faces) for sid, m in members.items()}
+    frames = catalog_frames(surveys, align=True)
+    assert set(frames.turned) == {sid for sid, m in members.items() if m.params["turn_deg"]}
+    for sid, m in members.items():
+        true = Rotation.from_euler("y", m.params["turn_deg"], degrees=True).as_matrix()
+        if m.params["turn_deg"]:  # back to the generator's frame, within what another pose allows
+            assert A.rotation_angle_deg(frames.frames[sid].rotation @ true) < 12.0
+        else:
+            np.testing.assert_array_equal(frames.frames[sid].rotation, np.eye(3))

@@ -95,3 +95,19 @@ def test_files_name_their_frame_and_labels_and_the_library_moves_whole(copy_spac
     back = np.asarray(meta["to_normalised"])
     np.testing.assert_allclose(ply["vertices"] @ back[:3, :3].T + back[:3, 3], stored["vertices"], atol=1e-5)
     np.testing.assert_array_equal(ply["label"], stored["labels"])
+
+
+def test_full_resolution_assets_move_the_template_input_mesh(copy_space):
+    catalog = copy_space
+    model = ModelManifest.current(catalog.store_path, "tiny")
+    items, context = assets.plan(catalog, model)
+    run = run_items(assets.PAIRS, catalog.store_path, items[:1], context)
+    row = run.records[run.ready[0]]["row"]
+    template, target = (store.read_record(catalog.store_path, "shapes", sid, ["original_vertices", "original_faces"])[0]
+                        for sid in (row["template"], row["target"]))  # fmt: skip
+    ply = read_asset_ply(catalog.layout.assets / row["file_full_ply"])
+    assert ply["vertices"].shape == template["original_vertices"].shape  # one entry per input vertex
+    np.testing.assert_array_equal(ply["faces"], template["original_faces"])
+    assert ply["metadata"]["resolution"] == "full" and ply["target_vertex"].max() < len(target["original_vertices"])
+    maps, _ = store.read_record(catalog.store_path, "assets", run.ready[0], ["original_target_vertex"])
+    np.testing.assert_array_equal(maps["original_target_vertex"], ply["target_vertex"])

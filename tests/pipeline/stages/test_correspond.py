@@ -1,10 +1,13 @@
-"""The correspond stage: maps in canonical space, label transfer, the SMS; one corrupt shape fails alone."""
+"""The correspond stage: maps in canonical space (at full resolution too), label transfer, the SMS, the
+correspondence error against ground truth (known answers); one corrupt shape fails alone."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
+from pipeline import correspondence_error as E
 from pipeline import store
 from pipeline.records import ModelManifest
 from pipeline.stages import correspond
@@ -56,3 +59,89 @@ def test_one_corrupt_shape_fails_alone(copy_space):
     maps, attrs = store.read_record(catalog.store_path, "correspondence", run.ready[0])
     assert attrs["templates"] == list(context.templates)
     assert len(maps) == 9 * len(context.templates)  # vertices, samples, input vertices: index, distance, labels
+
+
+def test_full_resolution_maps_have_one_entry_per_input_vertex(copy_space):
+    catalog = copy_space
+    model = ModelManifest.current(catalog.store_path, "tiny")
+    items, context = correspond.plan(catalog, model)
+    run = run_items(correspond.SHAPES, catalog.store_path, items, context)
+    for sid in run.ready:
+        shape, _ = store.read_record(catalog.store_path, "shapes", sid, ["original_vertices"])
+        canonical, _ = store.read_record(catalog.store_path, "canonical", sid, ["original_canonical"])
+        maps, _ = store.read_record(catalog.store_path, "correspondence", sid)
+        n = len(shape["original_vertices"])
+        assert canonical["original_canonical"].shape == (n, 3)
+        for template in context.templates:
+            assert maps[f"{template}__original_index"].shape == (n,)
+            n_template = len(store.read_record(catalog.store_path, "shapes", template, ["original_vertices"])[0]
+                             ["original_vertices"])  # fmt: skip
+            assert maps[f"{template}__original_index"].max() < n_template
+
+
+def _write_mesh(path, vertices, faces, labels):
+    import trimesh
+
+    trimesh.Trimesh(vertices, faces, process=False).export(path)
+    path.with_suffix(".seg").write_text("\n".join(map(str, labels)) + "\n")
+
+
+def test_one_mesh_under_rigid_motions_and_a_warp_has_zero_error_for_the_true_map_and_a_shuffled_map_its_own(
+    tmp_path,
+):
+    """Known answers: the input meshes share connectivity (one figure), so the true map is known; canonical
+    coordinates equal to the rest positions (a perfect deformation space) score 0, the original-space nearest
+    neighbour does not, and a shuffled map scores exactly what its permutation moves vertices by."""
+    import yaml
+
+    from flows.registry import load_catalog
+    from pipeline.shapes.figure_family import figure_member
+    from pipeline.shapes.procedural import LABEL_NAMES
+    from pipeline.stages import preprocess
+
+    body = figure_member(2)  # unturned
+    rest = body.vertices
+    folder = tmp_path / "data" / "01_raw" / "one"
+    folder.mkdir(parents=True)
+    motions = {"a": (0, 0, 0), "b": (0, 180, 0), "c": (90, 0, 0), "d": (0, 35, 0)}  # d is warped, too
+    for name, rotvec in motions.items():
+        v = rest @ Rotation.from_rotvec(np.radians(rotvec)).as_matrix().T * (1.5 if name == "c" else 1.0) + 2.0
+        if name == "d":
+            v = v + 0.03 * np.sin(4.0 * v[:, [1, 2, 0]])  # a smooth warp
+        _write_mesh(folder / f"{name}.ply", v, body.faces, body.face_labels)
+    entry = {"source": {"kind": "directory", "path": "01_raw/one"}, "label_names": LABEL_NAMES["figure"],
+             "preprocess": {"n_surface": 512, "n_occupancy": 512, "normalise": "area"},
+             "correspond": {"error_pairs": 6, "sms_pairs": 6, "sms_points": 256}}  # fmt: skip
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump({"data_root": "data", "catalogs": {"one": entry}}))
+    catalog = load_catalog(tmp_path / "c.yaml", "one")
+    run, summary = preprocess.run_in_memory(catalog)
+    assert sorted(run.ready) == ["a", "b", "c", "d"]
+    assert set(summary["alignment"]["turned"]) == {"b", "c", "d"}  # the rigid motions are undone
+    shapes = {sid: store.read_record(catalog.store_path, "shapes", sid)[0] for sid in run.ready}
+    for sid, arrays in shapes.items():
+        assert len(arrays["original_vertices"]) == len(rest)  # one entry per input vertex, in its order
+    # after alignment the rigid copies coincide in the normalised frame
+    np.testing.assert_allclose(shapes["b"]["original_vertices"], shapes["a"]["original_vertices"], atol=1e-4)
+
+    def canonical(placed: dict[str, np.ndarray]) -> dict:
+        for sid, arrays in shapes.items():
+            record = {"surface_canonical": arrays["surface_points"], "vertices_canonical": arrays["vertices"],
+                      "original_canonical": placed.get(sid, rest).astype(np.float32)}  # fmt: skip
+            store.write_record(catalog.store_path, "canonical", sid, record, {"key": "known"})
+        return correspond.score(catalog.store_path, run.ready, catalog.config("correspond"))[1]
+
+    true = canonical({})
+    assert true["canonical"]["mean_error"] == 0.0 and true["canonical"]["within"]["0.02"] == 1.0
+    assert true["original"]["mean_error"] > 0.0 and true["canonical"]["pairs"] == 6  # every pair, both ways
+    assert true["canonical"]["n"] == 12 * len(rest)
+
+    perm = np.random.default_rng(0).permutation(len(rest))  # vertex v of d sits where vertex perm[v] should
+    shuffled = canonical({"d": rest[perm]})
+    inverse = np.argsort(perm)
+    expected = []
+    for sid in "abc":
+        other, d = shapes[sid]["original_vertices"].astype(np.float64), shapes["d"]["original_vertices"]
+        expected.append(E.map_errors(d, inverse))  # x -> d: lands on d's vertex perm^-1(v)
+        expected.append(E.map_errors(other, perm))  # d -> x: lands on x's vertex perm(v)
+    mean = (np.concatenate(expected).sum()) / (12 * len(rest))  # the 3 other pairs score 0
+    assert shuffled["canonical"]["mean_error"] == pytest.approx(mean, rel=1e-6)
