@@ -259,9 +259,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variants", default=None, type=variant_list,
                    help="comma-separated subset of the flow variants (default all)")  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="training steps per variant (paper: 1000)")
-    p.add_argument("--vertices-per-step", type=int, default=None, help="vertices drawn per step (0: all)")
-    p.add_argument("--edges-per-step", type=int, default=None, help="edges drawn per step (0: all)")
-    p.add_argument("--max-seconds", type=float, default=None, help="wall-clock budget per variant")
+    p.add_argument("--vertices-per-step", type=int, default=None,
+                   help="vertices drawn per step (0: all; CPU default 128)")
+    p.add_argument("--edges-per-step", type=int, default=None, help="edges drawn per step (0: all; CPU default 32)")
+    p.add_argument("--max-seconds", type=float, default=None, help="wall-clock budget per variant (CPU default 160)")
     p.add_argument("--frames", type=at_least(2), default=21, help="frames per segment in the outputs (>= 2)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_interpolate)

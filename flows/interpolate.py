@@ -54,6 +54,8 @@ def interpolate_flow(
     show_progress: bool = True,
 ) -> dict[str, Any]:
     """Train the pose flows, write frames, the volume plot and table. Returns a summary."""
+    import torch
+
     from shapeflow_model.pose import VARIANTS, PoseConfig
 
     started = time.perf_counter()
@@ -67,7 +69,7 @@ def interpolate_flow(
     out = PoseFiles(Path(out_dir))
     overrides = {"steps": steps, "vertices_per_step": vertices_per_step, "edges_per_step": edges_per_step,
                  "max_seconds": max_seconds}  # fmt: skip
-    overrides = {k: v for k, v in overrides.items() if v is not None}
+    overrides = interpolate.training_overrides(overrides, torch.cuda.is_available())
     rows, files = interpolate.linear_rows(out, frames, faces, frames_per_segment)
     history: dict[str, Any] = {}
     for variant in variants:
@@ -82,6 +84,8 @@ def interpolate_flow(
         "folder": str(out.folder),
         "key_frames": described,
         "table": table,
+        "headline": interpolate.headline(rows),
+        "training": overrides,
         "methods": {m: {k: r.get(k) for k in keys} for m, r in rows.items()},
         "plot": str(out.plot),
         "seconds": time.perf_counter() - started,
@@ -89,5 +93,7 @@ def interpolate_flow(
 
 
 def describe(summary: dict[str, Any]) -> str:
-    return "\n".join([f"interpolate: {summary['key_frames']} ({summary['seconds']:.0f} s)", summary["table"],
+    given = "".join(f", {k} {v}" for k, v in summary.get("training", {}).items())
+    return "\n".join([f"interpolate: {summary['key_frames']} ({summary['seconds']:.0f} s{given})",
+                      *(f"  {line}" for line in summary.get("headline", [])), summary["table"],
                       f"  frames, plot and table: {summary['folder']}"])  # fmt: skip

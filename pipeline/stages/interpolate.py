@@ -23,12 +23,44 @@ from pipeline.stages.base import now
 
 STAGE = "interpolate"
 DEFAULT_OUT = "data/05_reports/pose"
+#: What a command leaves unset on a CPU (no CUDA). The paper's recipe draws every vertex and edge each
+#: step; on 2 cores that is about 16 times the points of these draws (the figure has 2,036 vertices), tens
+#: of minutes per variant. bench/results/pose.md measured these settings: every variant within its 160 s,
+#: one-sided ratios of the divergence-free flows within 0.15% of 1.
+CPU_DEFAULTS: dict[str, Any] = {"vertices_per_step": 128, "edges_per_step": 32, "max_seconds": 160.0}
 METHOD_LABELS = {
     "linear": "linear interpolation",
     "unconstrained": "ShapeFlow, unconstrained",
     "divergence_free": "ShapeFlow, divergence-free",
     "divergence_free_edge": "ShapeFlow, divergence-free + edge loss",
 }
+
+
+def training_overrides(given: dict[str, Any], cuda: bool) -> dict[str, Any]:
+    """The command's training overrides (None: not given), with CPU_DEFAULTS for what it left unset when no
+    GPU is there."""
+    given = {k: v for k, v in given.items() if v is not None}
+    return given if cuda else {**CPU_DEFAULTS, **given}
+
+
+def headline(rows: dict[str, dict[str, Any]]) -> list[str]:
+    """One line per method: the one-sided (per-map) volume ratio first (each single flow map against its own
+    source frame: what a divergence-free flow conserves by construction), then the averaged frames' (the
+    paper's figure, which also carries the disagreement of the two maps that are averaged)."""
+
+    def span(lo: Any, hi: Any) -> str:
+        return "-" if lo is None else f"{float(lo):.4f}..{float(hi):.4f}"
+
+    lines = []
+    for method, r in rows.items():
+        label = METHOD_LABELS.get(method, method)
+        if method == "linear":
+            lines.append(f"{label}: volume ratio {span(r.get('min'), r.get('max'))} (one frame per parameter)")
+        else:
+            one_sided = span(r.get("one_sided_min"), r.get("one_sided_max"))
+            lines.append(f"{label}: volume ratio per map (one-sided) {one_sided}; "
+                         f"averaged frames {span(r.get('min'), r.get('max'))}")  # fmt: skip
+    return lines
 
 
 def key_frames(meshes: list[str] | None, n_faces: int) -> tuple[np.ndarray, np.ndarray, str]:
@@ -128,7 +160,9 @@ def write_outputs(
 
     table = volume_table(rows)
     steps_note = ", ".join(f"{v}: {rows[v]['steps']} steps in {rows[v]['seconds']:.0f} s" for v in variants)
+    lines = "\n".join(f"- {line}" for line in headline(rows))
     notes = (
+        f"Volume ratio min..max along the interpolation:\n\n{lines}\n\n"
         f"Key frames: {described}. Ratio = enclosed volume of the averaged frame "
         "(Phi_k->a(X_k) + Phi_k+1->a(X_k+1)) / 2 over the first key frame's; one-sided = each single flow map "
         "against its own source frame (exactly what a divergence-free flow conserves). Paper: SMPL human, "
