@@ -10,6 +10,7 @@ nothing.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
 from prefect import flow, task
@@ -29,10 +30,12 @@ from pipeline.stages.reconstruct import Inputs, ReconstructSettings
 
 
 def check(catalog: Catalog, input_dir=None, heldout=None, fine_tune=None, top_k=None, retrieval=None,
-          n_points=None, noise=None, **_: Any) -> ReconstructSettings:  # fmt: skip
+          n_points=None, noise=None, out_dir=None, **_: Any) -> ReconstructSettings:  # fmt: skip
     """The settings: the catalog's `reconstruct:` section with the command's overrides."""
     if input_dir and heldout:
         raise CatalogError("reconstruct: give either a folder of point clouds or a held-out catalog, not both")
+    if out_dir:
+        reconstruct.check_out_folder(Path(out_dir))
     overrides = {"top_k": top_k, "retrieval": retrieval, "n_points": n_points, "noise": noise}
     overrides = {k: v for k, v in overrides.items() if v is not None}
     if fine_tune is False:
@@ -55,11 +58,13 @@ def _inputs(catalog: Catalog, catalog_file: str, model: ModelManifest, input_dir
 
 
 @task(name="reconstruct-observations", cache_policy=NO_CACHE)
-def reconstruct_task(catalog: Catalog, model: ModelManifest, inputs: Inputs, rec_cfg, show_progress: bool):
+def reconstruct_task(catalog: Catalog, model: ModelManifest, inputs: Inputs, rec_cfg, exclude: set[str],
+                     show_progress: bool):  # fmt: skip
     bar = tqdm(total=len(inputs.observations), desc="fine-tune", unit="shape", disable=not show_progress)
     try:
         return reconstruct.reconstruct_all(catalog.store_path, model, inputs.observations, rec_cfg,
-                                           inputs.gt_store is not None, lambda _, done, total: bar.update(done - bar.n))
+                                           inputs.gt_store is not None, lambda _, done, total: bar.update(done - bar.n),
+                                           exclude)
     finally:
         bar.close()
 
@@ -77,15 +82,17 @@ def reconstruct_flow(
     noise: float | None = None,
     normalize: bool = True,
     force: bool = False,
+    out_dir: str | None = None,
     show_progress: bool = True,
 ) -> dict[str, Any]:
     """Reconstruct point clouds (a folder, a held-out catalog, or the model's held-out shapes) with the
-    catalog's trained space; write meshes and the metrics table. Returns a summary."""
+    catalog's trained space; write meshes and the metrics table into `out_dir` (default: the catalog's
+    reports/reconstruction), an earlier run there kept beside it. Returns a summary."""
     started = time.perf_counter()
     catalog = load_catalog(catalog_file, catalog_name)
-    settings = check(catalog, input_dir, heldout, fine_tune, top_k, retrieval, n_points, noise)
+    settings = check(catalog, input_dir, heldout, fine_tune, top_k, retrieval, n_points, noise, out_dir)
     model = ModelManifest.current(catalog.store_path, catalog.name)
-    files = catalog.layout.reconstruction
+    files = ReconstructionFiles(Path(out_dir).absolute()) if out_dir else catalog.layout.reconstruction
     inputs = _inputs(catalog, catalog_file, model, input_dir, heldout, settings, normalize)
     key = reconstruct.run_key(model, inputs, settings, normalize)
     if not force and (cached := reconstruct.cached_summary(files, key)) is not None:
@@ -93,9 +100,12 @@ def reconstruct_flow(
         return cached | note | {"seconds": time.perf_counter() - started}
     result = reconstruct.NO_RESULT
     if inputs.observations:
-        result = reconstruct_task(catalog, model, inputs, settings.model, show_progress)
+        # the model's own held-out shapes are members of the space: they are not retrieved for themselves
+        exclude = set(inputs.observations) if inputs.gt_store == catalog.store_path else set()
+        result = reconstruct_task(catalog, model, inputs, settings.model, exclude, show_progress)
+    files.folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = ReconstructionFiles(temporary_name(files.folder))
-    per_obs = reconstruct.write_meshes(tmp, files, inputs, result)
+    per_obs = reconstruct.write_meshes(tmp, inputs, result)
     per_method = {}
     if inputs.gt_store is not None and inputs.observations:
         items = reconstruct.scoring_items(inputs, result, key)
@@ -105,6 +115,7 @@ def reconstruct_flow(
                "folder": str(files.folder), "methods": reconstruct.method_means(per_method),
                "seconds_per_shape": reconstruct.write_tables(tmp, inputs, result, per_method, settings),
                "embed_seconds": result["embed_seconds"], "failed": inputs.failures}  # fmt: skip
+    summary["earlier_kept"] = str(kept) if (kept := reconstruct.keep_earlier(files)) else None
     reconstruct.write_record(tmp, key, model, settings, normalize if input_dir else None, per_obs, inputs, summary)
     replace_dir(tmp.folder, files.folder)
     return observe.publish("reconstruct", summary | {"did_work": True, "seconds": time.perf_counter() - started},
@@ -123,4 +134,5 @@ def describe(summary: dict[str, Any]) -> str:
             nc = r["normal_consistency"]
             lines.append(f"  {m}: Chamfer-L1 x10 {r['chamfer_l1_x10']:.4f}, IoU {r['iou']:.4f}, NC {nc:.4f}")
         lines += [f"  FAILED {f['file']}: {f['reason']}" for f in summary["failed"]]
+    lines += [f"  the earlier run's outputs kept in {summary['earlier_kept']}"] if summary.get("earlier_kept") else []
     return "\n".join([*lines, f"  meshes and metrics: {summary['folder']}"])

@@ -97,6 +97,8 @@ STAGES: tuple[Stage, ...] = (
             Option(("--no-normalize",), "normalize", {"action": "store_false",
                                                       "help": "input points are already in the unit cube"}),
             Option(("--force",), "force", {"action": "store_true", "help": "recompute even if up to date"}),
+            Option(("--out",), "out_dir", {"default": None, "help": "output folder (default: the catalog's "
+                                           "reports/reconstruction); an earlier run there is kept beside it"}),
         ),
     ),
 )  # fmt: skip

@@ -16,7 +16,9 @@ report embeds, notes and a JSON record keyed by everything that changes them.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import os
+import time
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -157,6 +159,29 @@ def run_key(model: ModelManifest, inputs: Inputs, settings: ReconstructSettings,
     )
 
 
+def check_out_folder(folder: Path) -> None:
+    """An output folder must be new, empty or an earlier run's (which is kept, `keep_earlier`)."""
+    foreign = folder.is_dir() and any(folder.iterdir()) and not ReconstructionFiles(folder).record.is_file()
+    if folder.is_file() or foreign:
+        raise CatalogError(f"reconstruct --out {folder}: exists and holds no reconstruction; give a new folder")
+
+
+def keep_earlier(files: ReconstructionFiles) -> Path | None:
+    """Move an earlier run's outputs aside, to a sibling folder named by when it ran (`reconstruction-
+    20261213T101500`), so that a new run does not replace them; returns where they went (None: none)."""
+    if not files.folder.is_dir() or not any(files.folder.iterdir()):
+        return None
+    ran = (read_json(files.record) or {}).get("last_run") or ""
+    stamp = ran.replace("-", "").replace(":", "")[:15] or time.strftime("%Y%m%dT%H%M%S")
+    kept = files.folder.with_name(f"{files.folder.name}-{stamp}")
+    for k in range(2, 1000):
+        if not kept.exists():
+            break
+        kept = files.folder.with_name(f"{files.folder.name}-{stamp}-{k}")
+    os.rename(files.folder, kept)
+    return kept
+
+
 def cached_summary(files: ReconstructionFiles, key: str) -> dict[str, Any] | None:
     """The summary of the outputs in `files` when they were made under `key`."""
     record = read_json(files.record) or {}
@@ -205,12 +230,13 @@ def _prepare(gt_store: Path) -> Path:
 SCORING = ItemStage(name=STAGE, group=None, prepare=_prepare, run=_score, chunk_size=2, unit="shape")
 
 
-def member_shapes(store_path: Path, model: ModelManifest, latents: dict[str, np.ndarray]):
+def member_shapes(store_path: Path, model: ModelManifest, latents: dict[str, np.ndarray], exclude=()):
     """(latents, surface points, Templates) of the shapes retrieved: every shape of the space, those trained
-    on, those held out for validation and those embedded later (each has its fitted latent)."""
+    on, those held out for validation and those embedded later (each has its fitted latent), but those in
+    `exclude` (the observed shapes themselves, when they are members: the model's held-out shapes)."""
     from shapeflow_model.reconstruction import Template
 
-    train_ids = sorted(model.shapes)
+    train_ids = sorted(set(model.shapes) - set(exclude))
     if not train_ids:
         raise StoreError("the current model lists no shapes to retrieve from")
     points, templates = {}, {}
@@ -228,14 +254,16 @@ def reconstruct_all(
     rec_cfg: Any,
     with_baselines: bool,
     progress: Callable[[str, int, int], None] | None = None,
+    exclude: Collection[str] = (),
 ) -> dict[str, Any]:
-    """Embed all observations once, then reconstruct without and (when enabled) with fine-tuning.
+    """Embed all observations once, then reconstruct without and (when enabled) with fine-tuning; the shapes
+    in `exclude` are not retrieved (member_shapes).
     Returns {"runs": {method: {id: Reconstruction}}, "nearest", "latent_nearest", "templates", "embed_seconds"}."""
     from shapeflow_model import load_model, nearest_to_latent
     from shapeflow_model.reconstruction import embed_observations, nearest_by_chamfer, reconstruct
 
     net, _, _ = load_model(model.checkpoint)
-    train_lat, train_points, templates = member_shapes(store_path, model, model.latents())
+    train_lat, train_points, templates = member_shapes(store_path, model, model.latents(), exclude)
     emb = embed_observations(net, train_lat, train_points, observations, rec_cfg)
     shared = (net, train_lat, train_points, templates, observations)
     runs = {"shapeflow": reconstruct(*shared, rec_cfg.replace(finetune_iterations=0), embedding=emb)}
@@ -306,9 +334,9 @@ def _write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> str:
     return str(path)
 
 
-def write_meshes(tmp: ReconstructionFiles, final: ReconstructionFiles, inputs: Inputs, result: dict) -> dict:
-    """Every observation's best mesh and ranked candidates into `tmp` (named as they will be in `final`),
-    back in the input's frame; returns the per-observation record."""
+def write_meshes(tmp: ReconstructionFiles, inputs: Inputs, result: dict) -> dict:
+    """Every observation's best mesh and ranked candidates into `tmp`, back in the input's frame; returns the
+    per-observation record (files named relative to the run's folder, which may move: `keep_earlier`)."""
     runs = result["runs"]
     primary = "shapeflow_finetuned" if "shapeflow_finetuned" in runs else "shapeflow"
     per_obs = {}
@@ -320,12 +348,12 @@ def write_meshes(tmp: ReconstructionFiles, final: ReconstructionFiles, inputs: I
             _write_ply(tmp.candidate_mesh(oid, rank, cand.template_id), cand.vertices / scale + center, cand.faces)
             ranking.append({
                 "template": cand.template_id, "fit_chamfer_l1": cand.fit, "latent_distance": cand.latent_distance,
-                "file": str(final.candidate_mesh(oid, rank, cand.template_id)),
+                "file": str(tmp.candidate_mesh(oid, rank, cand.template_id).relative_to(tmp.folder)),
             })  # fmt: skip
         _write_ply(tmp.best_mesh(oid), rec.best.vertices / scale + center, rec.best.faces)
         per_obs[oid] = {
             "source": inputs.sources.get(oid, oid),
-            "best": str(final.best_mesh(oid)),
+            "best": str(tmp.best_mesh(oid).relative_to(tmp.folder)),
             "retrieved": rec.retrieved,
             "ranking": ranking,
             "seconds": {m: runs[m][oid].seconds for m in runs},

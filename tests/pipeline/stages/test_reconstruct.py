@@ -70,3 +70,47 @@ def test_summary_table_counts_failures_at_worst_case():
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[-2:] == ["2", "1"] and cells[3] == "0.4000" and cells[5] == "2.5000"
     assert "paper Table 1: ShapeFlow" in table
+
+
+def test_an_earlier_run_is_kept_beside_the_new_one(tmp_path):
+    from pipeline.files import write_json
+    from pipeline.layout import ReconstructionFiles
+    from pipeline.stages.reconstruct import keep_earlier
+
+    files = ReconstructionFiles(tmp_path / "reconstruction")
+    assert keep_earlier(files) is None  # nothing there yet
+    for ran in ("2026-12-13T10:15:00+0000", "2026-12-13T10:15:00+0000"):
+        files.best_mesh("a").parent.mkdir(parents=True)
+        write_json(files.record, {"key": "k", "last_run": ran})
+        kept = keep_earlier(files)
+        assert not files.folder.exists() and (kept / "metrics.json").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["reconstruction-20261213T101500",
+                                                          "reconstruction-20261213T101500-2"]  # fmt: skip
+
+
+def test_out_must_be_new_empty_or_an_earlier_run(tmp_path):
+    from pipeline.errors import CatalogError
+    from pipeline.stages.reconstruct import check_out_folder
+
+    check_out_folder(tmp_path / "new")
+    (tmp_path / "empty").mkdir()
+    check_out_folder(tmp_path / "empty")
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "metrics.json").write_text("{}")
+    check_out_folder(tmp_path / "run")
+    (tmp_path / "clouds").mkdir()
+    (tmp_path / "clouds" / "a.ply").write_text("ply")
+    with pytest.raises(CatalogError, match="holds no reconstruction"):
+        check_out_folder(tmp_path / "clouds")
+
+
+def test_observed_members_are_not_retrieved_for_themselves(tiny_space):
+    from flows.registry import load_catalog
+    from pipeline.records import ModelManifest
+    from pipeline.stages.reconstruct import member_shapes
+
+    catalog = load_catalog(tiny_space / "data_catalog.yaml", "tiny")
+    model = ModelManifest.current(catalog.store_path, "tiny")
+    everyone = sorted(model.shapes)
+    latents, points, templates = member_shapes(catalog.store_path, model, model.latents(), exclude={everyone[0]})
+    assert sorted(latents) == sorted(points) == sorted(templates) == everyone[1:]
