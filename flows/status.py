@@ -40,6 +40,9 @@ def catalog_status(catalog_file: str, name: str | None = None) -> list[dict[str,
                     "gone": len(getattr(manifest, "gone", ())),
                 }
             )
+        preprocessed = read_manifest(catalog.store_path, "preprocess")
+        found = getattr(preprocessed, "alignment", None) or {}
+        entry["alignment"] = {k: found[k] for k in ("aligned", "normalise", "reference", "turned") if k in found}
         entry["failures"] = [asdict(f) for f in store.list_failures(catalog.store_path)]
     return out
 
@@ -58,6 +61,10 @@ def format_status(entries: list[dict[str, Any]]) -> str:
         lines.append(f"  {'stage':<13} {'state':<8} {'ready':>6} {'gone':>5}  last run")
         for s in entry["stages"]:
             lines.append(f"  {s['stage']:<13} {s['state']:<8} {s['ready']:>6} {s['gone']:>5}  {s['last_run']}")
+        if turned := entry.get("alignment", {}).get("turned"):
+            named = ", ".join(f"{sid} ({turn})" for sid, turn in list(turned.items())[:MAX_LISTED_FAILURES])
+            how = "turned onto" if entry["alignment"]["aligned"] else "look inconsistently oriented (align off) against"
+            lines.append(f"  alignment: {len(turned)} shape(s) {how} {entry['alignment']['reference']}: {named}")
         lines.append(f"  failures: {len(entry['failures'])}")
         for failure in entry["failures"][:MAX_LISTED_FAILURES]:
             lines.append(f"    [{failure['stage']}] {failure['source']}: {failure['reason'].splitlines()[0][:200]}")
