@@ -47,7 +47,8 @@ def test_scale_modes():
 
 def test_area_scale_is_pose_robust_where_the_bounding_box_is_not():
     fig = make_figure(2000)
-    crouch = {"hip_l": (-1.2, 0.0, 0.0), "hip_r": (-1.2, 0.0, 0.0), "knee_l": (1.6, 0.0, 0.0), "knee_r": (1.6, 0.0, 0.0)}
+    crouch = {"hip_l": (-1.2, 0.0, 0.0), "hip_r": (-1.2, 0.0, 0.0),
+              "knee_l": (1.6, 0.0, 0.0), "knee_r": (1.6, 0.0, 0.0)}  # fmt: skip
     poses = {"down": pose_figure(fig, POSE_A), "raised": pose_figure(fig, {**POSE_B, **crouch})}
     surveys = {sid: survey_mesh(v, fig.faces) for sid, v in poses.items()}
     bbox = catalog_frames(surveys, "bbox").frames

@@ -118,7 +118,7 @@ def test_one_mesh_under_rigid_motions_and_a_warp_has_zero_error_for_the_true_map
     assert sorted(run.ready) == ["a", "b", "c", "d"]
     assert set(summary["alignment"]["turned"]) == {"b", "c", "d"}  # the rigid motions are undone
     shapes = {sid: store.read_record(catalog.store_path, "shapes", sid)[0] for sid in run.ready}
-    for sid, arrays in shapes.items():
+    for arrays in shapes.values():
         assert len(arrays["original_vertices"]) == len(rest)  # one entry per input vertex, in its order
     # after alignment the rigid copies coincide in the normalised frame
     np.testing.assert_allclose(shapes["b"]["original_vertices"], shapes["a"]["original_vertices"], atol=1e-4)
