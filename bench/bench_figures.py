@@ -1,0 +1,149 @@
+"""Dense correspondence against ground truth, end to end: `shapeflow run demo_figures` on a fresh data root.
+
+    .venv/bin/python bench/bench_figures.py [--steps N] [--keep DIR]
+
+Copies the `demo_figures` entry of data_catalog.yaml into a temporary catalog file whose data root is a
+fresh temporary folder, runs the whole pipeline through the CLI (its own Prefect server on loopback, a
+2-worker LocalCluster), then reads the store: how the alignment did against the generator's own turns,
+the correspondence error of the canonical-space map and of the original-space nearest neighbour
+(correspondence.json), the SMS. Writes bench/results/figures.md and the cumulative error curves
+bench/results/figures_curves.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+from scipy.spatial.transform import Rotation
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+RESULTS = ROOT / "bench" / "results" / "figures.md"
+CURVES = RESULTS.with_name("figures_curves.png")
+
+from pipeline import store  # noqa: E402
+from pipeline.alignment import rotation_angle_deg  # noqa: E402
+from pipeline.shapes.procedural import generate_shape  # noqa: E402
+
+
+def alignment_check(store_path: Path, source: dict) -> dict:
+    """Each figure's recovered rotation against the turn the generator gave it (about the vertical)."""
+    errors, found, spurious = {}, 0, 0
+    records = store.list_records(store_path, "shapes")
+    for index in range(source["count"]):
+        sid = f"figure_{index:04d}"
+        turn = generate_shape("figure", index, source["seed"]).metadata["params"]["turn_deg"]
+        rotation = np.asarray(records[sid]["rotation"])
+        true = Rotation.from_euler("y", turn, degrees=True).as_matrix()
+        if turn:
+            errors[sid] = rotation_angle_deg(rotation @ true)
+            found += errors[sid] < 15.0
+        else:
+            spurious += rotation_angle_deg(rotation) > 0.5
+    median = float(np.median(list(errors.values()))) if errors else 0.0
+    return {"turned": len(errors), "found": int(found), "spurious": int(spurious),
+            "max_error": max(errors.values(), default=0.0), "median_error": median}  # fmt: skip
+
+
+def plot_curves(record: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6), dpi=110)
+    names = {"canonical": "ShapeFlow, canonical space", "original": "nearest neighbour, original space"}
+    for key, style in (("canonical", "-"), ("original", "--")):
+        curve = record[key]["curve"]
+        ax.plot(curve["threshold"], curve["share"], style, label=f"{names[key]} (mean {record[key]['mean_error']:.3f})")
+    ax.set_xlabel("error (share of the target's bounding-box diagonal)")
+    ax.set_ylabel("share of vertices within")
+    ax.set_xlim(0, max(record["canonical"]["curve"]["threshold"]))
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_title("demo_figures: cumulative correspondence error", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--steps", type=int, default=None, help="training steps (default: the catalog's)")
+    parser.add_argument("--keep", default=None, help="copy the run's catalog file and data root here (a new folder)")
+    args = parser.parse_args()
+    document = yaml.safe_load((ROOT / "data_catalog.yaml").read_text())
+    entry = document["catalogs"]["demo_figures"]
+    with tempfile.TemporaryDirectory() as tmp:
+        catalog_file = Path(tmp) / "data_catalog.yaml"
+        catalog_file.write_text(yaml.safe_dump({"data_root": "data", "layout": document.get("layout", {}),
+                                                "catalogs": {"demo_figures": entry}}))  # fmt: skip
+        command = [str(Path(sys.executable).with_name("shapeflow")), "run", "demo_figures", "--catalog-file",
+                   str(catalog_file), "--no-progress", "--summary-json", str(Path(tmp) / "run.json")]  # fmt: skip
+        command += ["--steps", str(args.steps)] if args.steps else []
+        started = time.perf_counter()
+        subprocess.run(command, check=True)
+        wall = time.perf_counter() - started
+        run = json.loads((Path(tmp) / "run.json").read_text())
+        store_path = Path(tmp) / "data" / "02_store" / "demo_figures.zarr"
+        aligned = alignment_check(store_path, entry["source"])
+        errors = json.loads((Path(tmp) / "data" / "05_reports" / "demo_figures" / "correspondence.json").read_text())
+        if args.keep:
+            shutil.copytree(tmp, args.keep, symlinks=True)
+    s = run["summaries"]
+    best, sms = s["train"].get("best") or {}, s["correspond"]["sms"]
+    canonical, original = errors["canonical"], errors["original"]
+    ratio = canonical["mean_error"] / original["mean_error"]
+    gain = sms["canonical"]["mean"] - sms["baseline"]["mean"]
+    plot_curves(errors, CURVES)
+    lines = [
+        f"`python bench/bench_figures.py{f' --steps {args.steps}' if args.steps else ''}` ({platform.machine()}, "
+        f"{os.cpu_count()} cores, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, "
+        f"{time.strftime('%Y-%m-%d')}): `shapeflow run demo_figures` on a fresh data root, "
+        f"**{wall:.0f} s** end to end (server start and cluster included; train {s['train']['stage_seconds']:.0f} s, "
+        f"{s['train'].get('steps')} steps of the `{entry['train']['preset']}` preset).",
+        "",
+        f"- {entry['source']['count']} figures of one connectivity ({s['preprocess']['listed']} listed, "
+        f"{len(s['preprocess']['failed'])} failed); "
+        f"trained on {s['train'].get('trained_on')}, {s['train'].get('held_out')} held out (and then canonicalised "
+        "and mapped like the others); held-out Chamfer through the hub "
+        f"{best.get('ratio', float('nan')):.3f} x the identity map's.",
+        f"- alignment: {aligned['found']} of the {aligned['turned']} figures the generator turned about the vertical "
+        f"were turned back (median error {aligned['median_error']:.1f} deg, largest {aligned['max_error']:.1f} deg, "
+        f"against another pose of another body); {aligned['spurious']} of the others turned.",
+        "- the true map scores 0 (tests/pipeline/stages/test_correspond.py: one mesh under rigid motions and a warp).",
+        "",
+        "| map | mean error | within 2% | within 5% | within 10% | SMS (200 pairs) |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name, e, score in (("nearest neighbour, original space", original, sms["baseline"]["mean"]),
+                           ("ShapeFlow, canonical space", canonical, sms["canonical"]["mean"])):  # fmt: skip
+        within = " | ".join(f"{e['within'][t]:.3f}" for t in ("0.02", "0.05", "0.1"))
+        lines.append(f"| {name} | {e['mean_error']:.4f} | {within} | {score:.3f} |")
+    lines += [
+        "",
+        f"Error: distance from the matched vertex to the true one, as a share of the target's bounding-box diagonal, "
+        f"over every vertex of {canonical['pairs']} random pairs both ways ({canonical['n']:,} maps of a vertex). "
+        f"Canonical / original mean error **{ratio:.2f}** (the goal: at most 0.5); SMS canonical - original "
+        f"**{gain:+.3f}** (the goal: +0.10 or more).",
+        "",
+        "![cumulative correspondence error](bench/results/figures_curves.png)",
+    ]
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
