@@ -1,6 +1,8 @@
 """Dense correspondence against ground truth, end to end: `shapeflow run demo_figures` on a fresh data root.
 
     .venv/bin/python bench/bench_figures.py [--steps N] [--keep DIR]
+    .venv/bin/python bench/bench_figures.py --recipe '{"train": {"lr_net": 0.01}, "flow": {"input_scale": 4}}' \
+        --results /tmp/figures_recipe.md      # a training recipe tried on the catalog (its train: overrides)
 
 Copies the `demo_figures` entry of data_catalog.yaml into a temporary catalog file whose data root is a
 fresh temporary folder, runs the whole pipeline through the CLI (its own Prefect server on loopback, a
@@ -30,7 +32,6 @@ from scipy.spatial.transform import Rotation
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 RESULTS = ROOT / "bench" / "results" / "figures.md"
-CURVES = RESULTS.with_name("figures_curves.png")
 
 from pipeline import store  # noqa: E402
 from pipeline.alignment import rotation_angle_deg  # noqa: E402
@@ -82,9 +83,15 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--steps", type=int, default=None, help="training steps (default: the catalog's)")
     parser.add_argument("--keep", default=None, help="copy the run's catalog file and data root here (a new folder)")
+    parser.add_argument("--recipe", default=None, type=json.loads,
+                        help='JSON {"train": {...}, "flow": {...}}: merged into the catalog\'s train: section')
+    parser.add_argument("--results", default=str(RESULTS), help=f"the Markdown file written (default {RESULTS})")
     args = parser.parse_args()
+    results = Path(args.results).absolute()
     document = yaml.safe_load((ROOT / "data_catalog.yaml").read_text())
     entry = document["catalogs"]["demo_figures"]
+    for part, overrides in (args.recipe or {}).items():
+        entry["train"][part] = {**entry["train"].get(part, {}), **overrides}
     with tempfile.TemporaryDirectory() as tmp:
         catalog_file = Path(tmp) / "data_catalog.yaml"
         catalog_file.write_text(yaml.safe_dump({"data_root": "data", "layout": document.get("layout", {}),
@@ -106,13 +113,16 @@ def main() -> None:
     canonical, original = errors["canonical"], errors["original"]
     ratio = canonical["mean_error"] / original["mean_error"]
     gain = sms["canonical"]["mean"] - sms["baseline"]["mean"]
-    plot_curves(errors, CURVES)
+    curves = results.with_name(results.stem + "_curves.png")
+    plot_curves(errors, curves)
     lines = [
-        f"`python bench/bench_figures.py{f' --steps {args.steps}' if args.steps else ''}` ({platform.machine()}, "
+        f"`python bench/bench_figures.py{f' --steps {args.steps}' if args.steps else ''}"
+        f"{f' --recipe {json.dumps(args.recipe)!r}' if args.recipe else ''}` ({platform.machine()}, "
         f"{os.cpu_count()} cores, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, "
         f"{time.strftime('%Y-%m-%d')}): `shapeflow run demo_figures` on a fresh data root, "
         f"**{wall:.0f} s** end to end (server start and cluster included; train {s['train']['stage_seconds']:.0f} s, "
-        f"{s['train'].get('steps')} steps of the `{entry['train']['preset']}` preset).",
+        f"{s['train'].get('steps')} steps of the `{entry['train']['preset']}` preset"
+        f"{', with the recipe above' if args.recipe else ''}).",
         "",
         f"- {entry['source']['count']} figures of one connectivity ({s['preprocess']['listed']} listed, "
         f"{len(s['preprocess']['failed'])} failed); "
@@ -138,10 +148,10 @@ def main() -> None:
         f"Canonical / original mean error **{ratio:.2f}** (the goal: at most 0.5); SMS canonical - original "
         f"**{gain:+.3f}** (the goal: +0.10 or more).",
         "",
-        "![cumulative correspondence error](bench/results/figures_curves.png)",
+        f"![cumulative correspondence error]({curves.relative_to(ROOT) if curves.is_relative_to(ROOT) else curves})",
     ]
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text("\n".join(lines) + "\n")
+    results.parent.mkdir(parents=True, exist_ok=True)
+    results.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
