@@ -107,11 +107,11 @@ def test_pipeline_runs_on_an_existing_cluster(tmp_path, external_cluster):
     assert run["summaries"]["canonicalize"]["processed"] == 5
     catalog = load_catalog(catalog_file, "tiny")
     assert len(store.read_manifest(catalog.store_path, "canonicalize")["ready"]) == 5
-    # the Dask stages ran on the two external workers: preprocess in 2 chunks (4 + 1 shapes) side by side,
-    # canonicalize in 1, each a task of the one stage runner; no LocalCluster was started (its workers
-    # would not be in this scheduler's stream)
+    # the Dask stages ran on the two external workers: preprocess's survey and its shapes in 2 chunks each
+    # (4 + 1 shapes) side by side, canonicalize in 1, each a task of the one stage runner; no LocalCluster
+    # was started (its workers would not be in this scheduler's stream)
     assert all(r["status"] == "OK" for r in records)
-    assert [key_split(r["key"]) for r in records] == ["stage_chunk"] * 3
+    assert [key_split(r["key"]) for r in records] == ["stage_chunk"] * 5
     assert {r["worker"] for r in records} == set(workers.values())
     assert all(p.poll() is None for p in processes)  # the cluster outlives the run: it is the user's
 
