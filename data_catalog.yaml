@@ -21,7 +21,7 @@ catalogs:
       n_occupancy: 100000
     train:
       preset: light            # the CPU default; `paper` for the paper's sizes on a GPU
-      train: {steps: 600}      # a few minutes on 2 cores (README: the demo end to end)
+      train: {steps: 3000}     # about 6 minutes on 2 cores (README: the demo end to end)
     correspond: {n_templates: 3, sms_pairs: 200}
     assets: {top_k: 3}
 

@@ -236,10 +236,22 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "cos2e-2_lat1e-3": ({"lr_net": 2e-2, "lr_latents": 1e-3, "lr_schedule": "cosine", "warmup_steps": 50}, {}),
     # --- the recipe, one change at a time (R: rates 1e-2 / 3e-3, 100 warm-up steps, cosine to 0)
     "R": (dict(RECIPE), {}),
+    "R_xs4": (dict(RECIPE), {"input_scale": 4.0}),
     "R_hub0.02": (dict(RECIPE, hub_displacement_weight=0.02), {}),
     "R_hub0.05": (dict(RECIPE, hub_displacement_weight=0.05), {}),
     "R_hub0.1": (dict(RECIPE, hub_displacement_weight=0.1), {}),
     "R_hub0.05_xs4": (dict(RECIPE, hub_displacement_weight=0.05), {"input_scale": 4.0}),
+    "R_hub0.1_xs4": (dict(RECIPE, hub_displacement_weight=0.1), {"input_scale": 4.0}),
+    "R_hub0.2_xs4": (dict(RECIPE, hub_displacement_weight=0.2), {"input_scale": 4.0}),
+    "R_hub0.05_xs2": (dict(RECIPE, hub_displacement_weight=0.05), {"input_scale": 2.0}),
+    "R_hub0.05_xs4_edge0.05": (
+        dict(RECIPE, hub_displacement_weight=0.05, edge_loss_weight=0.05, edges_per_shape=128),
+        {"input_scale": 4.0},
+    ),
+    "R_hub0.05_xs4_edge0.2": (
+        dict(RECIPE, hub_displacement_weight=0.05, edge_loss_weight=0.2, edges_per_shape=128),
+        {"input_scale": 4.0},
+    ),
     "R_hub0.05_xs4_l1": (dict(RECIPE, hub_displacement_weight=0.05, chamfer="l1"), {"input_scale": 4.0}),
     "R_hub0.05_xs4_16x256": (
         dict(RECIPE, hub_displacement_weight=0.05, batch_pairs=16, points_per_shape=256),
@@ -306,8 +318,15 @@ def run_variant(
 
     with tempfile.TemporaryDirectory() as tmp:
         out_dir = keep or Path(tmp)
+        meshes = {s: (d["vertices"], d["faces"]) for s, d in shapes.items()} if cfg.edge_loss_weight > 0 else None
         res = train_deformation_space(
-            {s: d["points"] for s, d in shapes.items()}, cfg, flow_cfg, out_dir, resume=False, progress=progress
+            {s: d["points"] for s, d in shapes.items()},
+            cfg,
+            flow_cfg,
+            out_dir,
+            resume=False,
+            progress=progress,
+            meshes=meshes,
         )
         ev = evaluate(res.best_checkpoint, res.latents, shapes)
         if recon:

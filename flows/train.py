@@ -51,8 +51,10 @@ def train_task(catalog: Catalog, train_cfg, flow_cfg, shape_ids: list[str], key:
                 logger.info(f"train {catalog.name}: {note}")
 
         points = load_surface_points(catalog.store_path, shape_ids)
+        meshes = train.load_meshes(catalog.store_path, shape_ids) if train_cfg.edge_loss_weight > 0 else None
         try:
-            return train.train_space(points, train_cfg, flow_cfg, catalog.layout.model_run(key), resume, progress)
+            run_dir = catalog.layout.model_run(key)
+            return train.train_space(points, train_cfg, flow_cfg, run_dir, resume, progress, meshes)
         finally:
             bar.close()
 

@@ -134,6 +134,15 @@ def load_surface_points(store_path: Path, shape_ids: list[str]) -> dict[str, np.
     }
 
 
+def load_meshes(store_path: Path, shape_ids: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{shape_id: (vertices, faces)} of the simplified meshes (the edge-length loss runs along their edges)."""
+    meshes = {}
+    for sid in shape_ids:
+        arrays = store.read_record(store_path, "shapes", sid, ["vertices", "faces"])[0]
+        meshes[sid] = (arrays["vertices"], arrays["faces"])
+    return meshes
+
+
 def train_space(
     points: dict[str, np.ndarray],
     train_cfg: TrainConfig,
@@ -141,12 +150,16 @@ def train_space(
     run_dir: Path,
     resume: bool = True,
     progress: Callable[[int, float, float | None], None] | None = None,
+    meshes: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> TrainResult:
-    """Train the deformation space of `points` ({shape_id: surface points (N, 3)}) in `run_dir`."""
+    """Train the deformation space of `points` ({shape_id: surface points (N, 3)}) in `run_dir`; `meshes`
+    ({shape_id: (vertices, faces)}) for the edge-length loss."""
     from shapeflow_model import train_deformation_space
 
     try:
-        result = train_deformation_space(points, train_cfg, flow_cfg, run_dir, resume=resume, progress=progress)
+        result = train_deformation_space(
+            points, train_cfg, flow_cfg, run_dir, resume=resume, progress=progress, meshes=meshes
+        )
     except CheckpointError as exc:
         raise CheckpointError(f"{exc}\n(cannot resume training: pass --retrain to start this run afresh)") from exc
     return result

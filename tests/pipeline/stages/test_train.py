@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, TrainingError
 from pipeline.records import ModelManifest, ShapeInfo
 from pipeline.stages import train
 
@@ -54,3 +54,24 @@ def test_train_and_embed_in_memory(tmp_path, tiny_space):
     new = train.embed_new(model.checkpoint, latents, points, {"late": points["chair_0001"] + 0.01}, iterations=3)
     assert set(new) == {"late"} and new["late"].shape == latents["chair_0000"].shape
     assert np.isfinite(new["late"]).all()
+
+
+def test_edge_loss_trains_along_the_stored_meshes(tmp_path, tiny_space):
+    from flows.registry import load_catalog
+    from shapeflow_model import FlowConfig, TrainConfig
+
+    catalog = load_catalog(tiny_space / "data_catalog.yaml", "tiny")
+    ids = ["chair_0000", "chair_0001", "chair_0002"]
+    meshes = train.load_meshes(catalog.store_path, ids)
+    for sid in ids:
+        vertices, faces = meshes[sid]
+        assert vertices.ndim == 2 and vertices.shape[1] == 3 and faces.shape[1] == 3
+        assert faces.min() >= 0 and faces.max() < len(vertices)
+    points = train.load_surface_points(catalog.store_path, ids)
+    cfg = TrainConfig(steps=2, batch_pairs=1, points_per_shape=16, edge_loss_weight=0.5, edges_per_shape=8,
+                      val_fraction=0.0)  # fmt: skip
+    flow = FlowConfig(latent_size=2, widths=(4,), steps=1)
+    with pytest.raises(TrainingError, match="needs meshes"):
+        train.train_space(points, cfg, flow, tmp_path / "without")
+    result = train.train_space(points, cfg, flow, tmp_path / "with", meshes=meshes)
+    assert result.steps_done == 2 and np.isfinite(result.loss_history).all()
