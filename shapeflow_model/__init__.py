@@ -15,6 +15,7 @@ classes or the numpy helpers does not load torch:
     enclosed_volume                               mesh volume (numpy)
     ShapeFlowError, CheckpointError, TrainingError
     reconstruction, pose                          submodules: reconstruction and pose interpolation
+    distributed                                   data-parallel training (torchrun entry, `launch`)
 """
 
 from __future__ import annotations

@@ -206,6 +206,18 @@ class Deformer(nn.Module):
             out = torch.where(same[:, None, None], points, out)
         return out
 
+    def forward(
+        self, points: Tensor, z_src: Tensor, z_dst: Tensor, with_hub: bool = False
+    ) -> Tensor | tuple[Tensor, Tensor]:
+        """`pair`; `with_hub`: (Phi_ij(x), Phi_i0(x)), the pair and the points at the hub, its own first leg in
+        hub mode (one more solve in direct mode). The training step calls the network once, through this
+        (what DistributedDataParallel wraps: one forward per backward)."""
+        if not with_hub:
+            return self.pair(points, z_src, z_dst)
+        hub = self.to_hub(points, z_src)
+        out = self.from_hub(hub, z_dst) if self.sign is None else self.pair(points, z_src, z_dst)
+        return out, hub
+
     def trajectory(self, points: Tensor, z_src: Tensor, z_dst: Tensor, grid: Tensor) -> Tensor:
         """Direct mode: the states of the solve from z_src to z_dst at every time of `grid` (0 .. 1, one
         solver step per interval for fixed-step solvers): (B, N, 3) -> (G, B, N, 3). By consistency the state

@@ -26,9 +26,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from . import distributed
 from .checkpoint import build_deformer, read_checkpoint, save_checkpoint
 from .config import FlowConfig, TrainConfig
-from .deformer import Deformer, resolve_device
+from .deformer import Deformer
 from .embedding import embed_shapes
 from .errors import CheckpointError, TrainingError
 from .losses import chamfer, mesh_edges
@@ -134,6 +135,10 @@ class _Run:
         self.best: dict[str, Any] | None = None
         self.val_latents: Tensor | None = None
         self.best_val_latents: Tensor | None = None
+        # Data-parallel hooks (distributed.py): this process's shard, and the loss's one call of the network
+        # (Deformer.forward; through DDP when data-parallel).
+        self.shard: distributed.Shard = distributed.SINGLE
+        self.net = self.model.forward
 
     def _make_optimizer(self) -> torch.optim.Adam:
         return torch.optim.Adam(
@@ -248,17 +253,17 @@ def _step_loss(run: _Run, bank: PointBank, edges: _EdgeBank | None) -> tuple[Ten
     z_src = run.latents[rows.to(run.device)]
     z_dst = torch.cat((z_src[b:], z_src[:b]))
     n = xs.shape[1]
-    state = xs
+    state, ea, eb = xs, None, None
     if edges is not None:
         ea, eb = edges.sample(rows, cfg.edges_per_shape, gen)
         state = torch.cat((xs, ea, eb), dim=1)  # edge endpoints ride along in the same solve
+    # Data-parallel: every rank drew the whole global batch (the same generator) and keeps its pairs.
+    state, targets, z_src, z_dst, xs, ea, eb = run.shard.rows(b, state, targets, z_src, z_dst, xs, ea, eb)
     hub = None
     if cfg.hub_displacement_weight > 0:
-        hub = run.model.to_hub(state, z_src)  # the pair's own first leg (hub mode), one more solve (direct)
-    if hub is not None and run.flow_cfg.pair_mode == "hub":
-        out = run.model.from_hub(hub, z_dst)
+        out, hub = run.net(state, z_src, z_dst, with_hub=True)  # the pair and its first leg, in one call
     else:
-        out = run.model.pair(state, z_src, z_dst)
+        out = run.net(state, z_src, z_dst)
     # Mean over pairs of C(Phi_ij X_i, X_j) + C(X_i, Phi_ji X_j) (Chamfer is symmetric in its arguments).
     loss = 2.0 * chamfer(out[:, :n], targets, cfg.chamfer).mean()
     if edges is not None:
@@ -364,6 +369,8 @@ def train_deformation_space(
     faces (F, 3) or edges (E, 2))}: needed for the edge-length loss (cfg.edge_loss_weight > 0).
     Raises TrainingError on bad input or a non-finite loss (last.pt then holds the last good state),
     CheckpointError on a corrupt or mismatched checkpoint.
+    Inside a torch.distributed process group (torchrun: `python -m shapeflow_model.distributed`), each rank
+    trains its share of every global batch, data-parallel (distributed.py); without one, one process.
     """
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -373,7 +380,8 @@ def train_deformation_space(
     if cfg.symmetric_duplication and flow_cfg.symmetry_plane is None:
         raise TrainingError("symmetric_duplication needs a FlowConfig.symmetry_plane to mirror about")
     train_ids, val_ids = split_shapes(list(points), cfg.val_fraction, cfg.seed)
-    device = resolve_device(cfg.device)
+    shard = distributed.shard_for(cfg)  # one process: SINGLE, and every hook below is the identity
+    device = shard.train_device(cfg.device)
     run = _Run(cfg, flow_cfg, train_ids, val_ids, device)
     last_path, best_path = out_dir / LAST, out_dir / BEST
     resumed_from = None
@@ -382,6 +390,8 @@ def train_deformation_space(
         _check_resume(data, last_path, cfg, flow_cfg, train_ids, val_ids)
         run.restore(data, last_path)
         resumed_from = run.step
+    run.shard, run.net = shard, shard.wrap(run.model)
+    save = shard.writer(save_checkpoint)  # rank 0 alone writes
 
     bank = PointBank(train_ids, points, device)
     edges = None
@@ -396,29 +406,32 @@ def train_deformation_space(
 
     def checkpoint() -> None:
         nonlocal saved_step
-        save_checkpoint(last_path, run.payload(run.val_latents))
+        save(last_path, run.payload(run.val_latents))
         saved_step = run.step
 
     def validate() -> None:
-        rec, val_lat = validator()
+        rec, val_lat = shard.on_writer(validator)  # rank 0 validates, the others wait for its result
         run.val_history.append(rec)
         run.val_latents = val_lat
         if run.best is None or rec["chamfer"] < run.best["chamfer"]:
             run.best = dict(rec)
             run.best_val_latents = val_lat
-            save_checkpoint(best_path, run.payload(val_lat))
+            save(best_path, run.payload(val_lat))
 
     stopped_early = False
     while run.step < cfg.steps:
         loss, objective = _step_loss(run, bank, edges)
         step = run.step + 1
-        if not bool(torch.isfinite(objective)):
+        # The global batch's figures (every rank's): the data loss recorded, and the objective.
+        total, total_objective = shard.mean(torch.stack((loss.detach(), objective.detach())))
+        if not bool(torch.isfinite(total_objective)):
             raise TrainingError(
-                f"non-finite loss {float(objective.detach())} at step {step}; "
+                f"non-finite loss {float(total_objective)} at step {step}; "
                 f"{last_path} keeps the last good state (step {saved_step})"
             )
         run.optimizer.zero_grad(set_to_none=True)
         objective.backward()
+        shard.average_grads(run.latents)  # as DDP averaged the network's
         gnorm = torch.nn.utils.clip_grad_norm_(params, float("inf"))
         if not bool(torch.isfinite(gnorm)):
             raise TrainingError(
@@ -429,8 +442,8 @@ def train_deformation_space(
             group["lr"] = base * factor
         run.optimizer.step()
         run.step = step
-        run.loss_history.append(float(loss.detach()))
-        over_time = cfg.max_seconds is not None and time.perf_counter() - t_start >= cfg.max_seconds
+        run.loss_history.append(float(total))
+        over_time = cfg.max_seconds is not None and shard.any(time.perf_counter() - t_start >= cfg.max_seconds)
         final = step == cfg.steps or over_time
         val_ratio = None
         if validator is not None and ((cfg.val_every and step % cfg.val_every == 0) or final):
@@ -448,7 +461,7 @@ def train_deformation_space(
         checkpoint()  # nothing to do (already trained that far): make sure last.pt is there
     if validator is None:
         # Nothing held out: the final state stands in as "best" (never chosen on training pairs).
-        save_checkpoint(best_path, run.payload(None))
+        save(best_path, run.payload(None))
     elif run.best is None:
         validate()
     latents = {sid: run.latents[k].detach().cpu().numpy().astype(np.float32) for k, sid in enumerate(train_ids)}

@@ -1,0 +1,113 @@
+"""Data-parallel training (shapeflow_model.distributed): 2 gloo ranks on the CPU, one thread each, launched by
+torchrun, reach one process's losses with the same global batch and seed, on the fused engine and on the
+torch path; a resume continues them on both ranks; rank 0's errors come back as themselves; every process
+started is gone afterwards (checked by PID)."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import shapeflow_model.fused as fused
+from shapeflow_model import FlowConfig, TrainConfig, train_deformation_space
+from shapeflow_model.checkpoint import read_checkpoint
+from shapeflow_model.distributed import SINGLE, Shard, launch, load_points, save_points
+from shapeflow_model.errors import CheckpointError, ConfigError
+from tests.shapeflow_model.test_training import family
+
+pytestmark = [pytest.mark.usefixtures("torch_one_thread"), pytest.mark.slow]
+
+# Widths a multiple of 16 and rk4: the fused C engine (the CPU default) runs every leg.
+FLOW = FlowConfig(latent_size=4, widths=(16,), solver="rk4", steps=2)
+RTOL = 1e-5  # float rounding: each rank sums its share, DDP the shares
+
+
+def config(**kw) -> TrainConfig:
+    base = dict(steps=4, batch_pairs=4, points_per_shape=32, checkpoint_every=2, val_every=2, val_fraction=0.25,
+                val_pairs=2, val_fit_steps=3, val_points=32, val_fit_points=32, device="cpu")  # fmt: skip
+    return TrainConfig(**{**base, **kw})
+
+
+def assert_gone(result) -> None:
+    """torchrun's agent and both ranks have exited (and been reaped) by the time `launch` returns."""
+    pids = [result.extra["agent_pid"], *result.extra["pids"]]
+    assert len(set(pids)) == 3 and os.getpid() not in pids
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+def assert_same_run(ranks, one) -> None:
+    np.testing.assert_allclose(ranks.loss_history, one.loss_history, rtol=RTOL)
+    assert [v["step"] for v in ranks.val_history] == [v["step"] for v in one.val_history]
+    for a, b in zip(ranks.val_history, one.val_history, strict=True):
+        np.testing.assert_allclose([a["chamfer"], a["identity"]], [b["chamfer"], b["identity"]], rtol=1e-4)
+    for sid in one.latents:
+        np.testing.assert_allclose(ranks.latents[sid], one.latents[sid], rtol=1e-4, atol=1e-6)
+    net_a = read_checkpoint(ranks.last_checkpoint)["model"]
+    net_b = read_checkpoint(one.last_checkpoint)["model"]
+    for key, value in net_b.items():
+        torch.testing.assert_close(net_a[key], value, rtol=1e-4, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def shapes():
+    return family(8, 128)
+
+
+def test_two_gloo_ranks_reach_one_process_losses_and_resume(tmp_path, shapes):
+    cfg = config()
+    assert fused.library() is not None and fused.supports(FLOW, torch.zeros(1, 1, 3), True)  # the fused engine
+    one = train_deformation_space(shapes, cfg, FLOW, tmp_path / "one", resume=False)
+    # 2 ranks train the first 2 steps, then a new launch resumes both ranks from last.pt for the rest.
+    steps = []
+    first = launch(shapes, config(steps=2), FLOW, tmp_path / "two", 2, progress=lambda *a: steps.append(a))
+    assert_gone(first)
+    assert first.extra["world_size"] == 2 and first.extra["backend"] == "gloo" and first.steps_done == 2
+    assert [s[0] for s in steps] == [1, 2] and steps[-1][2] == first.val_history[-1]["ratio"]  # rank 0's progress
+    np.testing.assert_allclose(first.loss_history, one.loss_history[:2], rtol=RTOL)
+    rest = launch(shapes, cfg, FLOW, tmp_path / "two", 2, resume=True)
+    assert_gone(rest)
+    assert rest.resumed_from == 2 and rest.steps_done == 4
+    assert_same_run(rest, one)
+    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == ["best.pt", "last.pt"]  # no job files left
+
+
+def test_two_ranks_on_the_torch_path(tmp_path, shapes, monkeypatch):
+    cfg = config(steps=3, val_every=0, val_fraction=0.0)
+    with fused.disabled():
+        one = train_deformation_space(shapes, cfg, FLOW, tmp_path / "one", resume=False)
+    monkeypatch.setenv("SHAPEFLOW_FUSED", "0")  # the ranks' engine switch
+    two = launch(shapes, cfg, FLOW, tmp_path / "two", 2, resume=False)
+    assert_gone(two)
+    assert_same_run(two, one)
+
+
+def test_rank_zero_errors_come_back_as_themselves(tmp_path, shapes):
+    with pytest.raises(ConfigError, match="not a multiple of world_size 3"):
+        launch(shapes, config(), FLOW, tmp_path / "run", 3)  # refused before any process starts
+    assert not (tmp_path / "run").exists()
+    train_deformation_space(shapes, config(steps=1, val_fraction=0.0), FLOW, tmp_path / "run")
+    with pytest.raises(CheckpointError, match="another configuration"):
+        launch(shapes, config(steps=2, lr_net=0.5, val_fraction=0.0), FLOW, tmp_path / "run", 2)
+
+
+def test_one_process_hooks_are_the_identity_and_ranks_take_their_pairs():
+    x = torch.arange(16.0).reshape(8, 2)
+    assert SINGLE.rows(4, x, None)[0] is x and not SINGLE.active and SINGLE.is_writer
+    loss = torch.tensor(3.0)
+    assert SINGLE.mean(loss) is loss and SINGLE.any(True) and SINGLE.on_writer(lambda: 7) == 7
+    # 4 pairs over 2 ranks: rows 0..3 are the pairs' first shapes, 4..7 their partners; rank 1 takes pairs 2, 3.
+    part, none = Shard(1, 2, torch.device("cpu")).rows(4, x, None)
+    assert none is None and part[:, 0].tolist() == [4.0, 6.0, 12.0, 14.0]
+    with pytest.raises(ConfigError, match="not a multiple"):
+        Shard(0, 3, torch.device("cpu")).check(config())
+
+
+def test_points_file_keeps_every_id(tmp_path):
+    points = {"a/b": np.ones((3, 3), np.float32), "Stuhl_é": np.zeros((5, 3), np.float32)}
+    back = load_points(save_points(tmp_path / "p.npz", points))
+    assert list(back) == list(points) and all(np.array_equal(back[k], points[k]) for k in points)
