@@ -174,6 +174,18 @@ class FlowConfig:
         return dataclasses.replace(self, **changes)
 
 
+def check_world_size(batch_pairs: int, world_size: int) -> None:
+    """Data-parallel training splits each global batch of `batch_pairs` pairs evenly between `world_size`
+    ranks (shapeflow_model.distributed): ConfigError unless it divides."""
+    if world_size < 1:
+        raise ConfigError(f"world_size must be >= 1, got {world_size}")
+    if batch_pairs % world_size:
+        raise ConfigError(
+            f"TrainConfig.batch_pairs {batch_pairs} is not a multiple of world_size {world_size}: every rank "
+            f"takes the same share of the global batch (next multiple: {world_size * (batch_pairs // world_size + 1)})"
+        )
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Hub-and-spoke training of the flow network and the per-shape latent codes (auto-decoder)."""

@@ -46,7 +46,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
-from .config import FlowConfig, TrainConfig
+from .config import FlowConfig, TrainConfig, check_world_size
 from .deformer import Deformer, resolve_device
 from .errors import CheckpointError, ConfigError, ShapeFlowError, TrainingError
 
@@ -157,16 +157,6 @@ def _to_cpu(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {k: _to_cpu(v) for k, v in obj.items()}
     return obj
-
-
-def check_world_size(batch_pairs: int, world_size: int) -> None:
-    if world_size < 1:
-        raise ConfigError(f"world_size must be >= 1, got {world_size}")
-    if batch_pairs % world_size:
-        raise ConfigError(
-            f"TrainConfig.batch_pairs {batch_pairs} is not a multiple of world_size {world_size}: every rank "
-            f"takes the same share of the global batch (next multiple: {world_size * (batch_pairs // world_size + 1)})"
-        )
 
 
 def current() -> Shard:

@@ -27,6 +27,7 @@ from pipeline.layout import CatalogLayout
 from pipeline.records import ModelManifest, ShapeInfo, latent_key, save_latent_table
 from pipeline.stages.base import now
 from shapeflow_model import FlowConfig, TrainConfig
+from shapeflow_model.config import check_world_size
 
 if TYPE_CHECKING:
     from shapeflow_model import TrainResult
@@ -48,13 +49,24 @@ class TrainSettings:
     """Retrain instead of embedding when more than this share of the catalog is new or changed."""
     embed_iterations: int = 30
     """Adam steps that embed each new shape into an existing space."""
+    world_size: int | None = None
+    """Data-parallel training processes (torch.distributed ranks; one GPU each, nccl, when CUDA is there, else
+    gloo on the CPU); default `gpus`, or 1: one process, as without it. Each global batch (batch_pairs) is
+    split between the ranks, so it must be a multiple of world_size; what is trained does not change (the
+    model's key ignores it: a run may resume with another world size)."""
+    gpus: int = 0
+    """GPUs the train task asks a Dask cluster for: on a cluster of the user's (--dask-address) it runs as a
+    Dask task with resources={"GPU": gpus}, so on a worker started with `dask worker --resources GPU=n`,
+    n >= gpus; 0, or no --dask-address (a LocalCluster): in the command's own process, as ever."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.retrain_share <= 1.0:
             raise ConfigError(f"retrain_share must be in [0, 1], got {self.retrain_share}")
         if self.embed_iterations < 1:
             raise ConfigError(f"embed_iterations must be >= 1, got {self.embed_iterations}")
-        self.configs()  # an unknown preset or override key is refused now, not after preprocessing
+        # An unknown preset or override key, or a world size that does not divide the batch, is refused now,
+        # not after preprocessing.
+        self.parallel(self.configs()[0])
 
     def configs(self, preset: str | None = None, steps: int | None = None) -> tuple[TrainConfig, FlowConfig]:
         """(TrainConfig, FlowConfig) of `preset` (default: the section's) with the section's overrides."""
@@ -63,6 +75,20 @@ class TrainSettings:
         if steps is not None:
             train_cfg = train_cfg.replace(steps=int(steps))
         return train_cfg, FlowConfig.preset(preset, **self.flow)
+
+    def parallel(
+        self, train_cfg: TrainConfig, world_size: int | None = None, gpus: int | None = None
+    ) -> tuple[int, int]:
+        """(world_size, gpus) of a run: the command line's where given, else the section's (see the fields)."""
+        gpus = self.gpus if gpus is None else gpus
+        world = world_size if world_size is not None else self.world_size
+        world = max(1, gpus) if world is None else world
+        if gpus < 0:
+            raise ConfigError(f"gpus must be >= 0, got {gpus}")
+        if gpus and world > gpus:
+            raise ConfigError(f"world_size {world} is more than gpus {gpus}: each rank trains on a GPU of its own")
+        check_world_size(train_cfg.batch_pairs, world)
+        return world, gpus
 
 
 def config_key(train_cfg: TrainConfig, flow_cfg: FlowConfig) -> str:
@@ -151,15 +177,23 @@ def train_space(
     resume: bool = True,
     progress: Callable[[int, float, float | None], None] | None = None,
     meshes: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+    world_size: int = 1,
 ) -> TrainResult:
-    """Train the deformation space of `points` ({shape_id: surface points (N, 3)}) in `run_dir`; `meshes`
-    ({shape_id: (vertices, faces)}) for the edge-length loss."""
+    """Train the deformation space of `points` ({shape_id: surface points (N, 3)}) in `run_dir`: in this
+    process, or data-parallel over `world_size` processes on this machine (torchrun). `meshes` ({shape_id:
+    (vertices, faces)}) for the edge-length loss (one process only)."""
     from shapeflow_model import train_deformation_space
+    from shapeflow_model.distributed import launch
 
     try:
-        result = train_deformation_space(
-            points, train_cfg, flow_cfg, run_dir, resume=resume, progress=progress, meshes=meshes
-        )
+        if world_size > 1:
+            if meshes is not None:
+                raise ConfigError("the edge-length loss trains in one process: set world_size 1 or edge_loss_weight 0")
+            result = launch(points, train_cfg, flow_cfg, run_dir, world_size, resume=resume, progress=progress)
+        else:
+            result = train_deformation_space(
+                points, train_cfg, flow_cfg, run_dir, resume=resume, progress=progress, meshes=meshes
+            )
     except CheckpointError as exc:
         raise CheckpointError(f"{exc}\n(cannot resume training: pass --retrain to start this run afresh)") from exc
     return result

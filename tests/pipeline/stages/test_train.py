@@ -43,6 +43,26 @@ def test_settings_refuse_a_bad_override_when_the_catalog_is_read():
     assert train_cfg.steps == 9 and flow_cfg.latent_size == 32
 
 
+def test_world_size_and_gpus_default_to_one_process_and_must_fit():
+    cfg = train.TrainSettings().configs()[0]  # 8 pairs per step
+    assert train.TrainSettings().parallel(cfg) == (1, 0)  # one process, in this process: as without them
+    assert train.TrainSettings(gpus=2).parallel(cfg) == (2, 2)  # a rank per GPU asked for
+    assert train.TrainSettings(world_size=4).parallel(cfg, gpus=4) == (4, 4)
+    assert train.TrainSettings(gpus=2).parallel(cfg, world_size=1) == (1, 2)
+    with pytest.raises(ConfigError, match="batch_pairs 6 is not a multiple of world_size 4"):
+        train.TrainSettings(world_size=4, train={"batch_pairs": 6})
+    with pytest.raises(ConfigError, match="more than gpus 2"):
+        train.TrainSettings(gpus=2).parallel(cfg, world_size=4)
+    with pytest.raises(ConfigError, match="gpus must be >= 0"):
+        train.TrainSettings(gpus=-1)
+    with pytest.raises(ConfigError, match="world_size must be >= 1"):
+        train.TrainSettings(world_size=0)
+    # the model's key does not change with the world size: a run may resume with another
+    assert train.config_key(*train.TrainSettings(world_size=2).configs()) == train.config_key(
+        *train.TrainSettings().configs()
+    )
+
+
 def test_train_and_embed_in_memory(tmp_path, tiny_space):
     from flows.registry import load_catalog
 
