@@ -156,9 +156,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     catalog = load_catalog(args.catalog_file, args.catalog)
     home = _prefect_home(catalog)
     for name in parse_stages(args.stages):
-        check(BY_NAME[name], catalog, {"preset": args.preset, "steps": args.steps})
+        check(BY_NAME[name], catalog, {"preset": args.preset, "steps": args.steps, "world_size": args.world_size,
+                                       "gpus": args.gpus})  # fmt: skip
     with _writer(args, catalog), prefect_api(home):
-        options = ("stages", "preset", "steps", "retrain", "dask_address", "workers", "fail_on_error", "retry_failed")
+        options = ("stages", "preset", "steps", "retrain", "dask_address", "workers", "fail_on_error", "retry_failed",
+                   "world_size", "gpus")  # fmt: skip
         run = pipeline_flow(
             catalog_name=args.catalog,
             catalog_file=args.catalog_file,
@@ -225,7 +227,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from flows.registry import PIPELINE, PRESET, RETRY, STAGES
+    from flows.registry import GPUS, PIPELINE, PRESET, RETRY, STAGES, WORLD
 
     parser = argparse.ArgumentParser(
         prog="shapeflow",
@@ -249,6 +251,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--retrain", action="store_true", help="train anew even if the model could be reused")
     p.add_argument("--fail-on-error", action="store_true", help="exit non-zero when any item failed")
     p.add_argument(*RETRY.flags, dest=RETRY.param, **RETRY.args)
+    for option in (WORLD, GPUS):
+        p.add_argument(*option.flags, dest=option.param, **option.args)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("interpolate", help="pose interpolation between meshes of one connectivity")

@@ -5,7 +5,8 @@ of `n_workers` single-threaded processes that is started only when a stage submi
 in which no stage has work starts no cluster) and closed when the block ends. Every stage of a run shares
 it through `dask_task_runner(cluster)`. Its dashboard (bokeh) listens on loopback; the URL is printed and
 logged to the flow run when the cluster starts. Start it inside `flows.runtime.prefect_api()`: the workers
-inherit PREFECT_API_URL from this process's environment.
+inherit PREFECT_API_URL from this process's environment. `placed(task, resources)` sends a task that asks
+for resources (the train stage's GPUs) to a worker of the user's cluster that has them.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ class Cluster:
         if n_workers < 1:
             raise ValueError(f"a LocalCluster needs at least one worker, got {n_workers}")
         self._address, self.n_workers = address, n_workers
+        self.users = address is not None
         self.local = None  # the LocalCluster we started, if any
         self.started = False  # whether any stage used the cluster
         self.dashboard_link: str | None = None
@@ -63,6 +65,11 @@ class Cluster:
         # Prefect ships the flow's context (its task runner, so this object) with every task to the workers:
         # only what names the cluster travels, never the LocalCluster itself (it holds loops and sockets).
         return {**self.__dict__, "local": None}
+
+    @property
+    def external(self) -> bool:
+        """A scheduler of the user's (its workers may have resources), not a LocalCluster of ours."""
+        return self.users
 
     def summary(self) -> dict:
         return {"started": self.started, "dashboard": self.dashboard_link, "local": self.local is not None}
@@ -103,6 +110,32 @@ class LazyDaskTaskRunner(DaskTaskRunner):
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, LazyDaskTaskRunner) and other.cluster is self.cluster
+
+
+def on_users_cluster() -> bool:
+    """Whether the flow running now has a Dask task runner on a scheduler of the user's (--dask-address)."""
+    from prefect.context import FlowRunContext
+
+    runner = getattr(FlowRunContext.get(), "task_runner", None)
+    if isinstance(runner, LazyDaskTaskRunner):
+        return runner.cluster.external
+    return isinstance(runner, DaskTaskRunner) and bool(runner.address)
+
+
+def placed(task, resources: dict[str, float] | None):
+    """`task` itself (called, it runs in this process), or, when it asks for `resources` and the flow runs on
+    a cluster of the user's, a function that submits it there annotated with them (the scheduler gives it to
+    a worker started with `--resources`) and waits. A LocalCluster's workers have none: this process runs it."""
+    if not resources or not on_users_cluster():
+        return task
+
+    def submit(*args, **kwargs):
+        import dask
+
+        with dask.annotate(resources=dict(resources)):
+            return task.submit(*args, **kwargs).result()
+
+    return submit
 
 
 def dask_task_runner(address: Cluster | str | None = None, n_workers: int = 2) -> DaskTaskRunner:

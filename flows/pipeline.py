@@ -43,6 +43,8 @@ def pipeline_flow(
     retry_failed: bool = False,
     show_progress: bool = True,
     queue: bool = True,
+    world_size: int | None = None,
+    gpus: int | None = None,
 ) -> dict[str, Any]:
     """Run the chosen stages on one catalog. Returns {stage: summary} plus the run's timing."""
     started = time.perf_counter()
@@ -51,7 +53,8 @@ def pipeline_flow(
     chosen = [BY_NAME[name] for name in parse_stages(stages)]
     catalog = load_catalog(catalog_file, catalog_name)
     options = {"preset": preset, "steps": steps, "retrain": retrain, "fail_on_error": fail_on_error,
-               "retry_failed": retry_failed, "show_progress": show_progress}  # fmt: skip
+               "retry_failed": retry_failed, "show_progress": show_progress, "world_size": world_size,
+               "gpus": gpus}  # fmt: skip
     for stage in chosen:
         check(stage, catalog, options)
     summaries: dict[str, Any] = {}

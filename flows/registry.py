@@ -2,7 +2,8 @@
 
 Each `Stage` names its Prefect flow (imported on first use, so that `status` needs no Prefect), the class
 of its catalog section (every section is validated when the catalog is loaded, before any server or
-cluster starts; a section no stage reads is refused), whether its items run on Dask, whether `shapeflow
+cluster starts; a section no stage reads is refused), whether it runs on Dask (its items; train: its one
+task, when it asks a cluster of the user's for GPUs), whether `shapeflow
 run` includes it (in this order), and its own command-line options (each sets the flow parameter of the
 same name). A flow module also holds `describe(summary) -> str` (the CLI's report of a run) and may hold
 `check(catalog, **options)` (option checks before any server starts).
@@ -60,6 +61,10 @@ PRESET = Option(("--preset",), "preset", {"default": None, "choices": PRESETS,
                                           "help": "model preset: light (CPU default) or paper"})  # fmt: skip
 STEPS = Option(("--steps",), "steps", {"type": int, "default": None, "help": "training steps (overrides the catalog)"})
 RETRAIN = Option(("--retrain",), "retrain", {"action": "store_true", "help": "train anew even if reusable"})
+WORLD = Option(("--world-size",), "world_size", {"type": int, "default": None,
+               "help": "data-parallel training processes (torchrun; one GPU each); default: --gpus, or 1"})
+GPUS = Option(("--gpus",), "gpus", {"type": int, "default": None,
+              "help": "GPUs the train task asks a --dask-address cluster for (workers: --resources GPU=n)"})
 FAIL = Option(("--fail-on-error",), "fail_on_error", {"action": "store_true", "help": "exit non-zero on failures"})
 
 STAGES: tuple[Stage, ...] = (
@@ -71,7 +76,7 @@ STAGES: tuple[Stage, ...] = (
     ),
     Stage(
         "train", "flows.train:train_flow", "train the hub-and-spoke deformation space (or embed new shapes)",
-        TrainSettings, dask=False, options=(PRESET, STEPS, RETRAIN),
+        TrainSettings, options=(PRESET, STEPS, RETRAIN, WORLD, GPUS),
     ),
     Stage("canonicalize", "flows.canonicalize:canonicalize_flow",
           "deform every shape to the hub (canonical coordinates)", options=(RETRY,)),

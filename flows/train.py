@@ -1,8 +1,9 @@
 """Prefect flow `train`: the catalog's deformation space (trained, reused, or extended by embedding).
 
 The stage is `pipeline.stages.train` (the decision, the training and embedding calls, the manifest). Here
-the work runs in the flow's own process (one process per GPU; CUDA when present), resumable from its last
-checkpoint, with a progress bar, progress lines in the run log and a progress artifact in the UI.
+the work runs in the flow's own process (CUDA when present; `world_size` > 1: that many torchrun ranks) or,
+asking for `gpus` on a cluster of the user's, as a Dask task on a worker with those resources; resumable
+from its last checkpoint, with a progress bar, progress lines in the run log and a progress artifact.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from prefect.cache_policies import NO_CACHE
 from tqdm import tqdm
 
 from flows import observe
+from flows.cluster import placed
 from flows.registry import load_catalog
 from flows.runner import LOG_EVERY_S
 from pipeline.catalog import Catalog
@@ -26,12 +28,14 @@ from pipeline.stages import train
 from pipeline.stages.train import load_surface_points
 
 
-def check(catalog: Catalog, preset: str | None = None, steps: int | None = None, **_: Any) -> None:
-    catalog.config("train").configs(preset, steps)  # an unknown preset is refused before any server starts
+def check(catalog: Catalog, preset: str | None = None, steps: int | None = None, **options: Any) -> None:
+    settings = catalog.config("train")  # an unknown preset or a bad world size is refused before any server starts
+    settings.parallel(settings.configs(preset, steps)[0], options.get("world_size"), options.get("gpus"))
 
 
 @task(name="train-deformation-space", cache_policy=NO_CACHE)
-def train_task(catalog: Catalog, train_cfg, flow_cfg, shape_ids: list[str], key: str, resume: bool, show: bool):
+def train_task(catalog: Catalog, train_cfg, flow_cfg, shape_ids: list[str], key: str, resume: bool, show: bool,
+               world_size: int = 1):  # fmt: skip
     bar = tqdm(total=train_cfg.steps, desc=f"train {catalog.name}", unit="step", disable=not show)
     last_val: list[float | None] = [None]
     logger, last_log = get_run_logger(), [time.monotonic()]
@@ -50,11 +54,11 @@ def train_task(catalog: Catalog, train_cfg, flow_cfg, shape_ids: list[str], key:
                 last_log[0] = time.monotonic()
                 logger.info(f"train {catalog.name}: {note}")
 
-        points = load_surface_points(catalog.store_path, shape_ids)
+        points, out = load_surface_points(catalog.store_path, shape_ids), catalog.layout.model_run(key)
         meshes = train.load_meshes(catalog.store_path, shape_ids) if train_cfg.edge_loss_weight > 0 else None
         try:
-            run_dir = catalog.layout.model_run(key)
-            return train.train_space(points, train_cfg, flow_cfg, run_dir, resume, progress, meshes)
+            return train.train_space(points, train_cfg, flow_cfg, out, resume, progress, meshes=meshes,
+                                     world_size=world_size)  # fmt: skip
         finally:
             bar.close()
 
@@ -74,12 +78,15 @@ def train_flow(
     steps: int | None = None,
     retrain: bool = False,
     show_progress: bool = True,
+    world_size: int | None = None,
+    gpus: int | None = None,
 ) -> dict[str, Any]:
     """Train (or reuse, or extend by embedding) the catalog's deformation space. Returns a summary."""
     started = time.perf_counter()
     catalog = load_catalog(catalog_file, catalog_name)
     settings: train.TrainSettings = catalog.config("train")
     train_cfg, flow_cfg = settings.configs(preset, steps)
+    world_size, gpus = settings.parallel(train_cfg, world_size, gpus)
     shapes = preprocessed(catalog.store_path, catalog.name)
     if len(shapes.ready) < 2:
         raise StoreError(f"catalog {catalog.name!r}: training needs at least 2 preprocessed shapes")
@@ -96,13 +103,16 @@ def train_flow(
         return observe.publish("train", summary, describe)
     if plan.action == "train":
         data_key = content_key(key, sorted((sid, pkeys[sid]) for sid in ready))
-        result = train_task(catalog, train_cfg, flow_cfg, ready, data_key, plan.resume, show_progress)
+        run = placed(train_task, {"GPU": gpus} if gpus else None)  # on a GPU worker of the user's cluster
+        show = show_progress and run is train_task  # no bar in a Dask worker's log
+        result = run(catalog, train_cfg, flow_cfg, ready, data_key, plan.resume, show, world_size)
         checkpoint = str(result.best_checkpoint)
         latents = dict(result.latents)
         origins = {sid: "train" if sid in result.train_ids else "validation" for sid in latents}
         history = train.trained_history(result, train_cfg.steps)
         summary.update(trained=True, best=result.best, train_seconds=result.seconds, steps=result.steps_done,
-                       reason=plan.reason, trained_on=len(result.train_ids), held_out=len(result.val_ids))  # fmt: skip
+                       reason=plan.reason, trained_on=len(result.train_ids), held_out=len(result.val_ids),
+                       world_size=result.extra.get("world_size", 1), gpus=gpus)  # fmt: skip
     else:
         checkpoint, history = previous.checkpoint, previous.history
         latents = {sid: v for sid, v in previous.latents().items() if sid in ready and sid not in plan.changed}

@@ -47,6 +47,8 @@ def test_the_stage_list_is_written_once():
         (["interpolate", "--frames", "1"], "--frames: must be >= 2"),
         (["reconstruct", "tiny", "--top-k", "0"], "top_k must be >= 1"),
         (["assets", "other"], "no catalog named 'other'"),
+        (["train", "tiny", "--world-size", "3"], "batch_pairs 2 is not a multiple of world_size 3"),
+        (["run", "tiny", "--world-size", "2", "--gpus", "1"], "world_size 2 is more than gpus 1"),
     ],
 )
 def test_bad_options_are_refused_before_any_server_starts(tmp_path, monkeypatch, capsys, argv, message):
