@@ -6,6 +6,11 @@ started is gone afterwards (checked by PID)."""
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,13 +36,32 @@ def config(**kw) -> TrainConfig:
     return TrainConfig(**{**base, **kw})
 
 
+def proc_stat(pid: int) -> tuple[str, int] | None:
+    """(state, parent pid) of a process from /proc, None when there is none."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2 :].split()  # comm may hold spaces: split after its parenthesis
+    return fields[0], int(fields[1])
+
+
+def alive(pid: int) -> bool:
+    stat = proc_stat(pid)
+    return stat is not None and stat[0] not in ("Z", "X")  # a zombie awaiting its reaper counts as gone
+
+
+def children(pid: int) -> list[int]:
+    return [
+        int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit() and (proc_stat(int(p.name)) or "00")[1] == pid
+    ]
+
+
 def assert_gone(result) -> None:
-    """torchrun's agent and both ranks have exited (and been reaped) by the time `launch` returns."""
+    """torchrun's agent and both ranks have exited by the time `launch` returns."""
     pids = [result.extra["agent_pid"], *result.extra["pids"]]
     assert len(set(pids)) == 3 and os.getpid() not in pids
-    for pid in pids:
-        with pytest.raises(ProcessLookupError):
-            os.kill(pid, 0)
+    assert not [pid for pid in pids if alive(pid)]
 
 
 def assert_same_run(ranks, one) -> None:
@@ -111,3 +135,37 @@ def test_points_file_keeps_every_id(tmp_path):
     points = {"a/b": np.ones((3, 3), np.float32), "Stuhl_é": np.zeros((5, 3), np.float32)}
     back = load_points(save_points(tmp_path / "p.npz", points))
     assert list(back) == list(points) and all(np.array_equal(back[k], points[k]) for k in points)
+
+
+def test_killing_the_launching_process_stops_torchrun_and_its_ranks(tmp_path, shapes):
+    """kill -9 of the process that called `launch` (a command killed midway): its torchrun agent dies with
+    it, and the ranks with the agent (the kernel's parent-death signal), so none trains on unseen."""
+    save_points(tmp_path / "points.npz", shapes)
+    code = (
+        "import sys\n"
+        "from shapeflow_model import FlowConfig, TrainConfig\n"
+        "from shapeflow_model.distributed import launch, load_points\n"
+        f"cfg = TrainConfig(steps=100000, batch_pairs=4, points_per_shape=32, val_every=0, val_fraction=0.0, "
+        f"checkpoint_every=100000, device='cpu')\n"
+        f"launch(load_points({str(tmp_path / 'points.npz')!r}), cfg, FlowConfig(latent_size=4, widths=(16,), steps=2), "
+        f"{str(tmp_path / 'run')!r}, 2, progress=lambda *a: print('step', a[0], flush=True))\n"
+    )
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env,
+                              stdin=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    try:
+        assert parent.stdout.readline().startswith("step")  # the ranks train
+        (agent,) = children(parent.pid)
+        ranks = children(agent)
+        assert len(ranks) == 2
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 60
+        while [pid for pid in (agent, *ranks) if alive(pid)] and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not [pid for pid in (agent, *ranks) if alive(pid)]
+    finally:
+        if parent.poll() is None:
+            os.kill(parent.pid, signal.SIGKILL)
+            parent.wait()
+        parent.stdout.close()
