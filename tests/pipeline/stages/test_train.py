@@ -95,3 +95,35 @@ def test_edge_loss_trains_along_the_stored_meshes(tmp_path, tiny_space):
         train.train_space(points, cfg, flow, tmp_path / "without")
     result = train.train_space(points, cfg, flow, tmp_path / "with", meshes=meshes)
     assert result.steps_done == 2 and np.isfinite(result.loss_history).all()
+
+
+@pytest.mark.slow
+def test_the_readme_torchrun_commands_train_a_catalog(copy_space, tmp_path):
+    """The README's two commands (export a catalog's points, torchrun on them), as printed, on 2 gloo ranks
+    with a few light steps instead of 4 GPUs and the paper preset."""
+    import json
+    import os
+    import re
+    import shlex
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[3] / "README.md").read_text().splitlines()
+    (export,) = [ln for ln in readme if ln.startswith('python -c "from flows.registry import load_catalog')]
+    (torchrun,) = [ln for ln in readme if ln.startswith("torchrun --standalone")]
+    catalog_file = str(tmp_path / "space" / "data_catalog.yaml")
+    export = export.replace("'data_catalog.yaml', 'demo'", f"{catalog_file!r}, 'tiny'")
+    steps = {"steps": 2, "batch_pairs": 2, "points_per_shape": 64, "val_fraction": 0.0, "device": "cpu"}
+    torchrun = re.sub(r"--nproc-per-node \d+", "--nproc-per-node 2", torchrun).replace(
+        "--preset paper", f"--preset light --train '{json.dumps(steps)}'"
+    )
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    bin_dir = Path(sys.executable).parent
+    for line in (export, torchrun):
+        argv = shlex.split(line)
+        argv[0] = str(bin_dir / argv[0])
+        done = subprocess.run(argv, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    assert "trained 2 steps on 2 rank(s)" in done.stdout
+    assert (tmp_path / "runs" / "demo" / "best.pt").is_file() and (tmp_path / "demo.npz").is_file()
