@@ -1,7 +1,7 @@
 """Data-parallel training over processes and GPUs (torch.distributed), and its torchrun entry.
 
 N ranks train what one process trains with the same global batch and seed (the same losses up to float
-rounding):
+rounding; with an adaptive solver up to its tolerance, since each rank's step-size control sees its share):
 - every rank draws the whole global pair batch and its points from the shared seeded generator (so the
   generator, and what a checkpoint keeps of it, is one process's) and keeps its share of the pairs,
   `batch_pairs / world_size` of them (`Shard.rows`; batch_pairs must be a multiple of world_size);
@@ -91,7 +91,9 @@ class Shard:
         from torch.nn.parallel import DistributedDataParallel
 
         ids = [self.device.index] if self.device.type == "cuda" else None
-        return DistributedDataParallel(model, device_ids=ids, broadcast_buffers=False)
+        # A curl field h = curl g never sees the bias of g's output layer: its gradient does not exist (one
+        # process: Adam skips it), and DDP must be told to look for parameters without one.
+        return DistributedDataParallel(model, device_ids=ids, find_unused_parameters=model.cfg.divergence_free)
 
     def rows(self, batch_pairs: int, *tensors: Tensor | None) -> tuple[Tensor | None, ...]:
         """This rank's rows of tensors laid out as a global pair batch (2 B rows: the B pairs' first shapes,
@@ -391,7 +393,9 @@ def launch(
             "--train", json.dumps(cfg.to_dict()), "--flow", json.dumps(flow_cfg.to_dict()),
             "--result", str(result_path), "--progress", *([] if resume else ["--no-resume"]),
         ]  # fmt: skip
-        tail: collections.deque[str] = collections.deque(maxlen=40)
+        # The ranks' own lines (tracebacks: "[rank1]: ...") and torchrun's, kept apart for the error message.
+        ranks: collections.deque[str] = collections.deque(maxlen=30)
+        tail: collections.deque[str] = collections.deque(maxlen=12)
         proc = subprocess.Popen(
             command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             text=True, env=env, start_new_session=True,
@@ -403,7 +407,7 @@ def launch(
                         rec = json.loads(line[len(PROGRESS) :])
                         progress(rec["step"], rec["loss"], rec["val"])
                 else:
-                    tail.append(line)
+                    (ranks if line.startswith(("[rank", "rank ")) else tail).append(line)
             code = proc.wait()
         finally:
             _stop(proc)
@@ -412,8 +416,8 @@ def launch(
         raise ERRORS.get(data["error"], TrainingError)(data["message"])
     if code != 0 or data is None:
         raise TrainingError(
-            f"data-parallel training ({world_size} ranks) failed: torchrun exited with {code}; its last output:\n"
-            + "".join(tail)[-4000:]
+            f"data-parallel training ({world_size} ranks) failed: torchrun exited with {code}; the ranks' last "
+            f"output:\n{''.join(ranks)[-4000:]}torchrun's:\n{''.join(tail)[-2000:]}"
         )
     result = _result_from_record(data)
     result.extra["agent_pid"] = proc.pid

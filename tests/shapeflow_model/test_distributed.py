@@ -1,7 +1,8 @@
 """Data-parallel training (shapeflow_model.distributed): 2 gloo ranks on the CPU, one thread each, launched by
-torchrun, reach one process's losses with the same global batch and seed, on the fused engine and on the
-torch path; a resume continues them on both ranks; rank 0's errors come back as themselves; every process
-started is gone afterwards (checked by PID)."""
+torchrun, reach one process's losses with the same global batch and seed, on the fused engine, on the torch
+path and with a curl field in direct mode; a resume continues them on both ranks; rank 0's errors come back
+as themselves; every process started is gone afterwards (checked by PID), also when the launching process is
+killed."""
 
 from __future__ import annotations
 
@@ -106,6 +107,17 @@ def test_two_ranks_on_the_torch_path(tmp_path, shapes, monkeypatch):
         one = train_deformation_space(shapes, cfg, FLOW, tmp_path / "one", resume=False)
     monkeypatch.setenv("SHAPEFLOW_FUSED", "0")  # the ranks' engine switch
     two = launch(shapes, cfg, FLOW, tmp_path / "two", 2, resume=False)
+    assert_gone(two)
+    assert_same_run(two, one)
+
+
+def test_two_ranks_with_a_curl_field_whose_output_bias_has_no_gradient(tmp_path, shapes):
+    flow = FlowConfig(
+        latent_size=4, widths=(8,), steps=2, divergence_free=True, symmetry_plane="yz", pair_mode="direct"
+    )
+    cfg = config(steps=2, val_every=0, val_fraction=0.0)
+    one = train_deformation_space(shapes, cfg, flow, tmp_path / "one", resume=False)
+    two = launch(shapes, cfg, flow, tmp_path / "two", 2, resume=False)
     assert_gone(two)
     assert_same_run(two, one)
 
