@@ -36,7 +36,7 @@ import subprocess
 import sys
 import tempfile
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
@@ -64,6 +64,7 @@ class Shard:
     rank: int = 0
     world_size: int = 1
     device: torch.device | None = None
+    _calls: dict[str, int] = field(default_factory=dict, compare=False, repr=False)  # DDP forwards this step
 
     @property
     def active(self) -> bool:
@@ -93,7 +94,15 @@ class Shard:
         ids = [self.device.index] if self.device.type == "cuda" else None
         # A curl field h = curl g never sees the bias of g's output layer: its gradient does not exist (one
         # process: Adam skips it), and DDP must be told to look for parameters without one.
-        return DistributedDataParallel(model, device_ids=ids, find_unused_parameters=model.cfg.divergence_free)
+        ddp = DistributedDataParallel(model, device_ids=ids, find_unused_parameters=model.cfg.divergence_free)
+        calls = self._calls
+        calls["forwards"] = 0
+
+        def count(module, args) -> None:
+            calls["forwards"] += 1
+
+        ddp.register_forward_pre_hook(count)
+        return ddp
 
     def rows(self, batch_pairs: int, *tensors: Tensor | None) -> tuple[Tensor | None, ...]:
         """This rank's rows of tensors laid out as a global pair batch (2 B rows: the B pairs' first shapes,
@@ -117,6 +126,14 @@ class Shard:
         """All-reduce and average the gradients of `params` (the latent table), as DDP does the network's."""
         if not self.active:
             return
+        forwards, self._calls["forwards"] = self._calls.get("forwards", 1), 0
+        if forwards != 1:
+            # DDP averages the network's gradients only for a backward that follows one call of its forward.
+            raise TrainingError(
+                f"a data-parallel training step must call the network exactly once through the DDP wrapper "
+                f"(the training loop's `run.net`, Deformer.forward), not {forwards} times: otherwise its "
+                f"gradients are not averaged over the ranks"
+            )
         for p in params:
             if p.grad is None:
                 p.grad = torch.zeros_like(p)

@@ -1,8 +1,8 @@
 """Data-parallel training (shapeflow_model.distributed): 2 gloo ranks on the CPU, one thread each, launched by
 torchrun, reach one process's losses with the same global batch and seed, on the fused engine, on the torch
-path and with a curl field in direct mode; a resume continues them on both ranks; rank 0's errors come back
-as themselves; every process started is gone afterwards (checked by PID), also when the launching process is
-killed."""
+path and with a curl field in direct mode, with the recipe's priors and schedule; a resume continues them on
+both ranks; rank 0's errors come back as themselves; every process started is gone afterwards (checked by
+PID), also when the launching process is killed."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ import shapeflow_model.fused as fused
 from shapeflow_model import FlowConfig, TrainConfig, train_deformation_space
 from shapeflow_model.checkpoint import read_checkpoint
 from shapeflow_model.distributed import SINGLE, Shard, launch, load_points, save_points
-from shapeflow_model.errors import CheckpointError, ConfigError
+from shapeflow_model.errors import CheckpointError, ConfigError, TrainingError
 from tests.shapeflow_model.test_training import family
 
 pytestmark = [pytest.mark.usefixtures("torch_one_thread"), pytest.mark.slow]
@@ -29,6 +29,9 @@ pytestmark = [pytest.mark.usefixtures("torch_one_thread"), pytest.mark.slow]
 # Widths a multiple of 16 and rk4: the fused C engine (the CPU default) runs every leg.
 FLOW = FlowConfig(latent_size=4, widths=(16,), solver="rk4", steps=2)
 RTOL = 1e-5  # float rounding: each rank sums its share, DDP the shares
+# The training recipe's knobs, on: the hub prior (the network called for the pair and its hub leg at once),
+# the latent prior, warm-up and cosine schedule.
+RECIPE = dict(hub_displacement_weight=0.1, latent_reg=0.01, lr_schedule="cosine", warmup_steps=1)
 
 
 def config(**kw) -> TrainConfig:
@@ -101,8 +104,8 @@ def test_two_gloo_ranks_reach_one_process_losses_and_resume(tmp_path, shapes):
     assert sorted(p.name for p in (tmp_path / "two").iterdir()) == ["best.pt", "last.pt"]  # no job files left
 
 
-def test_two_ranks_on_the_torch_path(tmp_path, shapes, monkeypatch):
-    cfg = config(steps=3, val_every=0, val_fraction=0.0)
+def test_two_ranks_on_the_torch_path_with_the_recipe_knobs(tmp_path, shapes, monkeypatch):
+    cfg = config(steps=3, val_every=0, val_fraction=0.0, **RECIPE)
     with fused.disabled():
         one = train_deformation_space(shapes, cfg, FLOW, tmp_path / "one", resume=False)
     monkeypatch.setenv("SHAPEFLOW_FUSED", "0")  # the ranks' engine switch
@@ -115,7 +118,7 @@ def test_two_ranks_with_a_curl_field_whose_output_bias_has_no_gradient(tmp_path,
     flow = FlowConfig(
         latent_size=4, widths=(8,), steps=2, divergence_free=True, symmetry_plane="yz", pair_mode="direct"
     )
-    cfg = config(steps=2, val_every=0, val_fraction=0.0)
+    cfg = config(steps=2, val_every=0, val_fraction=0.0, **RECIPE)
     one = train_deformation_space(shapes, cfg, flow, tmp_path / "one", resume=False)
     two = launch(shapes, cfg, flow, tmp_path / "two", 2, resume=False)
     assert_gone(two)
@@ -141,6 +144,12 @@ def test_one_process_hooks_are_the_identity_and_ranks_take_their_pairs():
     assert none is None and part[:, 0].tolist() == [4.0, 6.0, 12.0, 14.0]
     with pytest.raises(ConfigError, match="not a multiple"):
         Shard(0, 3, torch.device("cpu")).check(config())
+    # A step whose backward follows no call (or two) of the DDP-wrapped network is refused, on every rank alike.
+    rank = Shard(0, 2, torch.device("cpu"))
+    for calls in (0, 2):
+        rank._calls["forwards"] = calls
+        with pytest.raises(TrainingError, match=f"exactly once through the DDP wrapper .* not {calls} times"):
+            rank.average_grads(torch.zeros(2, requires_grad=True))
 
 
 def test_points_file_keeps_every_id(tmp_path):
