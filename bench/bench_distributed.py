@@ -151,6 +151,11 @@ def main() -> None:
         f"Weak scaling (8 pairs per rank): steps/s of 2 ranks at 16 pairs / 1 rank at 8 pairs = {weak:.0%}. "
         "Efficiency = speedup / ranks; the 2-thread row is one ordinary process (no torchrun, no process group).",
     ]
+    if max(load_before) > (os.cpu_count() or 1) / 2:
+        lines.append(
+            "The machine was shared with other work during this run (load average above half its cores): the "
+            "figures are indicative; rerun on a quiet machine for firm ones."
+        )
     lines += ["", "## GPU", ""]
     if torch.cuda.is_available():
         n = torch.cuda.device_count()
