@@ -186,9 +186,9 @@ def reconstruction_eval(
         )
         scores = []
         for k, sid in enumerate(info.val_ids):
-            gt, _ = sample_surface(shapes[sid]["vertices"], shapes[sid]["faces"], 100_000, seed=k)
+            gt = sample_surface(shapes[sid]["vertices"], shapes[sid]["faces"], 100_000, k).points
             best = res[sid].best
-            pred, _ = sample_surface(best.vertices, best.faces, 100_000, seed=k + 1000)
+            pred = sample_surface(best.vertices, best.faces, 100_000, k + 1000).points
             scores.append(chamfer_l1(pred, gt)["chamfer_l1_x10"])
         out[name] = float(np.mean(scores))
     out["recon_embedded_norm"] = float(np.mean([np.linalg.norm(v) for v in emb.latents.values()]))

@@ -299,7 +299,9 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ConfigError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("val_every", "val_fit_steps", "edge_loss_weight", "warmup_steps", "latent_reg", "hub_displacement_weight"):
+        non_negative = ("val_every", "val_fit_steps", "edge_loss_weight", "warmup_steps", "latent_reg",
+                        "hub_displacement_weight")  # fmt: skip
+        for name in non_negative:
             if getattr(self, name) < 0:
                 raise ConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.val_refs < 1:

@@ -36,7 +36,11 @@ def test_paper_and_light_sizes():
     light = FlowConfig.preset("light")
     assert light.widths == (64, 64, 64) and light.latent_size == 32 and light.solver == "rk4" and light.steps == 4
     t = TrainConfig.preset("light")
-    assert (t.lr_net, t.lr_latents, t.batch_pairs, t.points_per_shape) == (1e-3, 1e-2, 8, 512)
+    assert (t.lr_net, t.lr_latents, t.batch_pairs, t.points_per_shape) == (1e-2, 3e-3, 8, 512)
+    assert (t.lr_schedule, t.warmup_steps, t.hub_displacement_weight) == ("cosine", 100, 0.05)
+    assert light.input_scale == 4.0 and FlowConfig.preset("paper").input_scale == 1.0
+    p = TrainConfig.preset("paper")  # the paper's recipe: one constant rate, no priors
+    assert (p.lr_net, p.lr_latents, p.lr_schedule, p.hub_displacement_weight) == (1e-3, 1e-3, "constant", 0.0)
 
 
 def test_unknown_activation_lists_valid_names():
