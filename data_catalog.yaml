@@ -39,7 +39,7 @@ catalogs:
       simplify_ratio: 0.25     # 6,270 input faces -> about 1,570
     train:
       preset: light
-      train: {steps: 800}
+      train: {steps: 3000}     # correspondence needs the longer run: 800 steps left the error at 0.60 x nearest neighbour
     correspond: {n_templates: 3, sms_pairs: 200, error_pairs: 200}
     assets: {top_k: 2}
 

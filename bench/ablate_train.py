@@ -276,7 +276,7 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "pairs4x1024": ({"batch_pairs": 4, "points_per_shape": 1024}, {}),
 }
 
-LOG = CACHE / "ablation.jsonl"
+LOG = Path(__file__).resolve().parent / "results" / "train_ablation.jsonl"  # every run, one JSON line
 
 
 def run_variant(

@@ -213,8 +213,8 @@ class TrainConfig:
     # with few steps from a nearby code, land among the training codes).
     latent_reg: float = 0.0
     # Hub prior: adds this x the mean squared distance a training point travels to the hub (Phi_i0(x) - x).
-    # Without it the hub is wherever the legs meet, possibly far from every shape, and canonical-space
-    # neighbours need not be semantic ones; with it the hub is the collection's closest common shape.
+    # Without it the hub is wherever the legs meet, possibly far from every shape; with it the hub is the
+    # collection's closest common shape, the frame canonical outputs are read in.
     hub_displacement_weight: float = 0.0
     # Write last.pt every this many steps (and at the end).
     checkpoint_every: int = 100

@@ -274,7 +274,7 @@ def _step_loss(run: _Run, bank: PointBank, edges: _EdgeBank | None) -> tuple[Ten
     objective = loss
     if hub is not None:
         # Mean squared distance each point travels to the hub: the hub becomes the shape the collection is
-        # closest to (an atlas), not wherever the legs happen to meet; parts then meet parts there.
+        # closest to (an atlas), not wherever the legs happen to meet.
         objective = objective + cfg.hub_displacement_weight * ((hub[:, :n] - xs) ** 2).sum(-1).mean()
     if cfg.latent_reg > 0:
         objective = objective + cfg.latent_reg * (z_src * z_src).sum(-1).mean()
