@@ -25,7 +25,6 @@ from pipeline.errors import StoreError
 from pipeline.files import content_key
 from pipeline.records import ModelManifest, preprocessed
 from pipeline.stages import train
-from pipeline.stages.train import load_surface_points
 
 
 def check(catalog: Catalog, preset: str | None = None, steps: int | None = None, **options: Any) -> None:
@@ -54,11 +53,10 @@ def train_task(catalog: Catalog, train_cfg, flow_cfg, shape_ids: list[str], key:
                 last_log[0] = time.monotonic()
                 logger.info(f"train {catalog.name}: {note}")
 
-        points, out = load_surface_points(catalog.store_path, shape_ids), catalog.layout.model_run(key)
+        points, out = train.load_surface_points(catalog.store_path, shape_ids), catalog.layout.model_run(key)
         meshes = train.load_meshes(catalog.store_path, shape_ids) if train_cfg.edge_loss_weight > 0 else None
         try:
-            return train.train_space(points, train_cfg, flow_cfg, out, resume, progress, meshes=meshes,
-                                     world_size=world_size)  # fmt: skip
+            return train.train_space(points, train_cfg, flow_cfg, out, resume, progress, meshes, world_size)
         finally:
             bar.close()
 
@@ -66,7 +64,7 @@ def train_task(catalog: Catalog, train_cfg, flow_cfg, shape_ids: list[str], key:
 @task(name="embed-new-shapes", cache_policy=NO_CACHE)
 def embed_task(catalog: Catalog, model: ModelManifest, latents: dict, refs: list[str], new: list[str], iterations: int):
     store_path = catalog.store_path
-    references, new_points = load_surface_points(store_path, refs), load_surface_points(store_path, new)
+    references, new_points = train.load_surface_points(store_path, refs), train.load_surface_points(store_path, new)
     return train.embed_new(model.checkpoint, latents, references, new_points, iterations)
 
 

@@ -20,7 +20,7 @@ def test_project_catalog_parses_and_demo_is_procedural():
     demo = catalogs["demo"]
     assert demo.source["kind"] == "procedural" and demo.store_path.name == "demo.zarr"
     assert {"seat", "back", "leg"} <= set(demo.label_names)
-    assert demo.config("assets").top_k == 3 and demo.config("train").train == {"steps": 600}
+    assert demo.config("assets").top_k == 3 and demo.config("train").train == {"steps": 3000}
     shapes = demo.list_shapes()
     assert len(shapes) == demo.source["count"] == len({s.shape_id for s in shapes})
 
