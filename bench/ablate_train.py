@@ -252,6 +252,14 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
         dict(RECIPE, hub_displacement_weight=0.05, edge_loss_weight=0.2, edges_per_shape=128),
         {"input_scale": 4.0},
     ),
+    "R_hub0.05_xs4_sym": (
+        dict(RECIPE, hub_displacement_weight=0.05, symmetric_duplication=True),
+        {"input_scale": 4.0, "symmetry_plane": "yz"},
+    ),
+    "R_hub0.05_xs4_4x1024": (
+        dict(RECIPE, hub_displacement_weight=0.05, batch_pairs=4, points_per_shape=1024),
+        {"input_scale": 4.0},
+    ),
     "R_hub0.05_xs4_l1": (dict(RECIPE, hub_displacement_weight=0.05, chamfer="l1"), {"input_scale": 4.0}),
     "R_hub0.05_xs4_16x256": (
         dict(RECIPE, hub_displacement_weight=0.05, batch_pairs=16, points_per_shape=256),
