@@ -1,7 +1,7 @@
 """A Prefect server of our own on loopback: started in its own process group, health-checked, stopped by PID.
 
 It dies with the command that started it, also when that is killed with kill -9 (the kernel's parent-death
-signal, set by `pipeline.lifeline` before it becomes the server), and keeps its database in the PREFECT_HOME
+signal, set by `shapeflow_model.lifeline` before it becomes the server), and keeps its database in the PREFECT_HOME
 it is given (the catalog's, under the data root), never in the user's ~/.prefect.
 """
 
@@ -83,7 +83,7 @@ def start_prefect_server(
     log = open(log_path or default_log, "ab")  # noqa: SIM115 - handed to the child, closed with it
     process = subprocess.Popen(
         [
-            sys.executable, "-m", "pipeline.lifeline", str(os.getpid()),  # dies with this process
+            sys.executable, "-m", "shapeflow_model.lifeline", str(os.getpid()),  # dies with this process
             _prefect_executable(),
             "server",
             "start",

@@ -367,15 +367,6 @@ def main(argv: list[str] | None = None) -> int:
 # ------------------------------------------------------------------------------------- the launcher
 # Runs argv[2:] (exec: same pid) after asking the kernel to SIGKILL it when its parent (pid argv[1]) dies;
 # torchrun's agent started so cannot outlive the process that launched it (its ranks die with it in turn).
-_DIE_WITH_PARENT = (
-    "import ctypes, os, sys\n"
-    "prctl = getattr(ctypes.CDLL(None), 'prctl', None)\n"
-    "prctl and prctl(1, 9)\n"
-    "os.getppid() == int(sys.argv[1]) or os._exit(1)\n"
-    "os.execv(sys.argv[2], sys.argv[2:])\n"
-)
-
-
 def launch(
     points: Mapping[str, Any],
     cfg: TrainConfig,
@@ -403,7 +394,7 @@ def launch(
         job = Path(job)
         result_path = job / "result.pt"
         command = [
-            sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()),
+            sys.executable, "-m", "shapeflow_model.lifeline", str(os.getpid()),  # dies with this process
             sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1",
             "--nproc-per-node", str(world_size), "-m", "shapeflow_model.distributed",
             "--points", str(save_points(job / "points.npz", points)), "--out-dir", str(out_dir),

@@ -2,8 +2,9 @@
 
 Linux delivers a chosen signal to a process when its parent dies (`prctl(PR_SET_PDEATHSIG)`); a process
 asks for it itself, right after it starts, then checks that its parent did not already go in between.
-`python -m pipeline.lifeline PARENT_PID PROGRAM ARGS...` does that and then becomes PROGRAM (exec, same
-PID): how the command's own Prefect server is started. Elsewhere than Linux it does nothing.
+`python -m shapeflow_model.lifeline PARENT_PID PROGRAM ARGS...` does that and then becomes PROGRAM (exec, same
+PID): how the command's own Prefect server and data-parallel training (torchrun) are started. Standard library
+only, so that both the pipeline and the torch library use it. Elsewhere than Linux it does nothing.
 """
 
 from __future__ import annotations
