@@ -31,7 +31,6 @@ import argparse
 import collections
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -49,6 +48,7 @@ from torch import Tensor
 from .config import FlowConfig, TrainConfig, check_world_size
 from .deformer import Deformer, resolve_device
 from .errors import CheckpointError, ConfigError, ShapeFlowError, TrainingError
+from .lifeline import die_with_parent
 
 # A collective waits this long for the other ranks (rank 0's validation keeps them waiting).
 TIMEOUT = timedelta(hours=1)
@@ -281,18 +281,6 @@ def _result_from_record(data: dict[str, Any]):
 
 
 # ---------------------------------------------------------------------------------- the torchrun entry
-def _die_with_parent() -> None:
-    """Have the kernel kill this rank when its parent (torchrun's agent) dies (Linux; elsewhere nothing)."""
-    import ctypes
-
-    parent = os.getppid()
-    prctl = getattr(ctypes.CDLL(None), "prctl", None)
-    if prctl is not None:
-        prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
-        if os.getppid() != parent:
-            os._exit(1)
-
-
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m shapeflow_model.distributed",
@@ -321,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     from .training import train_deformation_space
 
     args = _parser().parse_args(argv)
-    _die_with_parent()
+    die_with_parent(os.getppid())  # the kernel kills this rank when torchrun's agent dies
     shard, rank = SINGLE, int(os.environ.get("RANK", "0"))
     try:
         train_cfg, flow_cfg = _configs(args)
