@@ -77,7 +77,7 @@ def _validator(model, cfg, train_ids, val_ids, points):
 
     from shapeflow_model.training import _Validator
 
-    run = SimpleNamespace(cfg=cfg, train_ids=train_ids, val_ids=val_ids, device=torch.device("cpu"), model=model)
+    run = SimpleNamespace(cfg=cfg, train_ids=train_ids, val_ids=val_ids, device=model.device, model=model)
     pts = {sid: torch.as_tensor(p) for sid, p in points.items()}
     return _Validator(run, pts)
 
@@ -88,6 +88,7 @@ def evaluate(
     shapes: dict[str, dict[str, np.ndarray]],
     fit_steps: int = 100,
     sms_pairs: int = 200,
+    device: str = "cpu",
 ) -> dict:
     """Held-out ratio (the run's own held-out latents, and latents refitted by a fixed protocol), training-pair
     ratio, and the Semantic Matching Score of canonical space vs the original space (pipeline definition)."""
@@ -96,17 +97,18 @@ def evaluate(
     from pipeline.correspondence import sms_table
     from shapeflow_model import deform_many, embed_shapes, load_model
 
-    model, _, info = load_model(ckpt, "cpu")
+    model, _, info = load_model(ckpt, device)
     cfg = info.train.replace(chamfer="squared")  # every variant scored with the same (squared) Chamfer
     points = {sid: d["points"] for sid, d in shapes.items()}
     val = _validator(model, cfg, info.train_ids, info.val_ids, points)
-    lat_run = {sid: torch.as_tensor(v) for sid, v in run_latents.items()}
+    lat_run = {sid: torch.as_tensor(v, device=model.device) for sid, v in run_latents.items()}
     out: dict = {}
     t0 = time.perf_counter()
-    c, i = val._score(val.pairs, lat_run)
-    out["heldout_run"] = c / i
-    c, i = val._score(val.train_pairs, lat_run)
-    out["train_pairs"] = c / i
+    with torch.no_grad():
+        c, i = val._score(val.pairs, lat_run)
+        out["heldout_run"] = c / i
+        c, i = val._score(val.train_pairs, lat_run)
+        out["train_pairs"] = c / i
     # Fixed fitting protocol, the same for every variant: 100 Adam steps at 1e-2 from the nearest training
     # shape's latent, 4 references per step, 512 points.
     train_lat = {sid: lat_run[sid] for sid in info.train_ids}
@@ -123,8 +125,9 @@ def evaluate(
         score=False,
         init="nearest",
     )
-    lat_fix = {**train_lat, **emb.latents}
-    c, i = val._score(val.pairs, lat_fix)
+    lat_fix = {**train_lat, **{s: v.to(model.device) for s, v in emb.latents.items()}}
+    with torch.no_grad():
+        c, i = val._score(val.pairs, lat_fix)
     out["heldout_fixed"] = c / i
     out["eval_fit_seconds"] = time.perf_counter() - t0
     # SMS as the pipeline computes it: every shape's surface samples to the hub with the latent table.
@@ -197,7 +200,7 @@ def reconstruction_eval(
 
 
 # -------------------------------------------------------------------------------------------- variants
-#: The `light` TrainConfig preset as it was on main before this work (0e5ae3d): every variant but "preset" is
+#: The `light` TrainConfig preset as it was on main before this work (0e5ae3d): every variant but the "preset*" ones is
 #: these values plus its own overrides, so rows stay comparable whatever the preset becomes.
 MAIN_LIGHT_TRAIN = dict(
     lr_net=1e-3,
@@ -218,9 +221,13 @@ MAIN_LIGHT_FLOW = dict(latent_size=32, widths=(64, 64, 64), skip_input=False, in
 RECIPE = dict(lr_net=1e-2, lr_latents=3e-3, lr_schedule="cosine", warmup_steps=100)
 
 #: name -> (TrainConfig overrides, FlowConfig overrides) on top of MAIN_LIGHT_*; "preset" is the `light`
-#: presets exactly as config.py defines them now.
+#: presets exactly as config.py defines them now, and the names starting with "preset" are overrides of it.
 VARIANTS: dict[str, tuple[dict, dict]] = {
     "preset": ({}, {}),
+    # (the log also holds preset_hubcd1 and preset_robust0.05: temporary patches, see the notes' item 16)
+    "preset_p1024": ({"points_per_shape": 1024}, {}),
+    "preset_w128": ({}, {"widths": (128, 128, 128)}),
+    "preset_edge0.05": ({"edge_loss_weight": 0.05, "edges_per_shape": 128}, {}),
     "baseline": ({}, {}),
     # learning rates and schedule
     "lr_net3e-3": ({"lr_net": 3e-3}, {}),
@@ -307,7 +314,7 @@ def run_variant(
     torch.set_num_threads(1)
     shapes = load_collection(collection)
     t_over, f_over = VARIANTS[name] if train_over is None else (train_over, flow_over or {})
-    pinned_t, pinned_f = ({}, {}) if name == "preset" else (MAIN_LIGHT_TRAIN, MAIN_LIGHT_FLOW)
+    pinned_t, pinned_f = ({}, {}) if name.startswith("preset") else (MAIN_LIGHT_TRAIN, MAIN_LIGHT_FLOW)
     cfg = TrainConfig.preset(
         "light",
         **{"seed": seed, "val_every": val_every, "checkpoint_every": 10**6, **pinned_t, **t_over, "steps": steps},
@@ -384,7 +391,7 @@ def measure_cost(collection: str, names: list[str], rounds: int = 5, steps: int 
     runs = {}
     for name in names:
         t_over, f_over = VARIANTS[name]
-        pinned_t, pinned_f = ({}, {}) if name == "preset" else (MAIN_LIGHT_TRAIN, MAIN_LIGHT_FLOW)
+        pinned_t, pinned_f = ({}, {}) if name.startswith("preset") else (MAIN_LIGHT_TRAIN, MAIN_LIGHT_FLOW)
         cfg = TrainConfig.preset("light", **{**pinned_t, **t_over})
         flow_cfg = FlowConfig.preset("light", **{**pinned_f, **f_over})
         train_ids, val_ids = split_shapes(list(points), cfg.val_fraction, cfg.seed)

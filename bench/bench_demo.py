@@ -22,6 +22,10 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results" / "demo.md"
+sys.path.insert(0, str(ROOT))
+from shapeflow_model import FlowConfig  # noqa: E402
+
+INFERENCE_STEPS = FlowConfig.preset("light").inference_steps  # the demo's canonicalisation grid
 
 
 def run_pipeline(catalog_file: Path, summary: Path) -> tuple[dict, float]:
@@ -67,7 +71,8 @@ def main() -> None:
         f"- held-out validation Chamfer through the hub: **{best.get('ratio', float('nan')):.3f} x the identity "
         f"map's** ({best.get('chamfer', float('nan')):.5f} vs {best.get('identity', float('nan')):.5f}, "
         f"squared, at step {best.get('step')})",
-        f"- round trip |Phi_0i(Phi_i0(x)) - x| (rk4 x 4): mean {s['canonicalize']['round_trip_mean']:.1e}, "
+        f"- round trip |Phi_0i(Phi_i0(x)) - x| (rk4 x {INFERENCE_STEPS} at inference): "
+        f"mean {s['canonicalize']['round_trip_mean']:.1e}, "
         f"max {s['canonicalize']['round_trip_max']:.1e}",
         f"- Semantic Matching Score on {sms['canonical']['n']} random pairs: canonical space "
         f"**{sms['canonical']['mean']:.3f}** vs nearest neighbour in the original space "

@@ -92,6 +92,10 @@ class FlowConfig:
     atol: float = 1e-4
     # Steps per leg (t in [0, 1]) of fixed-step solvers.
     steps: int = 4
+    # Steps per leg of fixed-step solvers where no gradient is taken (canonical coordinates, correspondence,
+    # assets, validation scores); None: `steps`. Round trips to the hub and back close far better with more
+    # steps (the light preset's rk4 x 4: max error 4e-3 on the demo chairs; x 16: 1.3e-5) at no cost in fit.
+    inference_steps: int | None = None
     # Gradients by the adjoint ODE instead of backpropagation through the solver (less memory, slower).
     adjoint: bool = False
 
@@ -100,7 +104,9 @@ class FlowConfig:
         # input re-concatenation: 13% cheaper per step and no worse on held-out chairs (measured, 300 steps).
         # The x input scaled by 4 (the unit cube's |x| <= 0.5 would leave the field nearly constant in space
         # at first): held-out ratio 0.196 instead of 0.235 on the demo chairs at 1,500 steps.
-        "light": {"skip_input": False, "input_scale": 4.0},
+        # Inference at rk4 x 16: the held-out ratio is the same (0.1961 at x 4, 0.1965 at x 16) and the round trip
+        # to the hub and back 300x tighter.
+        "light": {"skip_input": False, "input_scale": 4.0, "inference_steps": 16},
         # Paper, ShapeNet: n_f = 128, ReLU, dopri5 at 1e-4, symmetry about the yz plane.
         "paper": {
             "latent_size": 128,
@@ -145,6 +151,8 @@ class FlowConfig:
             )
         if self.steps < 1:
             raise ConfigError(f"FlowConfig.steps must be >= 1, got {self.steps}")
+        if self.inference_steps is not None and self.inference_steps < 1:
+            raise ConfigError(f"FlowConfig.inference_steps must be >= 1 (or None: steps), got {self.inference_steps}")
         if not self.input_scale > 0:
             raise ConfigError(f"FlowConfig.input_scale must be > 0, got {self.input_scale}")
         if not (self.rtol > 0 and self.atol > 0):

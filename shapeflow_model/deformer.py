@@ -121,11 +121,13 @@ class Deformer(nn.Module):
         """Integrate dx/dt = h(x, z0 + t dz) * scale (scale (B, 1)) from t0 to t1.
 
         Returns x(t1) (B, N, 3); with `grid` (times from t0 to t1, fixed-step solvers: one step per
-        interval) the states at every grid time instead, (G, B, N, 3)."""
+        interval) the states at every grid time instead, (G, B, N, 3). Fixed-step solvers take
+        cfg.steps where gradients are taken, cfg.inference_steps (when set) where not."""
         cfg = self.cfg
         a, d = self.field.context(z0, dz)
         dtype, dev = points.dtype, points.device
-        fixed = grid if grid is not None else torch.linspace(t0, t1, cfg.steps + 1, dtype=dtype, device=dev)
+        steps = cfg.steps if torch.is_grad_enabled() or cfg.inference_steps is None else cfg.inference_steps
+        fixed = grid if grid is not None else torch.linspace(t0, t1, steps + 1, dtype=dtype, device=dev)
         if not cfg.adaptive and fused.supports(cfg, points, torch.is_grad_enabled()):
             return self._solve_fused(points, a, d, scale.reshape(-1), fixed, every=grid is not None)
         func = _LegFunc(self.field, a, d, scale.unsqueeze(-1), min(t0, t1), max(t0, t1), self.nfe)

@@ -39,6 +39,7 @@ def test_paper_and_light_sizes():
     assert (t.lr_net, t.lr_latents, t.batch_pairs, t.points_per_shape) == (1e-2, 3e-3, 8, 512)
     assert (t.lr_schedule, t.warmup_steps, t.hub_displacement_weight) == ("cosine", 100, 0.05)
     assert light.input_scale == 4.0 and FlowConfig.preset("paper").input_scale == 1.0
+    assert light.inference_steps == 16 and FlowConfig.preset("paper").inference_steps is None
     p = TrainConfig.preset("paper")  # the paper's recipe: one constant rate, no priors
     assert (p.lr_net, p.lr_latents, p.lr_schedule, p.hub_displacement_weight) == (1e-3, 1e-3, "constant", 0.0)
 
@@ -62,6 +63,8 @@ def test_divergence_free_refuses_piecewise_linear(act):
 def test_other_values_are_checked():
     with pytest.raises(ConfigError, match="valid are"):
         FlowConfig(solver="rk45")
+    with pytest.raises(ConfigError, match="inference_steps"):
+        FlowConfig(inference_steps=0)
     with pytest.raises(ConfigError, match="symmetry_plane"):
         FlowConfig(symmetry_plane="x")
     with pytest.raises(ConfigError, match="pair_mode"):

@@ -89,6 +89,26 @@ def test_direct_mode_inverse_and_oddness():
     torch.testing.assert_close(m.sign(-u), -m.sign(u))
 
 
+def test_inference_steps_apply_only_where_no_gradient_is_taken():
+    """inference_steps = k without gradient is the arithmetic of steps = k (to the bit); with gradient the
+    training grid (steps) stays; and the finer grid closes the round trip to the hub and back tighter."""
+    x, z, _ = _data(scale=2.0)
+    fine = _model(steps=4, inference_steps=16)
+    with torch.no_grad():
+        fine.field.net.w_x.mul_(8.0)  # a field that bends space, so that 4 and 16 rk4 steps differ
+    plain4, plain16 = _model(steps=4), _model(steps=16)
+    plain4.load_state_dict(fine.state_dict())
+    plain16.load_state_dict(fine.state_dict())
+    with torch.no_grad():
+        assert torch.equal(fine.to_hub(x, z), plain16.to_hub(x, z))
+        hub16, hub4 = fine.to_hub(x, z), plain4.to_hub(x, z)
+        assert (hub16 - hub4).abs().max() > 1e-4
+        err16 = (fine.from_hub(hub16, z) - x).abs().max()
+        err4 = (plain4.from_hub(hub4, z) - x).abs().max()
+    assert err16 < err4 / 10
+    assert torch.equal(fine.to_hub(x, z), plain4.to_hub(x, z))  # gradient enabled: the training grid
+
+
 def test_consistency_fraction_of_the_way():
     """Going alpha of the way from z to the hub == landing on latent (1 - alpha) z."""
     m = _model(solver="rk4", steps=32).double()
