@@ -173,6 +173,24 @@ def test_trajectory_states_match_on_both_paths_and_end_where_pair_does():
     assert (fast[-1] - model.pair(x, zs, zd)).abs().max() < 1e-6
 
 
+def test_inference_grid_is_the_same_on_both_paths():
+    # Without gradient the light preset solves on its inference grid (rk4 x 16) on the engine too.
+    cfg = FlowConfig.preset("light")
+    assert cfg.inference_steps == 16 != cfg.steps
+    model = Deformer(cfg, generator=torch.Generator().manual_seed(3))
+    coarse = Deformer(cfg.replace(inference_steps=None), generator=torch.Generator().manual_seed(3))
+    x = torch.rand(3, 37, 3) - 0.5
+    zs, zd = torch.randn(3, cfg.latent_size), torch.randn(3, cfg.latent_size)
+    with torch.no_grad():
+        assert fused.supports(cfg, x, grad=False)
+        fast = model.pair(x, zs, zd)
+        with fused.disabled():
+            slow = model.pair(x, zs, zd)
+            slow4 = coarse.pair(x, zs, zd)
+    assert (fast - slow).abs().max() < 2e-6
+    assert (slow - slow4).abs().max() > 1e-5  # it is the finer grid, not the training one
+
+
 def test_a_damaged_cached_engine_is_rebuilt(tmp_path):
     env = {**os.environ, "SHAPEFLOW_CACHE_DIR": str(tmp_path)}
     code = "from shapeflow_model import fused; print(fused.library() is not None)"
