@@ -1,0 +1,124 @@
+"""Why deformed assets self-intersect (issue 9's leftover): face size, solver steps or the flow itself?
+
+    python bench/asset_intersections.py [--checkpoint CKPT ...] [--pairs 24]
+
+For random template -> target pairs of the demo chairs (bench/ablate_train.py's cached collection), the
+template's simplified mesh is moved by the space and its self-intersecting face pairs counted as the assets
+stage counts them (pipeline.assets.quality.self_intersecting_pairs, adjacency from welded rest positions):
+with the template as it is and subdivided 1 and 2 times (midpoint, conforming), and with 4, 16 and 32 rk4
+steps per leg at inference. A discretisation artefact would vanish with finer faces or more steps.
+Default checkpoint: bench/sms_ceiling.py's preset (trained there when missing). Also the largest local
+stretch (singular value of the map's Jacobian, central differences, h = 1e-4) over each template's samples.
+Writes bench/results/asset_intersections.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from ablate_train import CACHE, load_collection, run_variant  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results" / "asset_intersections.md"
+
+
+def intersecting(model, latents, vertices, faces, src, dst) -> int:
+    from pipeline.assets.quality import self_intersecting_pairs, weld_ids
+    from shapeflow_model import deform_points
+
+    moved = deform_points(model, latents, vertices.astype(np.float32), src, dst).astype(np.float64)
+    return len(self_intersecting_pairs(moved, faces, vertex_ids=weld_ids(vertices)))
+
+
+def max_stretch(model, latents, points, src, dst, h=1e-4) -> float:
+    from shapeflow_model import deform_points
+
+    jac = np.zeros((len(points), 3, 3))
+    for k in range(3):
+        e = np.zeros(3, np.float32)
+        e[k] = h
+        plus = deform_points(model, latents, points + e, src, dst)
+        minus = deform_points(model, latents, points - e, src, dst)
+        jac[:, :, k] = (plus - minus) / (2 * h)
+    return float(np.linalg.svd(jac, compute_uv=False)[:, 0].max())
+
+
+def main(argv=None) -> None:
+    import torch
+    import trimesh
+
+    from shapeflow_model import load_model
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", type=Path, nargs="+")
+    ap.add_argument("--pairs", type=int, default=24)
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(2)
+    shapes = load_collection("chairs")
+    ids = sorted(shapes)
+    checkpoints = args.checkpoint
+    if not checkpoints:
+        keep = CACHE / "sms_ceiling_preset_1500"
+        if not (keep / "best.pt").exists():
+            keep.mkdir(parents=True, exist_ok=True)
+            run_variant("chairs", "preset", 1500, 0, 500, keep=keep, tag="sms_ceiling")
+        checkpoints = [keep / "best.pt"]
+    rng = np.random.default_rng(3)
+    pairs = [tuple(str(s) for s in rng.choice(ids, 2, replace=False)) for _ in range(args.pairs)]
+    lines = [
+        "# Why deformed assets self-intersect",
+        "",
+        f"Written by `{' '.join(['python bench/asset_intersections.py', *sys.argv[1:]])}` on "
+        f"{platform.machine()}, {os.cpu_count()} cores, "
+        f"{time.strftime('%Y-%m-%d')}: {len(pairs)} random template -> target pairs of the demo chairs (seed 3), "
+        "the template's simplified mesh (about 500 to 1,000 faces) moved by the space; per setting, the assets "
+        "with any self-intersecting face pair and the face pairs in all. A space is named by its checkpoint's "
+        "folder: sms_ceiling_preset_1500 is the `light` preset after 1,500 steps (bench/sms_ceiling.py), "
+        "base600 the preset before issue 9 after 600 steps (`bench/ablate_train.py run --variant baseline "
+        "--steps 600 --keep /tmp/sf9l/base600`), a field that hardly bends.",
+        "",
+        "| space | setting | faces (mean) | assets self-intersecting | intersecting face pairs | "
+        "largest local stretch (median over pairs) |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for ckpt in checkpoints:
+        model, lat, info = load_model(ckpt, "cpu")
+        base = model.cfg
+        name = Path(ckpt).parent.name
+        stretch = np.median(
+            [max_stretch(model, lat, shapes[a]["points"][::16].astype(np.float32), a, b) for a, b in pairs]
+        )
+        settings = [(f"rk4 x {s} at inference", 0, s) for s in (4, 16, 32)]
+        settings += [(f"{k} subdivision{'s' if k > 1 else ''}, rk4 x 16", k, 16) for k in (1, 2)]
+        for label, levels, steps in settings:
+            model.cfg = dataclasses.replace(base, inference_steps=steps)
+            counts, faces = [], []
+            for a, b in pairs:
+                v, f = shapes[a]["vertices"].astype(np.float64), shapes[a]["faces"]
+                for _ in range(levels):
+                    v, f = trimesh.remesh.subdivide(v, f)
+                counts.append(intersecting(model, lat, v, f, a, b))
+                faces.append(len(f))
+            lines.append(
+                f"| {name} | {label} | {np.mean(faces):.0f} | {sum(c > 0 for c in counts)} of {len(pairs)} | "
+                f"{sum(counts)} | {stretch:.1f} |"
+            )
+            print(lines[-1], flush=True)
+        model.cfg = base
+    args.out.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
