@@ -509,6 +509,8 @@ def table_rows(records: list[dict]) -> list[str]:
         ]
         for r in rows:
             name = r["variant"] + (f" @ {r['steps']} steps" if r["steps"] != steps else "")
+            tag = r.get("tag") or ""
+            name += f" ({tag})" if tag and not tag.startswith("equal time") else ""
             lines.append(
                 f"| {name} | {_fmt(r['best_ratio'])} | {_fmt(r['heldout_fixed'])} | {_fmt(r['train_pairs'])} | "
                 f"{_fmt(r['sms_canonical'])} | {_fmt(r['sms_baseline'])} | {r['sms_gain']:+.3f} | {r['best_step']} | "

@@ -7,8 +7,9 @@ template's simplified mesh is moved by the space and its self-intersecting face 
 stage counts them (pipeline.assets.quality.self_intersecting_pairs, adjacency from welded rest positions):
 with the template as it is and subdivided 1 and 2 times (midpoint, conforming), and with 4, 16 and 32 rk4
 steps per leg at inference. A discretisation artefact would vanish with finer faces or more steps.
-Default checkpoint: bench/sms_ceiling.py's preset (trained there when missing). Also the largest local
-stretch (singular value of the map's Jacobian, central differences, h = 1e-4) over each template's samples.
+The largest and smallest singular values of the map's Jacobian over each template's samples (central
+differences, h = 1e-4; the median over the pairs) say how much the space stretches and squeezes.
+Default checkpoint: bench/sms_ceiling.py's preset (trained there when missing).
 Writes bench/results/asset_intersections.md.
 """
 
@@ -40,7 +41,8 @@ def intersecting(model, latents, vertices, faces, src, dst) -> int:
     return len(self_intersecting_pairs(moved, faces, vertex_ids=weld_ids(vertices)))
 
 
-def max_stretch(model, latents, points, src, dst, h=1e-4) -> float:
+def stretch_range(model, latents, points, src, dst, h=1e-4) -> tuple[float, float]:
+    """(largest, smallest) singular value of the map's Jacobian over `points` (central differences)."""
     from shapeflow_model import deform_points
 
     jac = np.zeros((len(points), 3, 3))
@@ -50,7 +52,8 @@ def max_stretch(model, latents, points, src, dst, h=1e-4) -> float:
         plus = deform_points(model, latents, points + e, src, dst)
         minus = deform_points(model, latents, points - e, src, dst)
         jac[:, :, k] = (plus - minus) / (2 * h)
-    return float(np.linalg.svd(jac, compute_uv=False)[:, 0].max())
+    sv = np.linalg.svd(jac, compute_uv=False)
+    return float(sv[:, 0].max()), float(sv[:, -1].min())
 
 
 def main(argv=None) -> None:
@@ -86,19 +89,19 @@ def main(argv=None) -> None:
         "with any self-intersecting face pair and the face pairs in all. A space is named by its checkpoint's "
         "folder: sms_ceiling_preset_1500 is the `light` preset after 1,500 steps (bench/sms_ceiling.py), "
         "base600 the preset before issue 9 after 600 steps (`bench/ablate_train.py run --variant baseline "
-        "--steps 600 --keep /tmp/sf9l/base600`), a field that hardly bends.",
+        "--steps 600 --keep /tmp/sf9l/base600`), a field that hardly bends; any other name is the "
+        "bench/ablate_train.py variant of that name after 1,500 steps (`run --variant NAME --keep /tmp/sf9l/NAME`).",
         "",
         "| space | setting | faces (mean) | assets self-intersecting | intersecting face pairs | "
-        "largest local stretch (median over pairs) |",
-        "|---|---|---:|---:|---:|---:|",
+        "largest local stretch | smallest local squeeze |",
+        "|---|---|---:|---:|---:|---:|---:|",
     ]
     for ckpt in checkpoints:
         model, lat, info = load_model(ckpt, "cpu")
         base = model.cfg
         name = Path(ckpt).parent.name
-        stretch = np.median(
-            [max_stretch(model, lat, shapes[a]["points"][::16].astype(np.float32), a, b) for a, b in pairs]
-        )
+        ranges = [stretch_range(model, lat, shapes[a]["points"][::16].astype(np.float32), a, b) for a, b in pairs]
+        stretch, squeeze = np.median(ranges, axis=0)
         settings = [(f"rk4 x {s} at inference", 0, s) for s in (4, 16, 32)]
         settings += [(f"{k} subdivision{'s' if k > 1 else ''}, rk4 x 16", k, 16) for k in (1, 2)]
         for label, levels, steps in settings:
@@ -112,7 +115,7 @@ def main(argv=None) -> None:
                 faces.append(len(f))
             lines.append(
                 f"| {name} | {label} | {np.mean(faces):.0f} | {sum(c > 0 for c in counts)} of {len(pairs)} | "
-                f"{sum(counts)} | {stretch:.1f} |"
+                f"{sum(counts)} | {stretch:.1f} | {squeeze:.3f} |"
             )
             print(lines[-1], flush=True)
         model.cfg = base
