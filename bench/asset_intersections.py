@@ -5,8 +5,9 @@
 For random template -> target pairs of the demo chairs (bench/ablate_train.py's cached collection), the
 template's simplified mesh is moved by the space and its self-intersecting face pairs counted as the assets
 stage counts them (pipeline.assets.quality.self_intersecting_pairs, adjacency from welded rest positions):
-with the template as it is and subdivided 1 and 2 times (midpoint, conforming), and with 4, 16 and 32 rk4
-steps per leg at inference. A discretisation artefact would vanish with finer faces or more steps.
+with the template as it is, subdivided 1 and 2 times (midpoint, conforming) and remeshed to well-shaped faces
+(pymeshlab, edges 2% of the diagonal); with 4, 16 and 32 rk4 steps per leg at inference, and in float64 at
+64 steps. A discretisation or rounding artefact would vanish with finer faces, more steps or float64.
 The largest and smallest singular values of the map's Jacobian over each template's samples (central
 differences, h = 1e-4; the median over the pairs) say how much the space stretches and squeezes.
 Default checkpoint: bench/sms_ceiling.py's preset (trained there when missing).
@@ -16,6 +17,7 @@ Writes bench/results/asset_intersections.md.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import os
 import platform
@@ -33,12 +35,42 @@ from ablate_train import CACHE, load_collection, run_variant  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results" / "asset_intersections.md"
 
 
-def intersecting(model, latents, vertices, faces, src, dst) -> int:
-    from pipeline.assets.quality import self_intersecting_pairs, weld_ids
+def moved_vertices(model, latents, vertices, src, dst, float64=False) -> np.ndarray:
+    """The template's vertices in the target: deform_points (float32), or the same two legs in float64."""
+    import torch
+
     from shapeflow_model import deform_points
 
-    moved = deform_points(model, latents, vertices.astype(np.float32), src, dst).astype(np.float64)
-    return len(self_intersecting_pairs(moved, faces, vertex_ids=weld_ids(vertices)))
+    if not float64:
+        return deform_points(model, latents, vertices.astype(np.float32), src, dst).astype(np.float64)
+    model = copy.deepcopy(model).double()
+    with torch.no_grad():
+        x = torch.as_tensor(vertices, dtype=torch.float64)[None]
+        hub = model.to_hub(x, latents[src].double()[None])
+        return model.from_hub(hub, latents[dst].double()[None])[0].numpy()
+
+
+def prepared(vertices, faces, template: str):
+    """The template mesh "as is", "subdivided K" times (midpoint, conforming) or "remeshed P" (pymeshlab's
+    isotropic remeshing to edges of P % of the diagonal)."""
+    import pymeshlab
+    import trimesh
+
+    kind, _, arg = template.partition(" ")
+    if kind == "subdivided":
+        for _ in range(int(arg)):
+            vertices, faces = trimesh.remesh.subdivide(vertices, faces)
+    elif kind == "remeshed":
+        ms = pymeshlab.MeshSet()
+        ms.add_mesh(pymeshlab.Mesh(vertices, faces))
+        ms.meshing_isotropic_explicit_remeshing(targetlen=pymeshlab.PercentageValue(float(arg)), iterations=6)
+        vertices, faces = ms.current_mesh().vertex_matrix(), ms.current_mesh().face_matrix()
+    return vertices, faces
+
+
+#: (template, rk4 steps at inference, float64)
+SETTINGS = [("as is", 4, False), ("as is", 16, False), ("as is", 32, False), ("subdivided 1", 16, False),
+            ("subdivided 2", 16, False), ("remeshed 2", 16, False), ("as is", 64, True)]  # fmt: skip
 
 
 def stretch_range(model, latents, points, src, dst, h=1e-4) -> tuple[float, float]:
@@ -58,8 +90,8 @@ def stretch_range(model, latents, points, src, dst, h=1e-4) -> tuple[float, floa
 
 def main(argv=None) -> None:
     import torch
-    import trimesh
 
+    from pipeline.assets.quality import self_intersecting_pairs, weld_ids
     from shapeflow_model import load_model
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -102,17 +134,15 @@ def main(argv=None) -> None:
         name = Path(ckpt).parent.name
         ranges = [stretch_range(model, lat, shapes[a]["points"][::16].astype(np.float32), a, b) for a, b in pairs]
         stretch, squeeze = np.median(ranges, axis=0)
-        settings = [(f"rk4 x {s} at inference", 0, s) for s in (4, 16, 32)]
-        settings += [(f"{k} subdivision{'s' if k > 1 else ''}, rk4 x 16", k, 16) for k in (1, 2)]
-        for label, levels, steps in settings:
+        for template, steps, float64 in SETTINGS:
             model.cfg = dataclasses.replace(base, inference_steps=steps)
             counts, faces = [], []
             for a, b in pairs:
-                v, f = shapes[a]["vertices"].astype(np.float64), shapes[a]["faces"]
-                for _ in range(levels):
-                    v, f = trimesh.remesh.subdivide(v, f)
-                counts.append(intersecting(model, lat, v, f, a, b))
+                v, f = prepared(shapes[a]["vertices"].astype(np.float64), shapes[a]["faces"], template)
+                moved = moved_vertices(model, lat, v, a, b, float64)
+                counts.append(len(self_intersecting_pairs(moved, f, vertex_ids=weld_ids(v))))
                 faces.append(len(f))
+            label = f"{template}, rk4 x {steps}" + (", float64" if float64 else "")
             lines.append(
                 f"| {name} | {label} | {np.mean(faces):.0f} | {sum(c > 0 for c in counts)} of {len(pairs)} | "
                 f"{sum(counts)} | {stretch:.1f} | {squeeze:.3f} |"
