@@ -34,12 +34,13 @@ COLLECTIONS = {
 
 def build_collection(name: str) -> Path:
     """{sid: surface_points, sid/labels: surface_labels, sid/vertices, sid/faces} cached as .npz."""
-    from pipeline.shapes.procedural import generate_shape
-    from pipeline.stages.preprocess import PreprocessConfig, preprocess_shape
-
     path = CACHE / f"{name}.npz"
     if path.exists():
         return path
+    # Imported only to build: a cached collection needs no mesh library (the GPU machine has none).
+    from pipeline.shapes.procedural import generate_shape
+    from pipeline.stages.preprocess import PreprocessConfig, preprocess_shape
+
     CACHE.mkdir(parents=True, exist_ok=True)
     family, count, seed = COLLECTIONS[name]
     # The demo catalog's preprocess settings; occupancy is not used here (its draw is independent of the

@@ -41,16 +41,16 @@ def device_name(device: str) -> str:
     return f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} threads"
 
 
-def train_and_score(preset: str, steps: int, device: str, overrides: dict) -> dict:
+def train_and_score(preset: str, steps: int, device: str, overrides: dict, fit_steps: int) -> dict:
     from shapeflow_model import FlowConfig, TrainConfig, train_deformation_space
 
     shapes = load_collection("chairs")
-    cfg = TrainConfig.preset(preset, steps=steps, seed=0, device=device, val_every=max(1, steps // 3),
-                             checkpoint_every=10**6, **overrides)  # fmt: skip
+    over = {"val_every": max(1, steps // 3), **overrides}
+    cfg = TrainConfig.preset(preset, steps=steps, seed=0, device=device, checkpoint_every=10**6, **over)
     flow = FlowConfig.preset(preset)
     with tempfile.TemporaryDirectory() as tmp:
         res = train_deformation_space({s: d["points"] for s, d in shapes.items()}, cfg, flow, Path(tmp), resume=False)
-        ev = evaluate(res.best_checkpoint, res.latents, shapes, device=device)
+        ev = evaluate(res.best_checkpoint, res.latents, shapes, fit_steps=fit_steps, device=device)
     val_s = sum(v["seconds"] for v in res.val_history)
     return {
         "preset": preset,
@@ -59,6 +59,7 @@ def train_and_score(preset: str, steps: int, device: str, overrides: dict) -> di
         "s_per_step": (res.seconds - val_s) / max(1, res.steps_done),
         "seconds": res.seconds,
         "best_step": res.best["step"] if res.best else None,
+        "fit_steps": fit_steps,
         **ev,
     }
 
@@ -70,7 +71,8 @@ def section(rec: dict, device: str) -> str:
             "",
             f"- {rec['steps']} steps of {rec['batch_pairs']} pairs x 512 points: {rec['s_per_step']:.4f} s/step "
             f"(validation excluded), {rec['seconds']:.0f} s in all; best checkpoint at step {rec['best_step']}",
-            f"- held-out ratio {rec['heldout_run']:.3f} (run's validation), {rec['heldout_fixed']:.3f} (refitted); "
+            f"- held-out ratio {rec['heldout_run']:.3f} (run's validation), {rec['heldout_fixed']:.3f} (refitted, "
+            f"{rec['fit_steps']} steps); "
             f"training pairs {rec['train_pairs']:.3f}",
             f"- SMS canonical {rec['sms_canonical']:.3f} vs original {rec['sms_baseline']:.3f}: gain "
             f"{rec['sms_gain']:+.3f}",
@@ -94,10 +96,15 @@ def main(argv=None) -> None:
     with open(args.out, "a") as fh:
         if head:
             fh.write(f"# GPU check (written by `python bench/gpu_check.py`, {os.cpu_count()} CPU cores beside)\n\n")
-        for preset, steps, over in (("light", args.light_steps, {}), ("paper", args.paper_steps, {"batch_pairs": 16})):
+        # The paper network costs ~300x the light one per point: validated once, at the end, and its held-out
+        # latents refitted with 20 steps instead of 100 (the "refitted" figure is then not the ablation's).
+        runs = (("light", args.light_steps, {}, 100), ("paper", args.paper_steps, {"batch_pairs": 16}, 20))
+        for preset, steps, over, fit_steps in runs:
             if steps <= 0:
                 continue
-            rec = train_and_score(preset, steps, args.device, over)
+            if preset == "paper":
+                over = {**over, "val_every": steps}
+            rec = train_and_score(preset, steps, args.device, over, fit_steps)
             fh.write(section(rec, args.device) + "\n")
             fh.flush()
             print(section(rec, args.device), flush=True)
