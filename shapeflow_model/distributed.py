@@ -45,6 +45,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
+from .checkpoint import save_checkpoint
 from .config import FlowConfig, TrainConfig, check_world_size
 from .deformer import Deformer, resolve_device
 from .errors import CheckpointError, ConfigError, ShapeFlowError, TrainingError
@@ -248,12 +249,6 @@ def load_points(path: str | Path) -> dict[str, np.ndarray]:
         return {str(sid): data[f"p{k}"] for k, sid in enumerate(data["ids"].tolist())}
 
 
-def _write_atomic(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(data, tmp)
-    os.replace(tmp, path)
-
-
 def _result_record(result: Any) -> dict[str, Any]:
     return {
         "best_checkpoint": str(result.best_checkpoint),
@@ -274,7 +269,7 @@ def _result_record(result: Any) -> dict[str, Any]:
 def _result_from_record(data: dict[str, Any]):
     from .training import TrainResult
 
-    fields = dict(data)
+    fields = {k: v for k, v in data.items() if k not in ("format", "torch_version")}  # save_checkpoint's stamp
     fields["best_checkpoint"], fields["last_checkpoint"] = Path(data["best_checkpoint"]), Path(data["last_checkpoint"])
     fields["latents"] = {sid: v.numpy().astype(np.float32) for sid, v in data["latents"].items()}
     return TrainResult(**fields)
@@ -340,13 +335,13 @@ def main(argv: list[str] | None = None) -> int:
                             backend=dist.get_backend() if shard.active else None)  # fmt: skip
         if shard.is_writer:
             if args.result:
-                _write_atomic(Path(args.result), _result_record(result))
+                save_checkpoint(args.result, _result_record(result))
             print(f"trained {result.steps_done} steps on {shard.world_size} rank(s); best: {result.best_checkpoint}")
         return 0
     except ShapeFlowError as exc:
         print(f"rank {rank}: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
         if rank == 0 and args.result:
-            _write_atomic(Path(args.result), {"error": type(exc).__name__, "message": str(exc)})
+            save_checkpoint(args.result, {"error": type(exc).__name__, "message": str(exc)})
         return 1
     finally:
         teardown()
