@@ -375,6 +375,16 @@ def run_variant(
     return rec
 
 
+def preset_checkpoint(steps: int = 1500) -> Path:
+    """best.pt of the `light` preset trained `steps` on the demo chairs, kept under the cache (trained here
+    the first time): the checkpoint bench/sms_ceiling.py and bench/asset_intersections.py study."""
+    keep = CACHE / f"sms_ceiling_preset_{steps}"
+    if not (keep / "best.pt").exists():
+        keep.mkdir(parents=True, exist_ok=True)
+        run_variant("chairs", "preset", steps, 0, 500, keep=keep, tag="kept")
+    return keep / "best.pt"
+
+
 # ---------------------------------------------------------------------------------------------- cost
 def measure_cost(collection: str, names: list[str], rounds: int = 5, steps: int = 4) -> dict[str, float]:
     """Seconds per training step of each variant, measured in ONE process, interleaved: `rounds` rounds of

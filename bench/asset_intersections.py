@@ -30,7 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ablate_train import CACHE, load_collection, run_variant  # noqa: E402
+from ablate_train import load_collection, preset_checkpoint  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "asset_intersections.md"
 
@@ -102,13 +102,7 @@ def main(argv=None) -> None:
     torch.set_num_threads(2)
     shapes = load_collection("chairs")
     ids = sorted(shapes)
-    checkpoints = args.checkpoint
-    if not checkpoints:
-        keep = CACHE / "sms_ceiling_preset_1500"
-        if not (keep / "best.pt").exists():
-            keep.mkdir(parents=True, exist_ok=True)
-            run_variant("chairs", "preset", 1500, 0, 500, keep=keep, tag="sms_ceiling")
-        checkpoints = [keep / "best.pt"]
+    checkpoints = args.checkpoint or [preset_checkpoint(1500)]
     rng = np.random.default_rng(3)
     pairs = [tuple(str(s) for s in rng.choice(ids, 2, replace=False)) for _ in range(args.pairs)]
     lines = [

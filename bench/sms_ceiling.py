@@ -30,7 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ablate_train import CACHE, load_collection, run_variant  # noqa: E402
+from ablate_train import load_collection, preset_checkpoint  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "sms_ceiling.md"
 SEAT, BACK, LEG, ARM = 0, 1, 2, 3  # LABEL_NAMES["chair"]
@@ -102,11 +102,7 @@ def main(argv=None) -> None:
     ids = sorted(shapes)
     ckpt = args.checkpoint
     if ckpt is None:
-        keep = CACHE / f"sms_ceiling_preset_{args.steps}"
-        keep.mkdir(parents=True, exist_ok=True)
-        if not (keep / "best.pt").exists():
-            run_variant("chairs", "preset", args.steps, 0, 500, keep=keep, tag="sms_ceiling")
-        ckpt = keep / "best.pt"
+        ckpt = preset_checkpoint(args.steps)
     model, lat, info = load_model(ckpt, "cpu")
     latents = {s: lat[s].numpy() for s in ids}
     params = chair_params(ids)
