@@ -35,7 +35,8 @@ class Cluster:
         if n_workers < 1:
             raise ValueError(f"a LocalCluster needs at least one worker, got {n_workers}")
         self._address, self.n_workers = address, n_workers
-        self.users = address is not None
+        # A scheduler of the user's (its workers may have resources), not a LocalCluster of ours.
+        self.external = address is not None
         self.local = None  # the LocalCluster we started, if any
         self.started = False  # whether any stage used the cluster
         self.dashboard_link: str | None = None
@@ -65,11 +66,6 @@ class Cluster:
         # Prefect ships the flow's context (its task runner, so this object) with every task to the workers:
         # only what names the cluster travels, never the LocalCluster itself (it holds loops and sockets).
         return {**self.__dict__, "local": None}
-
-    @property
-    def external(self) -> bool:
-        """A scheduler of the user's (its workers may have resources), not a LocalCluster of ours."""
-        return self.users
 
     def summary(self) -> dict:
         return {"started": self.started, "dashboard": self.dashboard_link, "local": self.local is not None}
