@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 import os
 import subprocess
@@ -269,7 +270,7 @@ def _result_record(result: Any) -> dict[str, Any]:
 def _result_from_record(data: dict[str, Any]):
     from .training import TrainResult
 
-    fields = {k: v for k, v in data.items() if k not in ("format", "torch_version")}  # save_checkpoint's stamp
+    fields = {f.name: data[f.name] for f in dataclasses.fields(TrainResult)}  # not save_checkpoint's stamp
     fields["best_checkpoint"], fields["last_checkpoint"] = Path(data["best_checkpoint"]), Path(data["last_checkpoint"])
     fields["latents"] = {sid: v.numpy().astype(np.float32) for sid, v in data["latents"].items()}
     return TrainResult(**fields)
