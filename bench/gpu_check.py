@@ -45,8 +45,7 @@ def train_and_score(preset: str, steps: int, device: str, overrides: dict, fit_s
     from shapeflow_model import FlowConfig, TrainConfig, train_deformation_space
 
     shapes = load_collection("chairs")
-    over = {"val_every": max(1, steps // 3), **overrides}
-    cfg = TrainConfig.preset(preset, steps=steps, seed=0, device=device, checkpoint_every=10**6, **over)
+    cfg = TrainConfig.preset(preset, steps=steps, seed=0, device=device, checkpoint_every=10**6, **overrides)
     flow = FlowConfig.preset(preset)
     with tempfile.TemporaryDirectory() as tmp:
         res = train_deformation_space({s: d["points"] for s, d in shapes.items()}, cfg, flow, Path(tmp), resume=False)
@@ -98,16 +97,16 @@ def main(argv=None) -> None:
             fh.write(f"# GPU check (written by `python bench/gpu_check.py`, {os.cpu_count()} CPU cores beside)\n\n")
         # The paper network costs ~300x the light one per point: validated once, at the end, and its held-out
         # latents refitted with 20 steps instead of 100 (the "refitted" figure is then not the ablation's).
-        runs = (("light", args.light_steps, {}, 100), ("paper", args.paper_steps, {"batch_pairs": 16}, 20))
+        light, paper = args.light_steps, args.paper_steps
+        runs = (("light", light, {"val_every": max(1, light // 3)}, 100),
+                ("paper", paper, {"batch_pairs": 16, "val_every": max(1, paper)}, 20))  # fmt: skip
         for preset, steps, over, fit_steps in runs:
             if steps <= 0:
                 continue
-            if preset == "paper":
-                over = {**over, "val_every": steps}
-            rec = train_and_score(preset, steps, args.device, over, fit_steps)
-            fh.write(section(rec, args.device) + "\n")
+            text = section(train_and_score(preset, steps, args.device, over, fit_steps), args.device)
+            fh.write(text + "\n")
             fh.flush()
-            print(section(rec, args.device), flush=True)
+            print(text, flush=True)
 
 
 if __name__ == "__main__":

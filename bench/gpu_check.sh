@@ -10,7 +10,7 @@
 set -uo pipefail
 out=${OUT:-/tmp/gpu_check}
 mkdir -p "$out"
-export PYTHONUNBUFFERED=1 SF_ABLATE_CACHE="$PWD/.bench_data" PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
+export PYTHONUNBUFFERED=1 SF_ABLATE_CACHE="$PWD/.bench_data"  # the bench scripts find the repository themselves
 nvidia-smi > "$out/nvidia-smi.txt" 2>&1
 python -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())" 2>&1 | tee "$out/log.txt"
 timeout 150 python bench/bench_train.py speed --out "$out/train_gpu.md" 2>&1 | tee -a "$out/log.txt"
