@@ -295,6 +295,16 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
 LOG = Path(__file__).resolve().parent / "results" / "train_ablation.jsonl"  # every run, one JSON line
 
 
+def variant_configs(name: str, train_over: dict, flow_over: dict, base: dict | None = None, steps: int | None = None):
+    """(TrainConfig, FlowConfig) of a variant: the `light` presets, pinned to MAIN_LIGHT_* unless the name starts
+    with "preset", then `base` (run settings a variant may override), the variant's overrides, and `steps`."""
+    from shapeflow_model import FlowConfig, TrainConfig
+
+    pinned_t, pinned_f = ({}, {}) if name.startswith("preset") else (MAIN_LIGHT_TRAIN, MAIN_LIGHT_FLOW)
+    train = {**(base or {}), **pinned_t, **train_over, **({} if steps is None else {"steps": steps})}
+    return TrainConfig.preset("light", **train), FlowConfig.preset("light", **{**pinned_f, **flow_over})
+
+
 def run_variant(
     collection: str,
     name: str,
@@ -310,17 +320,13 @@ def run_variant(
 ) -> dict:
     import torch
 
-    from shapeflow_model import FlowConfig, TrainConfig, train_deformation_space
+    from shapeflow_model import train_deformation_space
 
     torch.set_num_threads(1)
     shapes = load_collection(collection)
     t_over, f_over = VARIANTS[name] if train_over is None else (train_over, flow_over or {})
-    pinned_t, pinned_f = ({}, {}) if name.startswith("preset") else (MAIN_LIGHT_TRAIN, MAIN_LIGHT_FLOW)
-    cfg = TrainConfig.preset(
-        "light",
-        **{"seed": seed, "val_every": val_every, "checkpoint_every": 10**6, **pinned_t, **t_over, "steps": steps},
-    )
-    flow_cfg = FlowConfig.preset("light", **{**pinned_f, **f_over})
+    base = {"seed": seed, "val_every": val_every, "checkpoint_every": 10**6}
+    cfg, flow_cfg = variant_configs(name, t_over, f_over, base, steps)
     marks = []
     t0 = time.perf_counter()
 
@@ -392,7 +398,6 @@ def measure_cost(collection: str, names: list[str], rounds: int = 5, steps: int 
     all of them alike. The step is the trainer's own (`_step_loss`, backward, Adam)."""
     import torch
 
-    from shapeflow_model import FlowConfig, TrainConfig
     from shapeflow_model.sampling import PointBank
     from shapeflow_model.training import _Run, _step_loss, split_shapes
 
@@ -401,10 +406,7 @@ def measure_cost(collection: str, names: list[str], rounds: int = 5, steps: int 
     points = {s: torch.as_tensor(d["points"]) for s, d in shapes.items()}
     runs = {}
     for name in names:
-        t_over, f_over = VARIANTS[name]
-        pinned_t, pinned_f = ({}, {}) if name.startswith("preset") else (MAIN_LIGHT_TRAIN, MAIN_LIGHT_FLOW)
-        cfg = TrainConfig.preset("light", **{**pinned_t, **t_over})
-        flow_cfg = FlowConfig.preset("light", **{**pinned_f, **f_over})
+        cfg, flow_cfg = variant_configs(name, *VARIANTS[name])
         train_ids, val_ids = split_shapes(list(points), cfg.val_fraction, cfg.seed)
         run = _Run(cfg, flow_cfg, train_ids, val_ids, torch.device("cpu"))
         runs[name] = (run, PointBank(train_ids, points, torch.device("cpu")))
