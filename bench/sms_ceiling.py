@@ -60,8 +60,8 @@ def canonical_points(model, latents, shapes, ids, n_points=4096, seed=0):
     return pts, canon, lab
 
 
-def confusion(space: dict, labels: dict, sources: list[str], targets: list[str]) -> np.ndarray:
-    """Row-normalised 4 x 4 counts of (source label, label of the nearest target point) over all pairs."""
+def match_counts(space: dict, labels: dict, sources: list[str], targets: list[str]) -> np.ndarray:
+    """4 x 4 counts of (source label, label of the nearest target point), over all source x target pairs."""
     from scipy.spatial import cKDTree
 
     m = np.zeros((4, 4))
@@ -69,20 +69,12 @@ def confusion(space: dict, labels: dict, sources: list[str], targets: list[str])
         for b in targets:
             idx = cKDTree(space[b]).query(space[a])[1]
             np.add.at(m, (labels[a], labels[b][idx]), 1)
-    return m / np.maximum(m.sum(1, keepdims=True), 1)
+    return m
 
 
-def agreement(space: dict, labels: dict, sources: list[str], targets: list[str]) -> float:
-    """Share of the sources' points whose nearest target point carries their label, over all pairs."""
-    from scipy.spatial import cKDTree
-
-    hits = total = 0
-    for a in sources:
-        for b in targets:
-            idx = cKDTree(space[b]).query(space[a])[1]
-            hits += int(np.count_nonzero(labels[b][idx] == labels[a]))
-            total += len(idx)
-    return hits / total
+def confusion(counts: np.ndarray) -> np.ndarray:
+    """Each source label's row as shares of its points."""
+    return counts / np.maximum(counts.sum(1, keepdims=True), 1)
 
 
 def main(argv=None) -> None:
@@ -151,12 +143,14 @@ def main(argv=None) -> None:
     arm_share = np.mean([(lab[s] == ARM).mean() for s in armed])
     rows = []
     for space_name, space in (("original", pts), ("canonical", canon)):
-        f2p, p2f = confusion(space, lab, four, pedestal), confusion(space, lab, pedestal, four)
-        p2a = confusion(space, lab, plain, armed)
+        f2p = confusion(match_counts(space, lab, four, pedestal))
+        p2f = confusion(match_counts(space, lab, pedestal, four))
+        p2a = confusion(match_counts(space, lab, plain, armed))
         # Labels matched, over all points of the armed chairs (at most 1 - the arm share: arms find no arm).
+        a2p = match_counts(space, lab, armed, plain)
         rows.append(
             f"| {space_name} | {f2p[SEAT, LEG]:.3f} | {p2f[LEG, SEAT]:.3f} | {p2a[SEAT, ARM]:.3f} | "
-            f"{agreement(space, lab, armed, plain):.3f} (at most {1 - arm_share:.3f}) |"
+            f"{np.trace(a2p) / a2p.sum():.3f} (at most {1 - arm_share:.3f}) |"
         )
     lines += [
         "## 2. The label conflicts of the hard groups",
