@@ -35,22 +35,22 @@ from ablate_train import load_collection, preset_checkpoint  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results" / "asset_intersections.md"
 
 
-def moved_vertices(model, latents, vertices, src, dst, float64=False) -> np.ndarray:
-    """The template's vertices in the target: deform_points (float32), or the same two legs in float64."""
+def moved_vertices(model, latents, vertices, src, dst) -> np.ndarray:
+    """The template's vertices in the target: deform_points (float32), or for a float64 model the same two
+    legs in float64 (deform_points returns float32)."""
     import torch
 
     from shapeflow_model import deform_points
 
-    if not float64:
+    if next(model.parameters()).dtype != torch.float64:
         return deform_points(model, latents, vertices.astype(np.float32), src, dst).astype(np.float64)
-    model = copy.deepcopy(model).double()
     with torch.no_grad():
         x = torch.as_tensor(vertices, dtype=torch.float64)[None]
         hub = model.to_hub(x, latents[src].double()[None])
         return model.from_hub(hub, latents[dst].double()[None])[0].numpy()
 
 
-def prepared(vertices, faces, template: str):
+def prepared(vertices, faces, template: str) -> tuple[np.ndarray, np.ndarray]:
     """The template mesh "as is", "subdivided K" times (midpoint, conforming) or "remeshed P" (pymeshlab's
     isotropic remeshing to edges of P % of the diagonal)."""
     import pymeshlab
@@ -122,19 +122,24 @@ def main(argv=None) -> None:
         "largest local stretch | smallest local squeeze |",
         "|---|---|---:|---:|---:|---:|---:|",
     ]
+    meshes: dict[tuple[str, str], tuple] = {}  # (shape, template) -> (vertices, faces, welded ids), for every space
     for ckpt in checkpoints:
         model, lat, info = load_model(ckpt, "cpu")
         base = model.cfg
+        models = {False: model, True: copy.deepcopy(model).double()}  # by float64
         name = Path(ckpt).parent.name
         ranges = [stretch_range(model, lat, shapes[a]["points"][::16].astype(np.float32), a, b) for a, b in pairs]
         stretch, squeeze = np.median(ranges, axis=0)
         for template, steps, float64 in SETTINGS:
-            model.cfg = dataclasses.replace(base, inference_steps=steps)
+            models[float64].cfg = dataclasses.replace(base, inference_steps=steps)
             counts, faces = [], []
             for a, b in pairs:
-                v, f = prepared(shapes[a]["vertices"].astype(np.float64), shapes[a]["faces"], template)
-                moved = moved_vertices(model, lat, v, a, b, float64)
-                counts.append(len(self_intersecting_pairs(moved, f, vertex_ids=weld_ids(v))))
+                if (a, template) not in meshes:
+                    v, f = prepared(shapes[a]["vertices"].astype(np.float64), shapes[a]["faces"], template)
+                    meshes[a, template] = v, f, weld_ids(v)
+                v, f, welded = meshes[a, template]
+                moved = moved_vertices(models[float64], lat, v, a, b)
+                counts.append(len(self_intersecting_pairs(moved, f, vertex_ids=welded)))
                 faces.append(len(f))
             label = f"{template}, rk4 x {steps}" + (", float64" if float64 else "")
             lines.append(
@@ -142,7 +147,6 @@ def main(argv=None) -> None:
                 f"{sum(counts)} | {stretch:.1f} | {squeeze:.3f} |"
             )
             print(lines[-1], flush=True)
-        model.cfg = base
     args.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
