@@ -53,8 +53,8 @@ def train_task(catalog: Catalog, train_cfg, flow_cfg, shape_ids: list[str], key:
                 last_log[0] = time.monotonic()
                 logger.info(f"train {catalog.name}: {note}")
 
-        points, out = train.load_surface_points(catalog.store_path, shape_ids), catalog.layout.model_run(key)
-        meshes = train.load_meshes(catalog.store_path, shape_ids) if train_cfg.edge_loss_weight > 0 else None
+        points, meshes = train.load_training_inputs(catalog.store_path, shape_ids, train_cfg.edge_loss_weight > 0)
+        out = catalog.layout.model_run(key)
         try:
             return train.train_space(points, train_cfg, flow_cfg, out, resume, progress, meshes, world_size)
         finally:

@@ -154,19 +154,19 @@ def plan_training(
     return TrainPlan("none", "up to date: nothing to do", ready, changed, removed)
 
 
+def load_training_inputs(
+    store_path: Path, shape_ids: list[str], meshes: bool = False
+) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, np.ndarray]] | None]:
+    """({shape_id: surface points}, {shape_id: (vertices, faces)} of the simplified meshes, for the edge-length
+    loss, or None unless `meshes`), each shape's record read once."""
+    names = ["surface_points", "vertices", "faces"] if meshes else ["surface_points"]
+    arrays = {sid: store.read_record(store_path, "shapes", sid, names)[0] for sid in shape_ids}
+    points = {sid: a["surface_points"] for sid, a in arrays.items()}
+    return points, ({sid: (a["vertices"], a["faces"]) for sid, a in arrays.items()} if meshes else None)
+
+
 def load_surface_points(store_path: Path, shape_ids: list[str]) -> dict[str, np.ndarray]:
-    return {
-        sid: store.read_record(store_path, "shapes", sid, ["surface_points"])[0]["surface_points"] for sid in shape_ids
-    }
-
-
-def load_meshes(store_path: Path, shape_ids: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{shape_id: (vertices, faces)} of the simplified meshes (the edge-length loss runs along their edges)."""
-    meshes = {}
-    for sid in shape_ids:
-        arrays = store.read_record(store_path, "shapes", sid, ["vertices", "faces"])[0]
-        meshes[sid] = (arrays["vertices"], arrays["faces"])
-    return meshes
+    return load_training_inputs(store_path, shape_ids)[0]
 
 
 def train_space(

@@ -82,12 +82,13 @@ def test_edge_loss_trains_along_the_stored_meshes(tmp_path, tiny_space):
 
     catalog = load_catalog(tiny_space / "data_catalog.yaml", "tiny")
     ids = ["chair_0000", "chair_0001", "chair_0002"]
-    meshes = train.load_meshes(catalog.store_path, ids)
+    points, meshes = train.load_training_inputs(catalog.store_path, ids, meshes=True)
+    assert train.load_training_inputs(catalog.store_path, ids)[1] is None
     for sid in ids:
         vertices, faces = meshes[sid]
         assert vertices.ndim == 2 and vertices.shape[1] == 3 and faces.shape[1] == 3
         assert faces.min() >= 0 and faces.max() < len(vertices)
-    points = train.load_surface_points(catalog.store_path, ids)
+        np.testing.assert_array_equal(points[sid], train.load_surface_points(catalog.store_path, [sid])[sid])
     cfg = TrainConfig(steps=2, batch_pairs=1, points_per_shape=16, edge_loss_weight=0.5, edges_per_shape=8,
                       val_fraction=0.0)  # fmt: skip
     flow = FlowConfig(latent_size=2, widths=(4,), steps=1)
