@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 import zarr
 
-from pipeline import integrity
+from pipeline import integrity, outputs
 from pipeline.errors import DamagedRecordError, StoreError
 from pipeline.files import TMP_PREFIX, atomic_write, replace_dir
 
@@ -271,7 +271,10 @@ def record_problem(store_path: Path, group: str, name: str, deep: bool = True) -
         return f"{record_dir / 'zarr.json'}: record metadata unreadable ({type(exc).__name__})"
     if not integrity.has_listing(attrs):
         return UNCHECKED
-    return integrity.check_record(record_dir, attrs, deep=deep)
+    # and the files it owns outside the store (an asset's PLY and GLB files): pipeline.outputs
+    return integrity.check_record(record_dir, attrs, deep=deep) or outputs.problem(
+        record_dir, attrs.get(outputs.FILES_ATTR), deep
+    )
 
 
 def remove_record(store_path: Path, group: str, name: str) -> None:
