@@ -70,7 +70,7 @@ def describe(summary: dict[str, Any]) -> str:
         more = f" and {len(turned) - 8} more" if len(turned) > 8 else ""
         lines.append(f"  aligned to {summary['alignment']['reference']}: {len(turned)} shape(s) turned ({named}{more})")
     lines += [f"  warning: {summary['warning']}"] if summary.get("warning") else []
-    lines += [f"  DAMAGED, recomputed: {damage}" for damage in summary.get("damaged", [])]
+    lines += [f"  DAMAGED {damage}" for damage in summary.get("damaged", [])]
     lines += [f"  FAILED {f['source']}: {f['reason']}" for f in summary["failed"]]
     lines += [f"  gone (no longer in the catalog, data kept): {shape_id}" for shape_id in summary["gone"]]
     return "\n".join([*lines, f"  store: {summary['store']}"])

@@ -125,5 +125,5 @@ def describe_counts(stage: str, summary: dict[str, Any], total: int) -> list[str
         f"{stage} {summary['catalog']}: {total} items, {summary['processed']} computed, "
         f"{summary['skipped']} up to date, {len(summary['failed'])} failed ({summary['seconds']:.1f} s)"
     ]
-    lines += [f"  DAMAGED, recomputed: {damage}" for damage in summary.get("damaged", [])]
+    lines += [f"  DAMAGED {damage}" for damage in summary.get("damaged", [])]
     return lines + [f"  FAILED {f['shape_id']}: {f['reason'].splitlines()[0][:300]}" for f in summary["failed"]]

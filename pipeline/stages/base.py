@@ -12,7 +12,8 @@ which chunks the work onto Dask and shows progress):
 - `process_items`: one chunk, each item guarded and bounded in time and memory (`limits.run_bounded`):
   a failure is that item's outcome and the others go on; a batch that fails is redone one item at a
   time, so that a bad item fails alone;
-- `record_outcome` / `finish_run`: failure records kept or cleared, and what is ready afterwards.
+- `record_outcome` / `finish_run`: failure records kept or cleared, and what is ready afterwards (a
+  damaged record whose recompute failed is a failure and not ready, though it carries the current key).
 Tests call them directly, with no Prefect or Dask.
 """
 
@@ -172,8 +173,9 @@ def record_outcome(stage: ItemStage, store_path: Path, item: Item, outcome: Outc
     if outcome.ok:
         store.remove_record(store_path, "failures", store.failure_name(stage.name, item.id))
     else:
-        failure = FailureRecord(stage.name, item.id, item.source or item.id, outcome.reason, item.key,
-                                retry=outcome.retry)
+        failure = FailureRecord(
+            stage.name, item.id, item.source or item.id, outcome.reason, item.key, retry=outcome.retry
+        )
         store.write_failure(store_path, failure)
 
 
@@ -188,14 +190,15 @@ class StageRun:
     records: dict[str, dict[str, Any]]  # attrs of the stage group's records after the run
     failures: list[FailureRecord]  # failure records of the current items
     stored: bool = True  # the stage keeps a record per item (else its outcomes are its results)
-    damaged: dict[str, str] = field(default_factory=dict)  # records found damaged, and recomputed
+    damaged: dict[str, str] = field(default_factory=dict)  # records found damaged (recomputed, or not)
+    broken: frozenset[str] = frozenset()  # damaged records whose recompute failed: still damaged, not ready
 
     @property
     def ready(self) -> list[str]:
         """Items whose record is current (for a stage without records: those that succeeded now)."""
         if not self.stored:
             return [o.id for o in self.outcomes if o.ok]
-        return [item.id for item in self.items if self.records.get(item.id, {}).get("key") == item.key]
+        return [item.id for item in self.items if _current(item, self.records, self.broken)]
 
     @property
     def keys(self) -> dict[str, str]:
@@ -209,18 +212,28 @@ class StageRun:
             "processed": sum(o.ok for o in self.outcomes),
             "skipped": len(self.items) - len(self.todo),
             "failed": [asdict(f) for f in self.failures],
-            "damaged": [f"{self.stage} {sid}: {problem}" for sid, problem in sorted(self.damaged.items())],
+            "damaged": [
+                f"{self.stage} {sid}: {problem}; {'recompute failed' if sid in self.broken else 'recomputed'}"
+                for sid, problem in sorted(self.damaged.items())
+            ],
             "did_work": bool(self.outcomes),
         }
 
 
 def finish_run(
-    stage: ItemStage, store_path: Path, items: Sequence[Item], todo: Sequence[Item], outcomes: Sequence[Outcome],
+    stage: ItemStage,
+    store_path: Path,
+    items: Sequence[Item],
+    todo: Sequence[Item],
+    outcomes: Sequence[Outcome],
     damaged: dict[str, str] | None = None,
 ) -> StageRun:
     records = store.list_records(store_path, stage.group) if stage.group else {}
+    # A damaged record is current again only when its recompute succeeded now; one that failed is as damaged
+    # as before, under the current key: its failure stands and it is not ready.
+    broken = frozenset(set(damaged or {}) - {o.id for o in outcomes if o.ok})
     # A failure record of an item whose record is current is stale (a run killed between the two writes).
-    ids = {item.id for item in items if records.get(item.id, {}).get("key") != item.key}
+    ids = {item.id for item in items if not _current(item, records, broken)}
     return StageRun(
         stage=stage.name,
         items=list(items),
@@ -230,7 +243,13 @@ def finish_run(
         failures=[f for f in store.list_failures(store_path, stage.name) if f.shape_id in ids],
         stored=stage.group is not None,
         damaged=dict(damaged or {}),
+        broken=broken,
     )
+
+
+def _current(item: Item, records: dict[str, dict[str, Any]], broken: frozenset[str]) -> bool:
+    """Whether an item's record after a run is current: its key, and not left damaged by a failed recompute."""
+    return records.get(item.id, {}).get("key") == item.key and item.id not in broken
 
 
 def now() -> str:
@@ -238,7 +257,11 @@ def now() -> str:
 
 
 def run_items(
-    stage: ItemStage, store_path: Path, items: Sequence[Item], context: Any, retry_failed: bool = False,
+    stage: ItemStage,
+    store_path: Path,
+    items: Sequence[Item],
+    context: Any,
+    retry_failed: bool = False,
     limits: ItemLimits = DEFAULT_LIMITS,
 ) -> StageRun:
     """A whole stage run in this process, in one chunk: what `flows.runner.run_stage` does on Dask."""

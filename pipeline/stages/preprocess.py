@@ -466,6 +466,7 @@ def preprocess_catalog(catalog: Catalog, run: Callable[[ItemStage, list[Item], C
         failures=sorted([*shaped.failures, *(f for f in surveyed.failures if f.shape_id in unsurveyed)],
                         key=lambda f: f.shape_id),
         damaged={**surveyed.damaged, **shaped.damaged},
+        broken=shaped.broken | surveyed.broken,
     )  # fmt: skip
     return merged, frames, gone
 

@@ -44,3 +44,37 @@ def test_the_stage_runner_retries_a_chunk_only_for_transient_errors():
     assert transient(None, None, Failed(data=OSError(5, "busy")))
     assert not transient(None, None, Failed(data=InvalidMeshError("a.obj", "empty")))
     assert not transient(None, None, Completed(data=1))
+
+
+def test_a_damaged_record_whose_recompute_fails_is_a_failure_everywhere(copy_space):
+    """Issue 20, finding 2: a damaged record whose recompute failed was reported "recomputed", its failure
+    dropped (its damaged record still carried the current key) and it stayed ready."""
+    from pipeline import store
+    from pipeline.records import CanonicalManifest, ModelManifest
+    from pipeline.stages import canonicalize
+    from pipeline.stages.base import run_items
+    from pipeline.verify import verify_catalog
+
+    catalog = copy_space
+    for group, array in (("shapes", "surface_points"), ("canonical", "surface_canonical")):
+        (chunk,) = [p for p in (catalog.store_path / group / "chair_0001" / array / "c").rglob("*") if p.is_file()]
+        data = chunk.read_bytes()
+        chunk.write_bytes(data[:20] + bytes([data[20] ^ 0x10]) + data[21:])
+    model = ModelManifest.current(catalog.store_path, "tiny")
+    ctx = canonicalize.Context(catalog.store_path, model.checkpoint, model.latent_table, 4096)
+    run = run_items(canonicalize.SHAPES, catalog.store_path, canonicalize.plan(model), ctx)
+
+    assert [(o.id, o.ok) for o in run.outcomes] == [("chair_0001", False)]
+    assert [f.shape_id for f in run.failures] == ["chair_0001"]  # the run's summary counts it failed
+    assert "chair_0001" not in run.ready and "chair_0001" not in run.keys
+    counts = run.counts()
+    assert counts["processed"] == 0 and [f["shape_id"] for f in counts["failed"]] == ["chair_0001"]
+    (damage,) = counts["damaged"]
+    assert "chair_0001" in damage and "recompute failed" in damage and "recomputed" not in damage
+    canonicalize.finish("tiny", catalog.store_path, model, run, 0.0)
+    assert "chair_0001" not in CanonicalManifest.read(catalog.store_path).ready
+    assert [f.shape_id for f in store.list_failures(catalog.store_path, "canonicalize")] == ["chair_0001"]  # status
+    assert {"shapes/chair_0001", "canonical/chair_0001"} <= set(verify_catalog(catalog).damaged)  # verify
+
+    again = run_items(canonicalize.SHAPES, catalog.store_path, canonicalize.plan(model), ctx)
+    assert [o.id for o in again.outcomes] == ["chair_0001"] and [f.shape_id for f in again.failures] == ["chair_0001"]
