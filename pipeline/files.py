@@ -61,6 +61,16 @@ def atomic_write(path: str | os.PathLike, data: bytes | str) -> Path:
     return Path(path)
 
 
+def write_if_changed(path: str | os.PathLike, data: bytes | str) -> bool:
+    """Write `data` to `path` atomically unless the file already holds exactly it; whether it wrote."""
+    data = data.encode("utf-8") if isinstance(data, str) else data
+    with contextlib.suppress(OSError):
+        if Path(path).read_bytes() == data:
+            return False
+    atomic_write(path, data)
+    return True
+
+
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
     """`obj` as indented JSON (paths and other objects as strings), atomically."""
     return atomic_write(path, json.dumps(obj, indent=1, default=str))

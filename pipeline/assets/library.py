@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.files import atomic_write
+from pipeline.files import write_if_changed
 
 LIBRARY_COLUMNS = {
     "asset_id": str,
@@ -56,7 +56,8 @@ def _plain(value: Any) -> Any:
 def write_library_index(path: str | os.PathLike, rows: Iterable[Mapping[str, Any]]) -> list[Path]:
     """Write the asset library index, one row per asset, as CSV at ``path`` and as Parquet next to it
     (same name, suffix .parquet) when pyarrow imports. Columns: LIBRARY_COLUMNS first, then any extra
-    keys of the rows. Returns the files written."""
+    keys of the rows. A file that already holds the same content is left as it is (not rewritten). Returns
+    the index's files."""
     path = Path(path)
     rows = [{k: _plain(v) for k, v in row.items()} for row in rows]
     cols = _columns(rows)
@@ -66,7 +67,7 @@ def write_library_index(path: str | os.PathLike, rows: Iterable[Mapping[str, Any
     for row in rows:
         writer.writerow({c: row.get(c, "") for c in cols})
     csv_path = path if path.suffix == ".csv" else path.with_suffix(".csv")
-    atomic_write(csv_path, buf.getvalue().encode("utf-8"))
+    write_if_changed(csv_path, buf.getvalue())
     written = [csv_path]
     try:
         import pyarrow as pa
@@ -76,15 +77,13 @@ def write_library_index(path: str | os.PathLike, rows: Iterable[Mapping[str, Any
     arrow_types = {str: pa.string(), float: pa.float64(), int: pa.int64(), bool: pa.bool_()}
     fields = [pa.field(c, arrow_types[LIBRARY_COLUMNS[c]]) for c in LIBRARY_COLUMNS]
     data = {c: [row.get(c) for row in rows] for c in cols}
-    table = pa.table(
-        {c: pa.array(data[c], type=f.type) for c, f in zip(LIBRARY_COLUMNS, fields, strict=True)}
-    )
+    table = pa.table({c: pa.array(data[c], type=f.type) for c, f in zip(LIBRARY_COLUMNS, fields, strict=True)})
     for c in cols[len(LIBRARY_COLUMNS) :]:
         table = table.append_column(c, pa.array(data[c]))
     pq_path = csv_path.with_suffix(".parquet")
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink)
-    atomic_write(pq_path, sink.getvalue().to_pybytes())
+    write_if_changed(pq_path, sink.getvalue().to_pybytes())
     written.append(pq_path)
     return written
 

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline import store
+from pipeline import outputs, store
 from pipeline.assets import AnnotatedMesh, asset_quality, write_asset_glb, write_asset_ply, write_library_index
 from pipeline.catalog import Catalog
 from pipeline.correspondence import nearest_correspondence, transfer_labels
@@ -256,6 +256,8 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
         own = {**meta, "resolution": "full"}
         files |= _write_files(ctx, item.id, target_id, transformed(full, to_file), own, "full.")
     row = index_row(item.id, template_id, target_id, asset, files)
+    record_dir = ctx.layout.store / "assets" / item.id
+    written = outputs.ledger(record_dir, [ctx.layout.library_index.parent / f for f in files.values()])
     m = asset.mesh
     arrays = {
         "vertices": m.vertices,
@@ -270,6 +272,7 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
                       original_target_distance=full.target_distance)  # fmt: skip
     frame = {"name": store.TARGET, "to_original": state["frames"][target_id]["frame"]["to_original"]}
     attrs = {"key": item.key, "row": row, "frame": frame, "label_names": list(ctx.label_names)}
+    attrs[outputs.FILES_ATTR] = written
     store.write_record(ctx.layout.store, "assets", item.id, arrays, attrs)
     return {}
 
@@ -277,24 +280,51 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
 PAIRS = ItemStage(name=STAGE, group="assets", prepare=_prepare, run=_run, chunk_size=6, unit="asset")
 
 
+def _files_whole(layout: CatalogLayout, aid: str, attrs: dict[str, Any]) -> bool:
+    """Whether every file the asset's record lists is there with its size (the index lists no other)."""
+    return outputs.problem(layout.store / "assets" / aid, attrs.get(outputs.FILES_ATTR), deep=False) is None
+
+
+def remove_unwanted(catalog: Catalog, run: StageRun) -> list[str]:
+    """Remove the records of assets the library no longer wants (a template or target changed or gone, a
+    lower top_k), then every file under the assets folder that no remaining record owns (their files, a
+    format no longer written) but the index; returns the removed asset ids. Holding the store's lock."""
+    layout, wanted = catalog.layout, {item.id for item in run.items}
+    gone = sorted(set(run.records) - wanted)
+    for aid in gone:
+        store.remove_record(layout.store, "assets", aid)
+        run.records.pop(aid)
+    keep = {layout.library_index, layout.library_index.with_suffix(".parquet")}
+    for aid, attrs in run.records.items():
+        keep |= outputs.owned(layout.store / "assets" / aid, attrs.get(outputs.FILES_ATTR))
+    outputs.sweep(layout.assets, {Path(os.path.abspath(path)) for path in keep})
+    return gone
+
+
 def finish(catalog: Catalog, run: StageRun, seconds: float) -> dict[str, Any]:
     """Write the library index and the stage's manifest; returns its summary."""
     layout = catalog.layout
-    rows = [run.records[aid]["row"] for aid in run.ready]
+    removed = remove_unwanted(catalog, run)
+    ready = [aid for aid in run.ready if _files_whole(layout, aid, run.records[aid])]
+    rows = [run.records[aid]["row"] for aid in ready]
     index_files = write_library_index(layout.library_index, rows) if rows else []
+    if not rows:  # an index listing assets that are gone would be worse than none
+        for path in (layout.library_index, layout.library_index.with_suffix(".parquet")):
+            path.unlink(missing_ok=True)
     summary = {
         "catalog": catalog.name,
         "assets": len(run.items),
         **run.counts(),
         "index": [str(p) for p in index_files],
         "folder": str(layout.assets),
+        "removed": removed,
         "self_intersecting": sum(bool(r["self_intersects"]) for r in rows),
         "mean_chamfer_l1": float(np.mean([r["chamfer_l1"] for r in rows])) if rows else None,
         "seconds": seconds,
     }
     AssetsManifest(
-        ready=tuple(sorted(run.ready)),
-        keys=run.keys,
+        ready=tuple(sorted(ready)),
+        keys={aid: key for aid, key in run.keys.items() if aid in ready},
         index=tuple(summary["index"]),
         mean_chamfer_l1=summary["mean_chamfer_l1"],
         self_intersecting=summary["self_intersecting"],
