@@ -14,9 +14,7 @@ from prefect import flow
 from flows import observe
 from flows.registry import PIPELINE, load_catalog
 from pipeline.records import ReportManifest, read_manifest
-from pipeline.report import write_report
 from pipeline.stages import report
-from pipeline.stages.base import now
 
 
 @flow(name="report")
@@ -31,12 +29,11 @@ def report_flow(
     manifests = {stage: read_manifest(catalog.store_path, stage) for stage in PIPELINE if stage != report.STAGE}
     key = report.report_key(catalog, manifests)
     page = catalog.layout.report_page
-    previous = ReportManifest.read(catalog.store_path)
-    if previous is not None and previous.key == key and page.is_file():
+    why = report.page_problem(catalog, ReportManifest.read(catalog.store_path), key)
+    if why is None:
         summary = {"catalog": catalog.name, "report": str(page), "written": False, "did_work": False}
         return observe.publish(report.STAGE, summary, describe)
-    write_report(page, report.build_report_data(catalog, manifests, run))
-    ReportManifest(key=key, report=str(page), last_run=now()).write(catalog.store_path)
+    report.write_page(catalog, manifests, key, run).write(catalog.store_path)
     observe.link("report", catalog.name, page, f"the HTML report of catalog {catalog.name}")
     if (errors := report.correspondence_error_markdown(catalog)) is not None:
         observe.markdown("correspondence-error", catalog.name, errors, "dense correspondence error vs ground truth")
@@ -44,7 +41,7 @@ def report_flow(
     upstream = [catalog.store_path / "correspondence", catalog.layout.assets]
     upstream += [Path(model.checkpoint).parent] if model is not None and getattr(model, "checkpoint", "") else []
     observe.materialize(page, f"report {catalog.name}", "the HTML report", upstream)
-    summary = {"catalog": catalog.name, "report": str(page), "written": True, "did_work": True}
+    summary = {"catalog": catalog.name, "report": str(page), "written": True, "did_work": True, "why": why}
     return observe.publish(report.STAGE, summary, describe)
 
 

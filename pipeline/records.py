@@ -217,6 +217,7 @@ class ReportManifest(Manifest):
 
     key: str = ""
     report: str = ""
+    files: dict[str, dict[str, int]] = field(default_factory=dict)  # the page's files: pipeline.outputs.ledger
 
 
 def read_manifest(store_path: Path, stage: str) -> Manifest | None:

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline import store
+from pipeline import outputs, store
 from pipeline.assets import canonical_colors, read_library_index
 from pipeline.catalog import Catalog
 from pipeline.errors import StoreError
@@ -32,9 +32,10 @@ from pipeline.records import (
     CorrespondManifest,
     Manifest,
     ModelManifest,
+    ReportManifest,
     load_latent_table,
 )
-from pipeline.report import ReportData, explained_share_2d, pca_2d, render_colored_points_png
+from pipeline.report import ReportData, explained_share_2d, pca_2d, render_colored_points_png, write_report
 from pipeline.stages.base import now
 from pipeline.stages.correspond import vertex_labels_from_faces
 
@@ -59,12 +60,40 @@ def _text(path: Path) -> str | None:
 
 
 def report_key(catalog: Catalog, manifests: dict[str, Manifest | None]) -> str:
-    """The page's cache key: what it shows, less the timings that change on every run."""
+    """The page's cache key: what it shows, less the timings that change on every run, and which of the
+    files it may link are there (a file gone is a link gone)."""
     volatile = ("last_run", "seconds", "processed")
     shown = {s: {k: v for k, v in m.to_dict().items() if k not in volatile} if m else {} for s, m in manifests.items()}
     failures = [asdict(f) for f in store.list_failures(catalog.store_path)]
     embedded = [_text(path) for _, path in embedded_tables(catalog)] + [_text(catalog.layout.correspondence_error)]
-    return content_key(STAGE, shown, failures, embedded)
+    present = [href for _, href in _links(catalog, manifests.get("train"))]
+    present += [href for row in _asset_rows(catalog, manifests.get("assets")) for href in row["files"].values()]
+    return content_key(STAGE, shown, failures, embedded, present)
+
+
+def page_problem(catalog: Catalog, previous: ReportManifest | None, key: str) -> str | None:
+    """None when the page on disk is the one for `key` and every file it was written with is whole; else
+    why it is (re)written, naming the file."""
+    page = catalog.layout.report_page
+    if previous is None or not page.is_file():
+        return f"{page}: not written yet"
+    if previous.key != key:
+        return "what it shows changed"
+    return outputs.problem(catalog.layout.reports, previous.files)
+
+
+def write_page(
+    catalog: Catalog, manifests: dict[str, Manifest | None], key: str, run: dict[str, dict] | None = None
+) -> ReportManifest:
+    """Write the page (and its renderings) and return its manifest: the key and the ledger of its files.
+    Renderings of shapes it no longer shows are removed."""
+    layout = catalog.layout
+    data = build_report_data(catalog, manifests, run)
+    write_report(layout.report_page, data)
+    files = [layout.report_page, *(path for _, path in data.images)]
+    outputs.sweep(layout.rendering("x").parent, {Path(os.path.abspath(path)) for _, path in data.images})
+    ledger = outputs.ledger(layout.reports, files)
+    return ReportManifest(key=key, report=str(layout.report_page), last_run=now(), files=ledger)
 
 
 def _stage_rows(manifests: dict[str, Manifest | None]) -> list[dict[str, Any]]:
@@ -143,17 +172,26 @@ def _mesh(store_path: Path, sid: str) -> dict[str, np.ndarray]:
     return {"vertices": shape["vertices"], "faces": shape["faces"], "colors": colors, "labels": labels}
 
 
+def _asset_rows(catalog: Catalog, assets: Manifest | None) -> list[dict[str, Any]]:
+    """The library index's rows, each with "files": {format: href} of its PLY and GLB files that are there."""
+    layout = catalog.layout
+    if not (isinstance(assets, AssetsManifest) and assets.index and layout.library_index.is_file()):
+        return []
+    rows = read_library_index(layout.library_index)
+    for r in rows:
+        paths = {fmt: layout.assets / r[f"file_{fmt}"] for fmt in ("ply", "glb") if r[f"file_{fmt}"]}
+        r["files"] = {fmt: _href(catalog, path) for fmt, path in paths.items() if path.is_file()}
+    return rows
+
+
 def _library_section(catalog: Catalog, data: ReportData, assets: Manifest | None, correspond: Manifest | None) -> None:
     """The asset table (every asset, links relative to the page) and the viewer's library: every asset,
     its target, and every corresponded shape beside its reference template."""
-    layout = catalog.layout
-    has_index = isinstance(assets, AssetsManifest) and assets.index and layout.library_index.is_file()
-    rows = read_library_index(layout.library_index) if has_index else []
-    table = []
-    for r in rows:
-        files = {fmt: _href(catalog, layout.assets / r[f"file_{fmt}"]) for fmt in ("ply", "glb") if r[f"file_{fmt}"]}
-        table.append({**{k: r.get(k) for k in ASSET_COLUMNS}, "files": files})
-    data.asset_table = table if has_index else None
+    rows = _asset_rows(catalog, assets)
+    has_index = isinstance(assets, AssetsManifest) and assets.index and catalog.layout.library_index.is_file()
+    data.asset_table = (
+        [{**{k: r.get(k) for k in ASSET_COLUMNS}, "files": r["files"]} for r in rows] if has_index else None
+    )
     store_path, shapes, views = catalog.store_path, {}, []
 
     def add(view: dict[str, Any], *shape_ids: str) -> None:

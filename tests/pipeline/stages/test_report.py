@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+import os
+
 import pytest
 
-from pipeline.records import read_manifest
+from flows.registry import PIPELINE
+from pipeline.records import ModelManifest, ReportManifest, read_manifest
 from pipeline.report import render_report_html
-from pipeline.stages import report
+from pipeline.stages import assets, report
+from pipeline.stages.base import run_items
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 STAGES = ("preprocess", "train", "canonicalize", "correspond", "assets")
@@ -58,3 +63,47 @@ def test_correspondence_error_is_shown_when_the_file_exists(tiny_space, tmp_path
         assert "correspondence error (JSON)" in dict(data.links)
     finally:
         catalog.layout.correspondence_error.unlink()
+
+
+def _manifests(catalog):
+    return {stage: read_manifest(catalog.store_path, stage) for stage in PIPELINE if stage != report.STAGE}
+
+
+def _page(catalog):
+    """Write the page if it is not current (as the report flow does); returns why it was written, or None."""
+    manifests = _manifests(catalog)
+    key = report.report_key(catalog, manifests)
+    why = report.page_problem(catalog, ReportManifest.read(catalog.store_path), key)
+    if why is not None:
+        report.write_page(catalog, manifests, key).write(catalog.store_path)
+    return why
+
+
+def test_a_damaged_page_or_rendering_is_rewritten_and_a_stray_one_removed(copy_space):
+    catalog = copy_space
+    page, renderings = catalog.layout.report_page, catalog.layout.rendering("x").parent
+    assert _page(catalog) == f"{page}: not written yet" and _page(catalog) is None
+    written = page.read_bytes()
+    page.write_bytes(written.replace(b"<html", b"<HTML", 1))  # same size, other bytes
+    assert _page(catalog) == f"{page}: checksum mismatch (the file's bytes changed)"
+    rendering = sorted(renderings.iterdir())[0]
+    rendering.unlink()
+    (renderings / "canonical_gone.png").write_bytes(b"a shape no longer shown")
+    assert _page(catalog) == f"{rendering}: file missing"
+    assert rendering.is_file() and not (renderings / "canonical_gone.png").exists()
+    assert _page(catalog) is None
+
+
+def test_the_page_never_links_an_asset_file_that_is_not_there(copy_space):
+    model = ModelManifest.current(copy_space.store_path, "tiny")
+    cfg = dataclasses.replace(copy_space.config("assets"), top_k=1, formats=("ply",), full_resolution=False)
+    catalog = dataclasses.replace(copy_space, settings={**copy_space.settings, "assets": cfg})
+    items, context = assets.plan(catalog, model)
+    assets.finish(catalog, run_items(assets.PAIRS, catalog.store_path, items, context), 0.0)
+    assert _page(catalog) is not None
+    gone = catalog.layout.asset_file(items[0].data[1], items[0].id, "ply")
+    href = os.path.relpath(gone, catalog.layout.report_page.parent)
+    assert href in catalog.layout.report_page.read_text()
+    gone.unlink()
+    assert _page(catalog) == "what it shows changed"
+    assert href not in catalog.layout.report_page.read_text()
