@@ -2,16 +2,30 @@
 
 The light flow network is too small for a framework: eager PyTorch runs each layer of each of the 32
 evaluations of a training step as a separate kernel over a (B N, 64) tensor that does not fit in the cache,
-so most of a step is memory traffic and per-call overhead. The C engine integrates tiles of 16 points
-through a whole leg with their activations in registers, and computes the backward pass of the solve by
-hand (recomputing each tile's forward solve into a tile-local tape), the same gradients autograd would
-give through the solver. Tiles are split between `torch.get_num_threads()` threads (the ctypes calls
-release the GIL).
+so most of a step is memory traffic and per-call overhead. The C engine integrates tiles of points through
+a whole leg with their activations in registers, and computes the backward pass of the solve by hand
+(recomputing each tile's forward solve into a tile-local tape), the same gradients autograd would give
+through the solver. Tiles are split between `torch.get_num_threads()` threads (the ctypes calls release
+the GIL).
 
-It is compiled on first use with the system C compiler (`$CC`, else `cc`) into a cache folder
-(`$SHAPEFLOW_CACHE_DIR`, else `$XDG_CACHE_HOME/shapeflow` or `~/.cache/shapeflow`), keyed by the source, the
-flags and the compiler, and loaded with ctypes. Without a compiler, or with `SHAPEFLOW_FUSED=0`, every leg
-runs on the torch path (torchdiffeq), with the same results up to float rounding.
+Targets. The source is compiled once per instruction set, as numeric libraries ship CPU kernels (ATen's
+DEFAULT / AVX2 / AVX-512): `TARGETS` gives each its compiler flags, its vector width and the register
+blocks measured best for it (bench/tune_engine.py). The best target the CPU runs is chosen at run time
+from its feature flags; `SHAPEFLOW_CPU_CAPABILITY=avx2` (or `baseline`, ...) lowers the choice, so an
+AVX-512 machine runs and measures the AVX2 build.
+
+Modes (`SHAPEFLOW_FUSED`): `auto` (the default) uses the engine where it is faster: the first time a
+network shape, gradient mode and size meets a machine, one leg is timed on the engine and on the torch
+path and the faster is kept (the result cached beside the built library, keyed by CPU, target, network,
+size and threads; said once in the log and in `shapeflow --version`). `require` always uses the engine
+and fails where it cannot be built (the engine's tests use it, so that they cannot pass with the engine
+silently skipped). `0` (or off / false / no) runs everything on the torch path (torchdiffeq), with the
+same results up to float rounding; so does a machine without a C compiler, with one warning.
+
+The build: the system C compiler (`$CC`, else `cc`, gcc, clang) into a cache folder (`$SHAPEFLOW_CACHE_DIR`,
+else `$XDG_CACHE_HOME/shapeflow` or `~/.cache/shapeflow`, else a folder in the temporary directory when
+those cannot be written), keyed by the source, the target, the compiler and the CPU, under a file lock (so
+parallel workers build it once) and loaded with ctypes; `prepare()` does it before work is handed out.
 
 Used when: CPU, float32, solver "rk4" (torchdiffeq's 3/8 rule, the same arithmetic), no adjoint while
 gradients are recorded, a field that is not divergence-free (mirror symmetry is supported), ELU / ReLU /
@@ -21,41 +35,182 @@ LeakyReLU, hidden widths multiples of 16, at most 8 layers.
 from __future__ import annotations
 
 import ctypes
+import fcntl
 import hashlib
+import json
+import logging
 import os
 import platform
 import shutil
 import subprocess
 import tempfile
 import threading
+import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+log = logging.getLogger(__name__)
+
 SOURCE = Path(__file__).with_name("_fused") / "fused_flow.c"
-TILE = 16  # points per tile (TILE in the C source)
 MAX_LAYERS = 8
 ACTIVATIONS = {"elu": 0, "relu": 1, "leakyrelu": 2}
 _FLAGS = ("-O3", "-std=gnu11", "-fPIC", "-shared")
+MODES = ("off", "auto", "require")
+PROBE_POINTS = 8192  # the timing guard measures a leg of at most this many points (cost is linear above)
+TAPE_BUDGET = 1 << 30  # bytes of kept tape per leg; a larger leg's backward solves it again instead
 
-_lock = threading.Lock()
-_lib: ctypes.CDLL | None = None
-_lib_error: str | None = None
-_enabled = os.environ.get("SHAPEFLOW_FUSED", "1").strip().lower() not in ("0", "false", "no", "off")
+
+@dataclass(frozen=True)
+class Target:
+    """One build of the engine: the instruction set it is compiled for and its register blocking."""
+
+    name: str
+    machines: tuple[str, ...]  # platform.machine() values it exists on ((): every machine)
+    arch: tuple[str, ...]  # compiler flags selecting the instruction set
+    needs: tuple[str, ...]  # CPU feature flags (/proc/cpuinfo) the code uses
+    vl: int  # floats per vector
+    tile: int  # points integrated together
+    pb: int  # points per register block of the dense products
+    nb: int  # vectors of outputs per register block
+    rb: int  # rows of a weight gradient per register block
+    keep_tape: bool  # the forward keeps every evaluation for the backward (else the backward solves again)
+    about: str
+
+    def defines(self) -> list[str]:
+        return [f"-DVL={self.vl}", f"-DTILE={self.tile}", f"-DPB={self.pb}", f"-DNB={self.nb}", f"-DRB={self.rb}"]
+
+
+_X86 = ("x86_64", "AMD64", "amd64")
+_V3 = ("avx", "avx2", "fma", "bmi1", "bmi2", "f16c", "movbe", "abm")  # x86-64-v3 (abm: lzcnt)
+# Best first. Blocks: AVX-512's 4 points x 4 vectors of 16 floats use 16 of its 32 registers as
+# accumulators; AVX2 has 16 registers of 8 floats, so its blocks are smaller (bench/results/engine_tuning.md).
+TARGETS = (
+    Target(
+        "avx512", _X86, ("-march=x86-64-v4",), _V3 + ("avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"),
+        16, 16, 4, 4, 4, False, "AVX-512, 16-float vectors",
+    ),
+    Target("avx2", _X86, ("-march=x86-64-v3",), _V3, 8, 16, 4, 2, 4, True, "AVX2 + FMA, 8-float vectors"),
+    Target("neon", ("aarch64", "arm64"), (), (), 4, 16, 4, 2, 4, True, "NEON, 4-float vectors"),
+    Target("baseline", (), (), (), 4, 16, 4, 2, 4, True, "the compiler's default instruction set, 4-float vectors"),
+)  # fmt: skip
+TARGET_NAMES = tuple(t.name for t in TARGETS)
+
+_lock = threading.RLock()
+_libs: dict[str, ctypes.CDLL] = {}
+_lib_errors: dict[str, str] = {}
+_enabled = True  # set_enabled / disabled(): the process's own switch, over the mode
+_target_override: str | None = None  # using_target()
+_forced: bool | None = None  # while the guard times one path against the other
+_choices: dict[str, bool] = {}  # the guard's decisions in this process, by key
 _pool: ThreadPoolExecutor | None = None
 _pool_key: tuple[int, int] = (0, 0)  # (process id, threads): a forked child builds its own pool
 
 
+def mode() -> str:
+    """`SHAPEFLOW_FUSED`: off, auto (the default; 1 / on / true too) or require."""
+    raw = os.environ.get("SHAPEFLOW_FUSED", "auto").strip().lower()
+    if raw in ("0", "false", "no", "off"):
+        return "off"
+    if raw in ("", "1", "true", "yes", "on", "auto"):
+        return "auto"
+    if raw == "require":
+        return "require"
+    raise ValueError(f"SHAPEFLOW_FUSED={raw!r}: use one of {MODES} (or 0 / 1)")
+
+
+# ---------------------------------------------------------------------------------------------- targets
+def cpu_features() -> frozenset[str]:
+    """The CPU's feature flags as /proc/cpuinfo lists them (x86 `flags`, ARM `Features`); empty elsewhere."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return frozenset()
+    for line in lines:
+        name, _, value = line.partition(":")
+        if name.strip() in ("flags", "Features"):
+            return frozenset(value.split())
+    return frozenset()
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            name, _, value = line.partition(":")
+            if name.strip() in ("model name", "CPU part"):
+                return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def runnable_targets() -> list[Target]:
+    """The targets this CPU can run, best first (every machine runs `baseline`)."""
+    features, machine = cpu_features(), platform.machine()
+    return [t for t in TARGETS if (not t.machines or machine in t.machines) and all(f in features for f in t.needs)]
+
+
+def target_named(name: str) -> Target:
+    for t in TARGETS:
+        if t.name == name:
+            return t
+    raise ValueError(f"unknown engine target {name!r}; the targets are {TARGET_NAMES}")
+
+
+def active_target() -> Target:
+    """The target this process uses: the best the CPU runs, lowered by `SHAPEFLOW_CPU_CAPABILITY`."""
+    runnable = runnable_targets()
+    wanted = _target_override or os.environ.get("SHAPEFLOW_CPU_CAPABILITY", "").strip().lower()
+    if not wanted:
+        return runnable[0]
+    target = target_named(wanted)
+    if target in runnable:
+        return target
+    if _target_override:
+        raise ValueError(f"this CPU cannot run the {wanted} engine (it runs {[t.name for t in runnable]})")
+    best = runnable[0]
+    warnings.warn(f"SHAPEFLOW_CPU_CAPABILITY={wanted}: this CPU cannot run it; using {best.name}", stacklevel=2)
+    return best
+
+
+@contextmanager
+def using_target(name: str):
+    """Run the block on the named target (for tests and benchmarks); it must be one the CPU runs."""
+    global _target_override
+    target_named(name)
+    old, _target_override = _target_override, name
+    try:
+        active_target()
+        yield
+    finally:
+        _target_override = old
+
+
+# ------------------------------------------------------------------------------------------------ build
+def _writable(folder: Path) -> bool:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return False
+    return os.access(folder, os.W_OK | os.X_OK)
+
+
 def cache_dir() -> Path:
+    """Where built engines live: $SHAPEFLOW_CACHE_DIR, else the user's cache folder, else (neither can be
+    written, as with a read-only home) a folder of this user's in the temporary directory."""
     if os.environ.get("SHAPEFLOW_CACHE_DIR"):
-        return Path(os.environ["SHAPEFLOW_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "shapeflow"
+        preferred = Path(os.environ["SHAPEFLOW_CACHE_DIR"])
+    else:
+        preferred = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "shapeflow"
+    if _writable(preferred):
+        return preferred
+    return Path(tempfile.gettempdir()) / f"shapeflow-cache-{os.getuid()}"
 
 
 def _compiler() -> str | None:
@@ -64,8 +219,8 @@ def _compiler() -> str | None:
 
 
 def _cpu_signature() -> str:
-    """What -march=native compiles for: the CPU model and feature flags (a cache shared by machines with
-    different CPUs must not hand one of them code it cannot run)."""
+    """The CPU model and feature flags: a cache shared by machines with different CPUs must not hand one
+    of them code it cannot run, nor another CPU's timing."""
     try:
         lines = Path("/proc/cpuinfo").read_text().splitlines()
     except OSError:
@@ -74,58 +229,105 @@ def _cpu_signature() -> str:
     return "\n".join(sorted(set(keep)))
 
 
-def _build(cc: str, rebuild: bool = False) -> Path:
-    """Compile the engine into the cache (atomic rename, so concurrent processes never load half a file)."""
+@contextmanager
+def _cache_lock(folder: Path):
+    """An exclusive lock on the cache folder (a kernel flock: released if the holder dies)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / ".lock", "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _library_key(cc: str, target: Target) -> str:
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
-    arch = ["-march=native"] if platform.machine() in ("x86_64", "AMD64", "i686") else ["-mcpu=native"]
-    src = SOURCE.read_bytes()
-    ident = repr((_FLAGS, arch, version, platform.machine(), _cpu_signature()))
-    key = hashlib.sha256(src + ident.encode()).hexdigest()[:16]
-    out = cache_dir() / f"fused_flow-{key}.so"
+    ident = repr((_FLAGS, target, version, platform.machine(), _cpu_signature()))
+    return hashlib.sha256(SOURCE.read_bytes() + ident.encode()).hexdigest()[:16]
+
+
+def _build(cc: str, target: Target, rebuild: bool = False) -> Path:
+    """The target's engine in the cache, compiled if missing (under the cache lock, with an atomic rename,
+    so concurrent processes build it once and never load half a file)."""
+    folder = cache_dir()
+    out = folder / f"fused_flow-{target.name}-{_library_key(cc, target)}.so"
     if out.is_file() and not rebuild:
         return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=out.parent)
-    os.close(fd)
-    try:
-        for flags in (arch, []):  # -march=native where the compiler knows it, else the default target
-            proc = subprocess.run(
-                [cc, *_FLAGS, *flags, "-o", tmp, str(SOURCE)], capture_output=True, text=True, timeout=300
-            )
-            if proc.returncode == 0:
-                os.replace(tmp, out)
-                return out
-        raise RuntimeError(f"{cc} failed on {SOURCE.name}: {proc.stderr.strip()[-500:]}")
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with _cache_lock(folder):
+        if out.is_file() and not rebuild:  # built by another process while this one waited
+            return out
+        fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=folder)
+        os.close(fd)
+        try:
+            cmd = [cc, *_FLAGS, *target.arch, *target.defines(), "-o", tmp, str(SOURCE)]
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+            if proc.returncode != 0:
+                raise RuntimeError(f"{cc} failed on {SOURCE.name} for {target.name}: {proc.stderr.strip()[-500:]}")
+            os.replace(tmp, out)
+            return out
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
 
 
-def library() -> ctypes.CDLL | None:
-    """The loaded engine, building it on first use; None (with one warning) when it cannot be built."""
-    global _lib, _lib_error
-    if _lib is not None or _lib_error is not None:
-        return _lib
-    with _lock:
-        if _lib is None and _lib_error is None:
-            try:
-                cc = _compiler()
-                if cc is None:
-                    raise RuntimeError("no C compiler found (set $CC)")
+def _load(path: Path, target: Target) -> ctypes.CDLL:
+    lib = ctypes.CDLL(str(path))
+    p, i = ctypes.c_void_p, ctypes.c_int
+    lib.leg_forward.argtypes = [p, p, i, i, p, p, p, p, p, p, i, p, i, i]
+    lib.leg_backward.argtypes = [p, p, i, i, p, p, p, p, p, p, p, i, p, p, p, p, p, i, i]
+    lib.tape_size.argtypes = [p, i]
+    lib.tape_size.restype = ctypes.c_int64
+    lib.nearest_both.argtypes = [i, i, i, p, p, p, p, i, i]
+    lib.buffer_sizes.argtypes = [p, p, p]
+    lib.engine_info.argtypes = [p]
+    for f in (lib.leg_forward, lib.leg_backward, lib.nearest_both, lib.buffer_sizes, lib.engine_info):
+        f.restype = i
+    info = torch.zeros(5, dtype=torch.int32)
+    lib.engine_info(info.data_ptr())
+    built = tuple(info.tolist())
+    if built != (target.vl, target.tile, target.pb, target.nb, target.rb):
+        raise OSError(f"{path.name} was built as (VL, TILE, PB, NB, RB) = {built}, not as the {target.name} target")
+    lib.tile = target.tile
+    lib.target = target
+    lib.path = path
+    return lib
+
+
+def library(target: str | None = None) -> ctypes.CDLL | None:
+    """The loaded engine for `target` (default: the active one), building it on first use; None (with one
+    warning) when it cannot be built, unless SHAPEFLOW_FUSED=require, where that raises."""
+    tgt = target_named(target) if target else active_target()
+    lib = _libs.get(tgt.name)
+    if lib is None and tgt.name not in _lib_errors:
+        with _lock:
+            if tgt.name not in _libs and tgt.name not in _lib_errors:
                 try:
-                    lib = ctypes.CDLL(str(_build(cc)))
-                except OSError:  # a damaged file in the cache: build it again, once
-                    lib = ctypes.CDLL(str(_build(cc, rebuild=True)))
-                p, i = ctypes.c_void_p, ctypes.c_int
-                lib.leg_forward.argtypes = [p, p, i, i, p, p, p, p, p, p, i, i, i]
-                lib.leg_backward.argtypes = [p, p, i, i, p, p, p, p, p, p, p, i, p, p, p, p, i, i]
-                lib.nearest_both.argtypes = [i, i, i, p, p, p, p, i, i]
-                lib.leg_forward.restype = lib.leg_backward.restype = lib.nearest_both.restype = i
-                _lib = lib
-            except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
-                _lib_error = str(exc)
-                warnings.warn(f"fused CPU engine unavailable, using the torch path: {exc}", stacklevel=3)
-    return _lib
+                    cc = _compiler()
+                    if cc is None:
+                        raise RuntimeError("no C compiler found (set $CC)")
+                    try:
+                        _libs[tgt.name] = _load(_build(cc, tgt), tgt)
+                    except OSError:  # a damaged file in the cache: build it again, once
+                        _libs[tgt.name] = _load(_build(cc, tgt, rebuild=True), tgt)
+                except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+                    _lib_errors[tgt.name] = str(exc)
+                    if mode() != "require":
+                        warnings.warn(f"fused CPU engine unavailable, using the torch path: {exc}", stacklevel=3)
+        lib = _libs.get(tgt.name)
+    if lib is None and mode() == "require":
+        raise RuntimeError(
+            f"SHAPEFLOW_FUSED=require, but the {tgt.name} engine cannot be built: {_lib_errors[tgt.name]}"
+        )
+    return lib
+
+
+def prepare() -> ctypes.CDLL | None:
+    """Find or build the active engine now (before work is handed to parallel workers or forked children,
+    which then only load it); None where it is off or cannot be built."""
+    if mode() == "off" or not _enabled:
+        return None
+    return library()
 
 
 def set_enabled(flag: bool) -> bool:
@@ -145,11 +347,9 @@ def disabled():
         set_enabled(old)
 
 
-def supports(cfg, points: Tensor, grad: bool) -> bool:
-    """Whether a leg of a model with FlowConfig `cfg` on `points` runs on the fused engine."""
+def _static_support(cfg, points: Tensor, grad: bool) -> bool:
     return (
-        _enabled
-        and points.device.type == "cpu"
+        points.device.type == "cpu"
         and points.dtype == torch.float32
         and cfg.solver == "rk4"
         and not (cfg.adjoint and grad)
@@ -157,8 +357,155 @@ def supports(cfg, points: Tensor, grad: bool) -> bool:
         and cfg.activation in ACTIVATIONS
         and len(cfg.widths) <= MAX_LAYERS
         and all(w % 16 == 0 for w in cfg.widths)
-        and library() is not None
     )
+
+
+def supports(cfg, points: Tensor, grad: bool) -> bool:
+    """Whether a leg of a model with FlowConfig `cfg` on `points` runs on the fused engine: a configuration
+    it supports, built, and (mode auto) not slower here than the torch path."""
+    if not _enabled or not _static_support(cfg, points, grad):
+        return False
+    if _forced is not None:
+        return _forced
+    how = mode()
+    if how == "off" or library() is None:
+        return False
+    return how == "require" or _engine_wins(cfg, points.shape[0] * points.shape[1], grad)
+
+
+# ------------------------------------------------------------------------------------------------ guard
+def _size_bucket(points: int) -> int:
+    return min(max(points, 1), PROBE_POINTS).bit_length()
+
+
+def _guard_key(cfg, points: int, grad: bool) -> str:
+    lib = library()
+    shape = (cfg.widths, cfg.latent_size, cfg.activation, cfg.skip_input, cfg.symmetry_plane)
+    cpu = hashlib.sha256(_cpu_signature().encode()).hexdigest()[:12]
+    return (
+        f"{cpu}|{lib.path.name}|{shape}|{'train' if grad else 'solve'}|points<2^{_size_bucket(points)}"
+        f"|threads={torch.get_num_threads()}"
+    )
+
+
+def _time_leg(cfg, points: int, grad: bool) -> tuple[float, float]:
+    """Seconds of one leg on the engine and on the torch path, best of three interleaved, on `points`
+    random points (at most PROBE_POINTS) of a freshly initialised network of cfg's shape."""
+    global _forced
+    from .deformer import Deformer  # deformer imports this module
+
+    model = Deformer(cfg, generator=torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(0)
+    total = min(max(points, 1), PROBE_POINTS)
+    rows = min(16, total)
+    x = torch.rand(rows, total // rows, 3, generator=g) - 0.5
+    z = torch.randn(rows, cfg.latent_size, generator=g) * 0.3
+
+    def leg() -> float:
+        start = time.perf_counter()
+        if grad:
+            model.to_hub(x, z).square().sum().backward()
+        else:
+            with torch.no_grad():
+                model.to_hub(x, z)
+        return time.perf_counter() - start
+
+    best = {True: float("inf"), False: float("inf")}
+    old = _forced
+    try:
+        for _ in range(4):  # the first round warms both paths up
+            for engine in (True, False):
+                _forced = engine
+                best[engine] = min(best[engine], leg())
+    finally:
+        _forced = old
+    return best[True], best[False]
+
+
+def _engine_wins(cfg, points: int, grad: bool) -> bool:
+    """The timing guard: whether the engine beats the torch path for this network, gradient mode, size and
+    thread count on this CPU: measured once per machine (cached beside the built engines), said once."""
+    key = _guard_key(cfg, points, grad)
+    if key in _choices:
+        return _choices[key]
+    with _lock:
+        if key not in _choices:
+            folder = cache_dir()
+            table = folder / "engine-choices.json"
+            with _cache_lock(folder):
+                known = _read_choices(table)
+                if key not in known:
+                    engine_s, torch_s = _time_leg(cfg, points, grad)
+                    known[key] = {"engine_s": engine_s, "torch_s": torch_s, "engine": engine_s <= torch_s}
+                    _write_choices(table, known)
+            entry = known[key]
+            _choices[key] = bool(entry["engine"])
+            _say_choice(key, entry)
+    return _choices[key]
+
+
+def _read_choices(table: Path) -> dict:
+    try:
+        data = json.loads(table.read_text())
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _write_choices(table: Path, known: dict) -> None:
+    tmp = table.with_name(f".{table.name}.{os.getpid()}")
+    tmp.write_text(json.dumps(known, indent=1, sort_keys=True))
+    os.replace(tmp, table)
+
+
+_said: list[str] = []
+
+
+def _say_choice(key: str, entry: dict) -> None:
+    what = key.split("|")
+    line = (
+        f"fused CPU engine ({active_target().name}) {'used' if entry['engine'] else 'NOT used (slower here)'} "
+        f"for {what[3]} legs of {what[4]} at {what[5]}: {entry['engine_s'] * 1e3:.1f} ms against the torch "
+        f"path's {entry['torch_s'] * 1e3:.1f} ms"
+    )
+    if line not in _said:
+        _said.append(line)
+        log.info(line)
+
+
+def choices_made() -> list[str]:
+    """The guard's decisions of this process, one line each (for the run log)."""
+    return list(_said)
+
+
+def describe() -> str:
+    """One paragraph on the engine of this machine (for `shapeflow --version`)."""
+    how = mode()
+    if how == "off" or not _enabled:
+        return "fused CPU engine: off (SHAPEFLOW_FUSED=0): every leg runs on the torch path"
+    target = active_target()
+    runs = ", ".join(t.name for t in runnable_targets())
+    try:
+        lib = library()
+    except RuntimeError as exc:
+        return f"fused CPU engine: {exc}"
+    if lib is None:
+        return f"fused CPU engine: unavailable ({_lib_errors.get(target.name)}): the torch path runs"
+    lines = [
+        f"fused CPU engine: {target.name} ({target.about}) on {cpu_model()}; this CPU runs {runs}; mode {how}",
+        f"  built: {lib.path}",
+    ]
+    known = _read_choices(cache_dir() / "engine-choices.json")
+    mine = [(k.split("|"), v) for k, v in sorted(known.items()) if k.split("|")[1] == lib.path.name]
+    for what, v in mine:
+        pick = "engine" if v["engine"] else "torch path"
+        lines.append(
+            f"  {what[3]} legs of {what[2]} at {what[4]}, {what[5]}: {pick} "
+            f"({v['engine_s'] * 1e3:.1f} ms vs torch path {v['torch_s'] * 1e3:.1f} ms)"
+        )
+    if not mine:
+        lines.append("  timing guard: nothing measured yet (each network shape is timed on its first use)")
+    return "\n".join(lines)
 
 
 def _threads(tiles: int) -> list[tuple[int, int]]:
@@ -208,7 +555,8 @@ class MLPLayout:
         n = self.net
         return [n.w_x, *n.w_h, *n.b_h, n.w_o, n.b_o]
 
-    def pack(self) -> Tensor:
+    def pack(self, lib: ctypes.CDLL) -> Tensor:
+        """The parameters as one flat buffer, its size checked against what the C side will read."""
         n = self.net
         parts = [(n.w_x.detach() * n.input_scale).reshape(-1)]  # the engine sees x; the network s x
         nb = 0
@@ -221,7 +569,16 @@ class MLPLayout:
                 parts.append(n.b_h[nb].detach())
                 nb += 1
         parts += [n.w_o.detach().t().reshape(-1), n.b_o.detach()]
-        return torch.cat(parts).contiguous()
+        packed = torch.cat(parts).contiguous()
+        sizes = torch.zeros(2, dtype=torch.int64)
+        if lib.buffer_sizes(_ptr(self.meta), _ptr(sizes), _ptr(sizes) + 8) != 0:
+            raise RuntimeError(f"the fused engine refuses the network layout {self.meta.tolist()}")
+        if sizes.tolist() != [packed.numel(), self.grad_size()]:
+            raise RuntimeError(
+                f"the fused engine reads {sizes.tolist()} floats of parameters and gradients, the Python side "
+                f"lays out {[packed.numel(), self.grad_size()]}: the C source and fused.py disagree"
+            )
+        return packed
 
     def grad_size(self) -> int:
         n = self.net
@@ -253,51 +610,85 @@ class MLPLayout:
         return [g_wx, *g_wh, *g_bh, g_wo.contiguous(), g_bo]
 
 
+class _TapePool:
+    """Kept tapes' buffers, reused from step to step: a fresh 100 MB buffer per leg costs more in page
+    faults (first touch) than solving the leg again would."""
+
+    def __init__(self, budget: int = 2 * TAPE_BUDGET):
+        self.free: list[Tensor] = []
+        self.budget = budget
+
+    def take(self, numel: int) -> Tensor:
+        with _lock:
+            for k, buf in enumerate(self.free):
+                if buf.numel() >= numel:
+                    return self.free.pop(k)[:numel]
+        return torch.empty(numel)
+
+    def give_back(self, tape: Tensor) -> None:
+        base = tape._base if tape._base is not None else tape
+        with _lock:
+            if 4 * (base.numel() + sum(b.numel() for b in self.free)) <= self.budget:
+                self.free.append(base)
+                self.free.sort(key=Tensor.numel)
+
+
+_tapes = _TapePool()
+
+
 class _Leg(torch.autograd.Function):
     @staticmethod
     def forward(ctx, layout: MLPLayout, x: Tensor, a: Tensor, d: Tensor, scale: Tensor, grid: Tensor, *params):
         lib = library()
         x, a, d, scale = (t.detach().contiguous() for t in (x, a, d, scale))
-        packed = layout.pack()
+        packed = layout.pack(lib)
         b, n = x.shape[0], x.shape[1]
         out = torch.empty_like(x)
-        tiles = b * -(-n // TILE)
+        tiles = b * -(-n // lib.tile)
         steps = len(grid) - 1
-        calls = [
-            (lambda lo=lo, hi=hi: lib.leg_forward(
-                _ptr(layout.meta), _ptr(packed), b, n, _ptr(x), _ptr(out), _ptr(a), _ptr(d), _ptr(scale),
-                _ptr(grid), steps, lo, hi))
-            for lo, hi in _threads(tiles)
-        ]  # fmt: skip
-        _run(calls)
-        ctx.layout = layout
-        ctx.save_for_backward(x, a, d, scale, grid, packed)
+        per_tile = lib.tape_size(_ptr(layout.meta), steps)
+        keep = layout.keep_tape and lib.target.keep_tape and 4 * per_tile * tiles <= TAPE_BUDGET
+        tapes = _tapes.take(tiles * per_tile) if keep else torch.empty(0)
+        tape_ptr = _ptr(tapes) if keep else None
+
+        def call(lo: int, hi: int):
+            return lambda: lib.leg_forward(
+                *(_ptr(layout.meta), _ptr(packed), b, n, _ptr(x), _ptr(out)),
+                *(_ptr(a), _ptr(d), _ptr(scale), _ptr(grid), steps, tape_ptr, lo, hi),
+            )
+
+        _run([call(lo, hi) for lo, hi in _threads(tiles)])
+        ctx.layout, ctx.lib, ctx.kept = layout, lib, keep
+        ctx.save_for_backward(x, a, d, scale, grid, packed, tapes)
         return out
 
     @staticmethod
     @once_differentiable
     def backward(ctx, g_out: Tensor):
-        lib = library()
-        x, a, d, scale, grid, packed = ctx.saved_tensors
+        lib = ctx.lib  # the forward's build, whatever the target is now
+        x, a, d, scale, grid, packed, tapes = ctx.saved_tensors
         layout: MLPLayout = ctx.layout
         g_out = g_out.contiguous()
         b, n = x.shape[0], x.shape[1]
-        tiles = b * -(-n // TILE)
-        ranges = _threads(tiles)
+        ranges = _threads(b * -(-n // lib.tile))
         g_x = torch.empty_like(x)
         k = len(ranges)
         grads = torch.zeros(k, layout.grad_size())
         g_a = torch.zeros(k, *a.shape)
         g_d = torch.zeros(k, *d.shape)
         g_s = torch.zeros(k, b)
-        calls = [
-            (lambda r=r, lo=lo, hi=hi: lib.leg_backward(
-                _ptr(layout.meta), _ptr(packed), b, n, _ptr(x), _ptr(g_out), _ptr(g_x), _ptr(a), _ptr(d),
-                _ptr(scale), _ptr(grid), len(grid) - 1, _ptr(grads[r]), _ptr(g_a[r]), _ptr(g_d[r]),
-                _ptr(g_s[r]), lo, hi))
-            for r, (lo, hi) in enumerate(ranges)
-        ]  # fmt: skip
-        _run(calls)
+        tape_ptr = _ptr(tapes) if ctx.kept else None
+
+        def call(r: int, lo: int, hi: int):
+            return lambda: lib.leg_backward(
+                *(_ptr(layout.meta), _ptr(packed), b, n, _ptr(x), _ptr(g_out), _ptr(g_x)),
+                *(_ptr(a), _ptr(d), _ptr(scale), _ptr(grid), len(grid) - 1, tape_ptr),
+                *(_ptr(grads[r]), _ptr(g_a[r]), _ptr(g_d[r]), _ptr(g_s[r]), lo, hi),
+            )
+
+        _run([call(r, lo, hi) for r, (lo, hi) in enumerate(ranges)])
+        if ctx.kept:
+            _tapes.give_back(tapes)
         g_params = layout.unpack_grads(grads.sum(0))
         return (None, g_x, g_a.sum(0), g_d.sum(0), g_s.sum(0), None, *g_params)
 
@@ -310,11 +701,15 @@ def solve_leg(
     net: the FlowMLP g; points (B, N, 3); a, d: latent contexts (B, S); scale (B,); grid (steps + 1,);
     mirror_axis: h = g, or with an axis h(x) = (g(x) + R g(Rx)) / 2 (R reflects that axis)."""
     layout = MLPLayout(net, mirror_axis)
+    inputs = (points, a, d, scale, *layout.params())
+    layout.keep_tape = torch.is_grad_enabled() and any(t.requires_grad for t in inputs)
     return _Leg.apply(layout, points, a, d, scale, grid.contiguous(), *layout.params())
 
 
 def nearest_supported(a: Tensor, b: Tensor) -> bool:
-    return _enabled and a.device.type == "cpu" and a.dtype == b.dtype == torch.float32 and library() is not None
+    if not (_enabled and a.device.type == "cpu" and a.dtype == b.dtype == torch.float32):
+        return False
+    return _forced if _forced is not None else mode() != "off" and library() is not None
 
 
 def nearest_both(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:

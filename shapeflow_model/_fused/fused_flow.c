@@ -8,17 +8,21 @@
  * trajectory is independent (the ODE is pointwise), so a tile of TILE points can be integrated through the
  * whole leg with its activations in registers and a few kilobytes of scratch.
  *
- * Backward (discretise-then-optimise, i.e. exactly what autograd computes through the solver): per tile, the
- * forward solve is recomputed with every stage's activations kept in a tile-local tape (about 200 KB for
- * the light net), then the RK4 steps are reversed stage by stage. (Keeping the whole leg's activations from
- * the forward pass instead, ~100 MB per training leg, was measured no faster: reading them back from memory
- * costs what recomputing them in cache does.) Parameter gradients accumulate into the
+ * Backward (discretise-then-optimise, i.e. exactly what autograd computes through the solver): per tile,
+ * every stage's activations are read from a tile-local tape, then the RK4 steps are reversed stage by
+ * stage. The tape is either kept by the forward pass (`tapes`, ~100 MB per light training leg) or, without
+ * it, recomputed per tile by solving the leg again into a few hundred KB that stay in cache: which is
+ * faster depends on the target (its compute against its memory bandwidth; fused.py's TARGETS, measured by
+ * bench/tune_engine.py). Parameter gradients accumulate into the
  * caller's buffers (one set per calling thread: the Python side splits the tiles between threads and adds
  * the sets up).
  *
- * Portable C11 with GCC/Clang vector extensions (16 floats per vector: AVX-512 registers where the CPU has
- * them, pairs of AVX2 registers or four NEON registers elsewhere). No libm in the vector code: exp is a
- * Cephes-style polynomial, accurate to ~2 ulp on the range the activations use.
+ * Portable C11 with GCC/Clang vector extensions, compiled once per target (shapeflow_model/fused.py's
+ * TARGETS): the vector width VL (16 floats for AVX-512, 8 for AVX2, 4 for SSE2 and NEON) and the register
+ * blocks of the dense products (PB points by NB vectors of outputs; RB rows of a weight gradient) are
+ * macros set by the build, so that each target's accumulators fit its register file (32 AVX-512 registers
+ * of 16 floats, 16 AVX2 registers of 8). No libm in the vector code: exp is a Cephes-style polynomial,
+ * accurate to ~2 ulp on the range the activations use.
  *
  * Layouts (float32, row-major, contiguous):
  *   x       (B, N, 3)        points of B rows (each row its own latent context)
@@ -32,18 +36,35 @@
  *   params  float[]          see param_layout() below: wx (3, S); per hidden layer k >= 1: W_k (w_{k-1}, w_k),
  *                            WT_k (w_k, w_{k-1}), b_k (w_k, zeros for fed layers); WoT (3, w_L); bo (3)
  *   grads   float[]          gwx (3, S); per k >= 1: gW_k (w_{k-1}, w_k), gb_k (w_k); gWoT (3, w_L); gbo (3)
- * Hidden widths must be multiples of 16 (the Python side checks, and uses the torch path otherwise).
+ * Hidden widths must be multiples of 16 (the Python side checks, and uses the torch path otherwise), so that
+ * every target's vectors and blocks divide them.
  */
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
-#define VL 16
-#define TILE 16
+#ifndef VL
+#define VL 16 /* floats per vector */
+#endif
+#ifndef TILE
+#define TILE 16 /* points integrated together (a multiple of PB) */
+#endif
+#ifndef PB
+#define PB 4 /* points per register block of the dense products */
+#endif
+#ifndef NB
+#define NB 4 /* vectors of outputs per register block */
+#endif
+#ifndef RB
+#define RB 4 /* rows of a weight gradient per register block (divides 16) */
+#endif
 #define MAX_LAYERS 8
+#if TILE % PB || 16 % RB || 16 % VL
+#error "TILE must be a multiple of PB, and RB and VL must divide 16"
+#endif
 
-typedef float vf __attribute__((vector_size(64)));
-typedef int32_t vi __attribute__((vector_size(64)));
+typedef float vf __attribute__((vector_size(4 * VL)));
+typedef int32_t vi __attribute__((vector_size(4 * VL)));
 
 enum { ACT_ELU = 0, ACT_RELU = 1, ACT_LEAKY = 2 };
 
@@ -55,12 +76,23 @@ static inline vf ld(const float *p) {
 static inline void st(float *p, vf v) { memcpy(p, &v, sizeof v); }
 static inline vf splat(float s) { return (vf){0} + s; }
 static inline vf vselect(vi mask, vf a, vf b) { return (vf)(((vi)a & mask) | ((vi)b & ~mask)); }
-/* Sum of the lanes by halving (4 shuffle + add pairs instead of a serial chain of 15 scalar adds). */
+/* Sum of the lanes by halving (log2 VL shuffle + add pairs instead of a serial chain of scalar adds). */
 static inline float hsum(vf v) {
+#if VL == 16
     v += __builtin_shufflevector(v, v, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7);
     v += __builtin_shufflevector(v, v, 4, 5, 6, 7, 0, 1, 2, 3, 12, 13, 14, 15, 8, 9, 10, 11);
     v += __builtin_shufflevector(v, v, 2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13);
     v += __builtin_shufflevector(v, v, 1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14);
+#elif VL == 8
+    v += __builtin_shufflevector(v, v, 4, 5, 6, 7, 0, 1, 2, 3);
+    v += __builtin_shufflevector(v, v, 2, 3, 0, 1, 6, 7, 4, 5);
+    v += __builtin_shufflevector(v, v, 1, 0, 3, 2, 5, 4, 7, 6);
+#elif VL == 4
+    v += __builtin_shufflevector(v, v, 2, 3, 0, 1);
+    v += __builtin_shufflevector(v, v, 1, 0, 3, 2);
+#else
+#error "VL must be 4, 8 or 16"
+#endif
     return v[0];
 }
 
@@ -114,7 +146,7 @@ static int net_init(Net *net, const int32_t *meta, const float *params) {
     for (int k = 0; k < net->L; k++) {
         net->w[k] = meta[3 + k];
         net->fed[k] = meta[3 + net->L + k];
-        if (net->w[k] % VL != 0) return -2;
+        if (net->w[k] % 16 != 0) return -2;
         sumw += net->w[k];
     }
     if (net->fed[0] < 0) return -3;
@@ -147,39 +179,39 @@ static void reflect(const Net *net, float *v) {
 /* ------------------------------------------------------------------------------------------------ forward
  * One dense layer over a tile: out[p][j] = act(init_j(p) + sum_i in[p][i] W[i][j]) where init is the layer's
  * bias, or for an input-fed layer its latent context lat[j] plus the x part sum_c x[p][c] wx[c][off + j].
- * in may be NULL (layer 0: only the init). Four points by NV vectors of outputs per block keep the
- * accumulators in registers and load each weight vector once per four points.
+ * in may be NULL (layer 0: only the init). PB points by NV vectors of outputs per block keep the
+ * accumulators in registers and load each weight vector once per PB points.
  */
 #define DENSE_BLOCK(NV)                                                                                    \
-    for (int p = 0; p < TILE; p += 4) {                                                                   \
-        vf acc[4][NV];                                                                                     \
+    for (int p = 0; p < TILE; p += PB) {                                                                   \
+        vf acc[PB][NV];                                                                                     \
         for (int v = 0; v < NV; v++) {                                                                     \
             vf i0 = ld(init + jb + VL * v);                                                                \
-            for (int q = 0; q < 4; q++) acc[q][v] = i0;                                                    \
+            for (int q = 0; q < PB; q++) acc[q][v] = i0;                                                    \
         }                                                                                                  \
         if (x) {                                                                                           \
             for (int c = 0; c < 3; c++)                                                                    \
                 for (int v = 0; v < NV; v++) {                                                             \
                     vf wv = ld(wxc + c * S + jb + VL * v);                                                 \
-                    for (int q = 0; q < 4; q++) acc[q][v] += x[(p + q) * 3 + c] * wv;                      \
+                    for (int q = 0; q < PB; q++) acc[q][v] += x[(p + q) * 3 + c] * wv;                      \
                 }                                                                                          \
         }                                                                                                  \
         for (int i = 0; i < wi; i++) {                                                                     \
             vf wv[NV];                                                                                     \
             for (int v = 0; v < NV; v++) wv[v] = ld(W + i * wo + jb + VL * v);                             \
-            for (int q = 0; q < 4; q++) {                                                                  \
+            for (int q = 0; q < PB; q++) {                                                                  \
                 float a = in[(p + q) * wi + i];                                                            \
                 for (int v = 0; v < NV; v++) acc[q][v] += a * wv[v];                                       \
             }                                                                                              \
         }                                                                                                  \
-        for (int q = 0; q < 4; q++)                                                                        \
+        for (int q = 0; q < PB; q++)                                                                        \
             for (int v = 0; v < NV; v++) st(out + (p + q) * wo + jb + VL * v, act_fwd(acc[q][v], act));   \
     }
 
 static void dense_fwd(int wi, int wo, const float *in, const float *W, const float *init, const float *x,
                       const float *wxc, int S, float *out, int act) {
     int jb = 0;
-    for (; jb + 4 * VL <= wo; jb += 4 * VL) { DENSE_BLOCK(4) }
+    for (; jb + NB * VL <= wo; jb += NB * VL) { DENSE_BLOCK(NB) }
     for (; jb < wo; jb += VL) { DENSE_BLOCK(1) }
 }
 
@@ -299,11 +331,17 @@ static float *scratch_alloc(const Net *net, int with_tape, int steps) {
     return (float *)aligned_alloc(64, ((n * sizeof(float) + 63) / 64) * 64);
 }
 
-/* Forward leg for tiles [tile_lo, tile_hi) of the B * ceil(N / TILE) tiles. Returns 0, or < 0 on bad meta
- * or no memory. */
+/* Floats of one tile's tape: every evaluation of the leg (4 stages x steps x slots), tape_floats * TILE each. */
+static size_t tile_tape(const Net *net, int steps) {
+    return (size_t)net->tape_floats * TILE * net->slots * 4 * (size_t)steps;
+}
+
+/* Forward leg for tiles [tile_lo, tile_hi) of the B * ceil(N / TILE) tiles. With `tapes` (tape_size floats
+ * per tile, tile t's at t * tape_size), every evaluation's state is kept there for leg_backward, which then
+ * need not solve the leg again. Returns 0, or < 0 on bad meta or no memory. */
 int leg_forward(const int32_t *meta, const float *params, int B, int N, const float *x, float *out,
                 const float *ctx_a, const float *ctx_d, const float *scale, const float *grid, int steps,
-                int tile_lo, int tile_hi) {
+                float *tapes, int tile_lo, int tile_hi) {
     Net net;
     int rc = net_init(&net, meta, params);
     if (rc) return rc;
@@ -314,8 +352,9 @@ int leg_forward(const int32_t *meta, const float *params, int B, int N, const fl
     float y[TILE * 3];
     for (int tile = tile_lo; tile < tile_hi; tile++) {
         int row, n = tile_load(x, N, tile, y, &row);
+        float *tape = tapes ? tapes + (size_t)tile * tile_tape(&net, steps) : NULL;
         tile_solve(&net, ctx_a + (size_t)row * net.S, ctx_d + (size_t)row * net.S, scale[row], grid, steps, y,
-                   NULL, scratch, lat);
+                   tape, scratch, lat);
         tile_store(out, N, tile, y, n);
     }
     free(scratch);
@@ -323,47 +362,47 @@ int leg_forward(const int32_t *meta, const float *params, int B, int N, const fl
 }
 
 /* ----------------------------------------------------------------------------------------------- backward
- * gW[i][j] += sum_p in[p][i] gpre[p][j]: four rows of gW by NV vectors held in registers over the tile.
+ * gW[i][j] += sum_p in[p][i] gpre[p][j]: RB rows of gW by NV vectors held in registers over the tile.
  */
 #define WGRAD_BLOCK(NV)                                                                                   \
-    for (int i = 0; i < wi; i += 4) {                                                                     \
-        vf acc[4][NV];                                                                                    \
-        for (int r = 0; r < 4; r++)                                                                       \
+    for (int i = 0; i < wi; i += RB) {                                                                     \
+        vf acc[RB][NV];                                                                                    \
+        for (int r = 0; r < RB; r++)                                                                       \
             for (int v = 0; v < NV; v++) acc[r][v] = ld(gW + (i + r) * wo + jb + VL * v);                 \
         for (int p = 0; p < TILE; p++) {                                                                  \
             vf gv[NV];                                                                                    \
             for (int v = 0; v < NV; v++) gv[v] = ld(gpre + p * wo + jb + VL * v);                         \
-            for (int r = 0; r < 4; r++) {                                                                 \
+            for (int r = 0; r < RB; r++) {                                                                 \
                 float a = in[p * wi + i + r];                                                             \
                 for (int v = 0; v < NV; v++) acc[r][v] += a * gv[v];                                      \
             }                                                                                             \
         }                                                                                                 \
-        for (int r = 0; r < 4; r++)                                                                       \
+        for (int r = 0; r < RB; r++)                                                                       \
             for (int v = 0; v < NV; v++) st(gW + (i + r) * wo + jb + VL * v, acc[r][v]);                  \
     }
 
 static void weight_grad(int wi, int wo, const float *in, const float *gpre, float *gW) {
     int jb = 0;
-    for (; jb + 4 * VL <= wo; jb += 4 * VL) { WGRAD_BLOCK(4) }
+    for (; jb + NB * VL <= wo; jb += NB * VL) { WGRAD_BLOCK(NB) }
     for (; jb < wo; jb += VL) { WGRAD_BLOCK(1) }
 }
 
 /* gin[p][i] = act'(hin[p][i]) * sum_j gpre[p][j] W[i][j]  (= sum_j gpre[p][j] WT[j][i]), the same blocked
  * product as the forward with WT, and the derivative of the previous layer's activation applied on store. */
 #define BACK_BLOCK(NV)                                                                                    \
-    for (int p = 0; p < TILE; p += 4) {                                                                   \
-        vf acc[4][NV];                                                                                    \
-        for (int q = 0; q < 4; q++)                                                                       \
+    for (int p = 0; p < TILE; p += PB) {                                                                   \
+        vf acc[PB][NV];                                                                                    \
+        for (int q = 0; q < PB; q++)                                                                       \
             for (int v = 0; v < NV; v++) acc[q][v] = splat(0.0f);                                         \
         for (int j = 0; j < wo; j++) {                                                                    \
             vf wv[NV];                                                                                    \
             for (int v = 0; v < NV; v++) wv[v] = ld(WT + j * wi + ib + VL * v);                           \
-            for (int q = 0; q < 4; q++) {                                                                 \
+            for (int q = 0; q < PB; q++) {                                                                 \
                 float a = gpre[(p + q) * wo + j];                                                         \
                 for (int v = 0; v < NV; v++) acc[q][v] += a * wv[v];                                      \
             }                                                                                             \
         }                                                                                                 \
-        for (int q = 0; q < 4; q++)                                                                       \
+        for (int q = 0; q < PB; q++)                                                                       \
             for (int v = 0; v < NV; v++) {                                                                \
                 int o = (p + q) * wi + ib + VL * v;                                                       \
                 st(gin + o, acc[q][v] * act_grad(ld(hin + o), act));                                     \
@@ -372,7 +411,7 @@ static void weight_grad(int wi, int wo, const float *in, const float *gpre, floa
 
 static void back_input(int wi, int wo, const float *gpre, const float *WT, const float *hin, float *gin, int act) {
     int ib = 0;
-    for (; ib + 4 * VL <= wi; ib += 4 * VL) { BACK_BLOCK(4) }
+    for (; ib + NB * VL <= wi; ib += NB * VL) { BACK_BLOCK(NB) }
     for (; ib < wi; ib += VL) { BACK_BLOCK(1) }
 }
 
@@ -455,28 +494,31 @@ static void mlp_vjp(const Net *net, const Eval *e, const float *gg, float *gy, f
  * dL/dscale into gscale (B). */
 int leg_backward(const int32_t *meta, const float *params, int B, int N, const float *x, const float *gout,
                  float *gx, const float *ctx_a, const float *ctx_d, const float *scale, const float *grid, int steps,
-                 float *grads, float *ga, float *gd, float *gscale, int tile_lo, int tile_hi) {
+                 float *tapes, float *grads, float *ga, float *gd, float *gscale, int tile_lo, int tile_hi) {
     Net net;
     int rc = net_init(&net, meta, params);
     if (rc) return rc;
     (void)B;
     int wmax = 0;
     for (int k = 0; k < net.L; k++) wmax = net.w[k] > wmax ? net.w[k] : wmax;
-    float *tape = scratch_alloc(&net, 1, steps);
+    float *own = scratch_alloc(&net, tapes == NULL, steps); /* a tape of its own, unless the forward's is kept */
     float *gbuf = (float *)aligned_alloc(64, sizeof(float) * (2 * TILE * wmax + 2 * net.S + 64));
-    if (!tape || !gbuf) {
-        free(tape);
+    if (!own || !gbuf) {
+        free(own);
         free(gbuf);
         return -10;
     }
-    float *lat = tape + (size_t)net.tape_floats * TILE * net.slots * 4 * steps;
+    float *lat = own + (tapes ? (size_t)net.tape_floats * TILE * net.slots : tile_tape(&net, steps));
     float *glat = gbuf + 2 * TILE * wmax;
     float y[TILE * 3], G[TILE * 3], gk[TILE * 3], a[4][TILE * 3];
     for (int tile = tile_lo; tile < tile_hi; tile++) {
         int row, n = tile_load(x, N, tile, y, &row);
         const float *ra = ctx_a + (size_t)row * net.S, *rd = ctx_d + (size_t)row * net.S;
-        float s = scale[row], gs = 0.0f;
-        tile_solve(&net, ra, rd, s, grid, steps, y, tape, NULL, lat);
+        float s = scale[row], gs = 0.0f, *tape = own;
+        if (tapes)
+            tape = tapes + (size_t)tile * tile_tape(&net, steps);
+        else
+            tile_solve(&net, ra, rd, s, grid, steps, y, tape, NULL, lat);
         /* dL/dy at the end of the leg; padded points get zero so they contribute nothing */
         int per_row = tile_count(N), p0 = (tile % per_row) * TILE;
         memset(G, 0, sizeof G);
@@ -530,8 +572,26 @@ int leg_backward(const int32_t *meta, const float *params, int B, int N, const f
         gscale[row] += gs;
         tile_store(gx, N, tile, G, n);
     }
-    free(tape);
+    free(own);
     free(gbuf);
+    return 0;
+}
+
+/* Floats of one tile's tape for a leg of `steps` steps (for the Python side, which allocates the tapes). */
+int64_t tape_size(const int32_t *meta, int steps) {
+    Net net;
+    static const float none[1];
+    if (net_init(&net, meta, none)) return -1;
+    return (int64_t)tile_tape(&net, steps);
+}
+
+/* The build's shape (for the Python side: it splits the work in tiles of TILE points): VL, TILE, PB, NB, RB. */
+int engine_info(int32_t *out) {
+    out[0] = VL;
+    out[1] = TILE;
+    out[2] = PB;
+    out[3] = NB;
+    out[4] = RB;
     return 0;
 }
 
@@ -583,7 +643,8 @@ int nearest_both(int B, int Na, int Nb, const float *a, const float *b, int64_t 
             float x = ar[3 * i], y = ar[3 * i + 1], z = ar[3 * i + 2], an = x * x + y * y + z * z;
             vf x2 = splat(-2.0f * x), y2 = splat(-2.0f * y), z2 = splat(-2.0f * z), anv = splat(an);
             vf best = splat(__builtin_inff());
-            vi barg = (vi){0}, lane = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15};
+            vi barg = (vi){0}, lane;
+            for (int l = 0; l < VL; l++) lane[l] = l;
             vi iv = (vi){0} + i;
             for (int j = 0; j < nbv; j += VL) {
                 vf d = ld(bn + j) + x2 * ld(bx + j) + y2 * ld(by + j) + z2 * ld(bz + j); /* |b|^2 - 2 a.b */

@@ -86,9 +86,10 @@ def shapes():
     return family(8, 128)
 
 
-def test_two_gloo_ranks_reach_one_process_losses_and_resume(tmp_path, shapes):
+def test_two_gloo_ranks_reach_one_process_losses_and_resume(tmp_path, shapes, monkeypatch):
     cfg = config()
-    assert fused.library() is not None and fused.supports(FLOW, torch.zeros(1, 1, 3), True)  # the fused engine
+    monkeypatch.setenv("SHAPEFLOW_FUSED", "require")  # the fused engine here and in the ranks, never timed out
+    assert fused.supports(FLOW, torch.zeros(1, 1, 3), True)
     one = train_deformation_space(shapes, cfg, FLOW, tmp_path / "one", resume=False)
     # 2 ranks train the first 2 steps, then a new launch resumes both ranks from last.pt for the rest.
     steps = []

@@ -1,7 +1,13 @@
-"""The fused CPU engine (shapeflow_model/fused.py + _fused/fused_flow.c) against the torch path it replaces."""
+"""The fused CPU engine (shapeflow_model/fused.py + _fused/fused_flow.c) against the torch path it replaces,
+on every target this CPU runs.
+
+The tests run with SHAPEFLOW_FUSED=require: where the engine cannot be built they fail instead of passing
+on the torch path."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -12,7 +18,18 @@ import torch
 from shapeflow_model import Deformer, FlowConfig, chamfer, fused
 from shapeflow_model.losses import nearest_indices
 
-pytestmark = pytest.mark.skipif(fused.library() is None, reason="no C compiler: the fused engine is not built")
+HERE = [t.name for t in fused.runnable_targets()]  # every target this CPU runs, best first
+
+
+@pytest.fixture(autouse=True)
+def require_the_engine(monkeypatch):
+    monkeypatch.setenv("SHAPEFLOW_FUSED", "require")
+
+
+@pytest.fixture(params=HERE)
+def target(request):
+    with fused.using_target(request.param):
+        yield fused.active_target()
 
 
 def _grads(model: Deformer, x: torch.Tensor, zs: torch.Tensor, zd: torch.Tensor, weights: torch.Tensor):
@@ -54,9 +71,26 @@ def _compare(cfg: FlowConfig, b: int = 5, n: int = 37, seed: int = 0) -> None:
         {"input_scale": 6.0, "skip_input": True},  # the network sees 6 x: folded into the x weights
     ],
 )
-def test_fused_leg_matches_torchdiffeq_rk4_values_and_gradients(overrides):
+def test_fused_leg_matches_torchdiffeq_rk4_values_and_gradients(overrides, target):
     # 37 points: two full tiles of 16 and a padded one, whose padding must contribute nothing.
+    assert fused.library().target == target
     _compare(FlowConfig.preset("light", **overrides))
+
+
+def test_the_backward_is_the_same_with_the_tape_kept_or_solved_again(target, monkeypatch):
+    cfg = FlowConfig.preset("light", symmetry_plane="yz")
+    model = Deformer(cfg, generator=torch.Generator().manual_seed(4))
+    x, z = torch.rand(3, 40, 3) - 0.5, torch.randn(3, cfg.latent_size)
+    w = torch.randn(3, 40, 3)
+    results = []
+    for keep in (True, False):
+        lib = fused.library()
+        monkeypatch.setattr(lib, "target", dataclasses.replace(target, keep_tape=keep))
+        results.append(_grads(model, x, z, z.flip(0), w))
+    (out_kept, g_kept), (out_again, g_again) = results
+    assert torch.equal(out_kept, out_again)
+    for a, b in zip(g_kept, g_again, strict=True):
+        assert torch.equal(a, b)  # the same arithmetic: the tape is what the solve computes again
 
 
 def test_constant_field_moves_every_point_by_scale_times_velocity():
@@ -141,6 +175,12 @@ def test_chamfer_is_the_same_on_both_paths():
     assert torch.allclose(fast, slow, atol=1e-6)
 
 
+def _python(code: str, **env: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, **env}, timeout=300
+    )
+
+
 def test_without_a_compiler_the_engine_falls_back_with_a_warning(tmp_path):
     code = (
         "import warnings, torch\n"
@@ -152,10 +192,97 @@ def test_without_a_compiler_the_engine_falls_back_with_a_warning(tmp_path):
         "m = Deformer(FlowConfig.preset('light'))\n"
         "print(tuple(m.to_hub(torch.zeros(1, 5, 3), torch.ones(1, 32)).shape))\n"
     )
-    env = {**os.environ, "CC": "/nonexistent/cc", "PATH": "/nonexistent", "SHAPEFLOW_CACHE_DIR": str(tmp_path)}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    env = {"CC": "/nonexistent/cc", "PATH": "/nonexistent", "SHAPEFLOW_CACHE_DIR": str(tmp_path)}
+    out = _python(code, **env, SHAPEFLOW_FUSED="auto")
     assert out.returncode == 0, out.stderr
     assert out.stdout.split("\n")[:2] == ["False True", "(1, 5, 3)"]
+    # SHAPEFLOW_FUSED=require fails instead, saying why
+    out = _python(code, **env)
+    assert out.returncode == 1
+    assert "SHAPEFLOW_FUSED=require, but the" in out.stderr and "no C compiler found" in out.stderr
+
+
+def test_the_capability_variable_lowers_the_target(tmp_path):
+    code = "from shapeflow_model import fused; print(fused.active_target().name)"
+    env = {"SHAPEFLOW_CACHE_DIR": str(tmp_path)}
+    assert _python(code, **env, SHAPEFLOW_CPU_CAPABILITY="").stdout.strip() == HERE[0]
+    assert _python(code, **env, SHAPEFLOW_CPU_CAPABILITY="baseline").stdout.strip() == "baseline"
+    lacking = [t.name for t in fused.TARGETS if t.name not in HERE]
+    for name in lacking:  # a capability this CPU lacks is not raised to: the best it runs, with a warning
+        out = _python(code, **env, SHAPEFLOW_CPU_CAPABILITY=name)
+        assert out.stdout.strip() == HERE[0] and "cannot run it" in out.stderr
+    out = _python(code, **env, SHAPEFLOW_CPU_CAPABILITY="sse9")
+    assert out.returncode == 1 and "unknown engine target 'sse9'" in out.stderr
+
+
+def test_the_engine_is_built_once_for_parallel_processes(tmp_path):
+    # A compiler wrapper that logs each compilation: four processes starting together compile once.
+    log = tmp_path / "compiles.log"
+    wrapper = tmp_path / "cc"
+    wrapper.write_text(f'#!/bin/sh\ncase "$*" in *-shared*) echo x >> {log};; esac\nexec cc "$@"\n')
+    wrapper.chmod(0o755)
+    code = "from shapeflow_model import fused; print(fused.library().path)"
+    env = {**os.environ, "CC": str(wrapper), "SHAPEFLOW_CACHE_DIR": str(tmp_path / "cache")}
+    procs = [
+        subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env) for _ in range(4)
+    ]
+    paths = {p.communicate(timeout=300)[0].strip() for p in procs}
+    assert [p.returncode for p in procs] == [0] * 4
+    assert len(paths) == 1 and log.read_text().count("x") == 1
+
+
+def test_an_unwritable_cache_folder_falls_back_to_the_temporary_directory(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")  # a folder cannot be made under a file (root ignores permission bits)
+    code = (
+        "import tempfile; from shapeflow_model import fused; print(fused.library().path.parent, tempfile.gettempdir())"
+    )
+    out = _python(code, SHAPEFLOW_CACHE_DIR=str(blocker / "cache"), TMPDIR=str(tmp_path))
+    built_in, temp = out.stdout.split()
+    assert out.returncode == 0 and built_in.startswith(temp), out.stderr
+
+
+def test_a_layout_the_c_side_disagrees_with_is_refused(monkeypatch):
+    model = Deformer(FlowConfig.preset("light"))
+    monkeypatch.setattr(fused.MLPLayout, "grad_size", lambda self: 7)
+    with pytest.raises(RuntimeError, match="the C source and fused.py disagree"):
+        model.to_hub(torch.zeros(1, 4, 3), torch.ones(1, 32))
+
+
+def test_the_timing_guard_keeps_the_faster_path_and_remembers_it(tmp_path, monkeypatch):
+    monkeypatch.setenv("SHAPEFLOW_FUSED", "auto")
+    monkeypatch.setenv("SHAPEFLOW_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(fused, "_choices", {})
+    timed = []
+
+    def engine_loses(cfg, points, grad):
+        timed.append((points, grad))
+        return 0.002, 0.001  # the engine twice as slow as the torch path
+
+    monkeypatch.setattr(fused, "_time_leg", engine_loses)
+    cfg = FlowConfig.preset("light")
+    model = Deformer(cfg, generator=torch.Generator().manual_seed(5))
+    x, z = torch.rand(2, 50, 3) - 0.5, torch.randn(2, 32)
+    assert not fused.supports(cfg, x, grad=True)
+    out = model.to_hub(x, z)
+    with fused.disabled():
+        assert torch.equal(out, model.to_hub(x, z))  # the torch path's own result
+    assert timed == [(100, True)]  # timed once, for this shape and gradient mode only
+    (entry,) = json.loads((tmp_path / "engine-choices.json").read_text()).values()
+    assert entry == {"engine_s": 0.002, "torch_s": 0.001, "engine": False}
+    assert any("NOT used (slower here)" in line for line in fused.choices_made())
+    assert "torch path (2.0 ms vs torch path 1.0 ms)" in fused.describe()
+    # another process on this machine reads the decision instead of timing again
+    monkeypatch.setattr(fused, "_choices", {})
+    assert not fused.supports(cfg, x, grad=True) and timed == [(100, True)]
+    # where the engine wins it is used
+    monkeypatch.setattr(fused, "_time_leg", lambda cfg, points, grad: (0.001, 0.002))
+    assert fused.supports(cfg, torch.rand(4, 3000, 3), grad=False)
+
+
+def test_the_real_guard_times_both_paths():
+    engine_s, torch_s = fused._time_leg(FlowConfig.preset("light"), 300, True)
+    assert 0 < engine_s < 10 and 0 < torch_s < 10
 
 
 def test_trajectory_states_match_on_both_paths_and_end_where_pair_does():
@@ -192,12 +319,11 @@ def test_inference_grid_is_the_same_on_both_paths():
 
 
 def test_a_damaged_cached_engine_is_rebuilt(tmp_path):
-    env = {**os.environ, "SHAPEFLOW_CACHE_DIR": str(tmp_path)}
     code = "from shapeflow_model import fused; print(fused.library() is not None)"
-    first = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    first = _python(code, SHAPEFLOW_CACHE_DIR=str(tmp_path))
     assert first.stdout.strip() == "True", first.stderr
     (built,) = tmp_path.glob("fused_flow-*.so")
     built.write_bytes(b"not a shared library")
-    again = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    again = _python(code, SHAPEFLOW_CACHE_DIR=str(tmp_path))
     assert again.stdout.strip() == "True" and "torch path" not in again.stderr
     assert built.read_bytes()[:4] == b"\x7fELF"

@@ -1,0 +1,109 @@
+"""Tune the fused engine's register blocks per target, by measurement on this CPU.
+
+    python bench/tune_engine.py [--target avx2] [--rounds 5] [--threads 2] [--out bench/results/engine_tuning.md]
+
+Builds the engine for the target with each candidate block shape (TILE points per tile, PB points by NB
+vectors of outputs per register block of the dense products, RB rows per weight-gradient block) and times
+the training step's solves on each, interleaved round by round in one process, at one thread by default
+and in CPU seconds of that thread (so that other work on the machine barely moves the figures): the light preset's pair
+solve (8 pairs both ways = 16 trajectories x 512 points, rk4 x 4 per leg, two legs) with the squared
+Chamfer and its backward, as `bench/bench_train.py compare` runs it (without Adam). Medians; the fastest
+shape is what `shapeflow_model.fused.TARGETS` should carry for the target on CPUs like this one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from shapeflow_model import Deformer, FlowConfig, chamfer, fused  # noqa: E402
+
+# (TILE, PB, NB, RB): TILE a multiple of PB; the dense blocks hold PB x NB accumulators
+CANDIDATES = [
+    (16, 4, 4, 4),
+    (16, 4, 2, 4),
+    (16, 2, 4, 4),
+    (16, 8, 1, 4),
+    (24, 6, 2, 4),
+    (48, 6, 2, 4),
+    (12, 6, 2, 4),
+    (24, 3, 4, 4),
+    (24, 6, 2, 8),
+    (32, 4, 2, 4),
+]
+
+
+def step(model: Deformer, cfg: FlowConfig, g: torch.Generator) -> float:
+    xs = torch.rand(16, 512, 3, generator=g) - 0.5
+    zs = torch.randn(16, cfg.latent_size, generator=g) * 0.3
+    zd = torch.cat((zs[8:], zs[:8]))
+    tg = torch.cat((xs[8:], xs[:8]))
+    start = time.thread_time()
+    loss = chamfer(model.pair(xs, zs, zd), tg, "squared").mean()
+    loss.backward()
+    return time.thread_time() - start
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--target", default=None, help="default: the best this CPU runs")
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1, help="1: CPU time of this thread, robust to other load")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    base = fused.target_named(args.target) if args.target else fused.active_target()
+    cc = fused._compiler()
+    cfg = FlowConfig.preset("light")
+    model = Deformer(cfg, generator=torch.Generator().manual_seed(1))
+    variants = {}
+    for tile, pb, nb, rb in CANDIDATES:
+        if base.vl * nb > 64 or tile % pb:
+            continue
+        v = dataclasses.replace(base, tile=tile, pb=pb, nb=nb, rb=rb)
+        variants[(tile, pb, nb, rb)] = fused._load(fused._build(cc, v), v)
+    times: dict = {k: [] for k in variants}
+    g = torch.Generator().manual_seed(0)
+    with fused.using_target(base.name):
+        for r in range(args.rounds):
+            for k, lib in variants.items():
+                fused._libs[base.name] = lib
+                os_env = fused._forced
+                fused._forced = True
+                try:
+                    times[k] += [step(model, cfg, g) for _ in range(3)]
+                finally:
+                    fused._forced = os_env
+            best = min(times, key=lambda k: np.median(times[k]))
+            print(f"round {r + 1}/{args.rounds}: best so far {best}: {np.median(times[best]):.4f} s", flush=True)
+    fused._libs.pop(base.name, None)
+    rows = sorted(times, key=lambda k: np.median(times[k]))
+    lines = [
+        f"# Engine block shapes for the {base.name} target (bench/tune_engine.py)",
+        "",
+        f"`python bench/tune_engine.py --target {base.name} --rounds {args.rounds} --threads "
+        f"{torch.get_num_threads()}` on {fused.cpu_model()} ({base.about}), {time.strftime('%Y-%m-%d')}: "
+        "CPU seconds of the training step's solves and Chamfer backward (16 x 512 points, rk4 x 4, two legs), "
+        f"medians of {3 * args.rounds}.",
+        "",
+        "| TILE | PB | NB | RB | s / step |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    lines += [f"| {t} | {pb} | {nb} | {rb} | {np.median(times[(t, pb, nb, rb)]):.4f} |" for t, pb, nb, rb in rows]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text)
+
+
+if __name__ == "__main__":
+    main()
