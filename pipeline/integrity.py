@@ -3,18 +3,24 @@
 Every array of a record is written with Zarr v3's crc32c codec after zstd (`ARRAY_CODECS`, the one place
 the codecs are chosen): each chunk file ends with the CRC32C of the bytes before it, and Zarr verifies it
 on every read. A missing chunk, though, reads back as the fill value (zeros), silently; so each record's
-attrs also list its arrays and the size of every chunk file as written (`INTEGRITY_ATTR`). Two checks:
+attrs also list its arrays and the size of every chunk file as written (`INTEGRITY_ATTR`). The metadata is in
+the same ledger: the sha256 of every array's zarr.json (an edited data type, byte order, shape or codec
+would decode the chunks into other numbers, each chunk's checksum still holding), and of the record's own
+attributes (its cache key, its frame: the group's zarr.json, less the ledger itself). Two checks:
 
-- `check_record(..., deep=False)`: every listed chunk file exists with its size, every array's metadata
-  parses (stat calls and a few small reads: done before every read of a record);
+- `check_record(..., deep=False)`: the record's attributes and every array's metadata are as written,
+  every listed chunk file exists with its size (stat calls and a few small reads: done before every read
+  of a record);
 - `check_record(..., deep=True)`: and every chunk's checksum holds (reads the files, decompresses nothing:
   done on a stage's own records before it trusts them as current, and by `shapeflow verify`).
 
-A record written before checksums existed has no listing: it reads as before, and its stage recomputes it.
+A record written by an older version (no listing, or a listing of its chunks only: `LEDGER_VERSION` 1)
+reads as before, checked as far as its listing goes, and is not current: its stage recomputes it once.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -29,37 +35,72 @@ INTEGRITY_ATTR = "_integrity"
 METADATA = "zarr.json"
 
 
-def listing(record_dir: Path) -> dict[str, Any]:
-    """What a record holds as written: {"arrays": [names], "chunks": {relative path: bytes}} (the attr)."""
-    arrays, chunks = [], {}
+LEDGER_VERSION = 2  # 2: chunks, array metadata and the record's attributes; 1 (older): chunks only
+
+
+def digest(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def attributes_digest(attrs: dict[str, Any]) -> str:
+    """The sha256 of a record's attributes as JSON (keys sorted), less the ledger itself."""
+    plain = {k: v for k, v in attrs.items() if k != INTEGRITY_ATTR}
+    return digest(json.dumps(plain, sort_keys=True).encode())
+
+
+def listing(record_dir: Path, attrs: dict[str, Any]) -> dict[str, Any]:
+    """What a record holds as written (the attr): its arrays, the bytes of every chunk file, the sha256 of
+    every array's metadata file and of the record's attributes `attrs`."""
+    arrays, chunks, metadata = [], {}, {}
     for child in sorted(Path(record_dir).iterdir()):
         if not child.is_dir():
             continue
         arrays.append(child.name)
+        metadata[f"{child.name}/{METADATA}"] = digest((child / METADATA).read_bytes())
         for path in sorted(child.rglob("*")):
             if path.is_file() and path.name != METADATA:
                 chunks[path.relative_to(record_dir).as_posix()] = path.stat().st_size
-    return {"arrays": arrays, "chunks": chunks}
+    return {
+        "version": LEDGER_VERSION,
+        "arrays": arrays,
+        "chunks": chunks,
+        "metadata": metadata,
+        "attributes": attributes_digest(attrs),
+    }
 
 
 def _checksum_ok(data: bytes) -> bool:
     return len(data) >= 4 and google_crc32c.value(data[:-4]) == int.from_bytes(data[-4:], "little")
 
 
-def check_record(record_dir: Path, attrs: dict[str, Any], arrays: list[str] | None = None,
-                 deep: bool = False) -> str | None:  # fmt: skip
+def _metadata_problem(path: Path, written: str | None) -> str | None:
+    try:
+        data = path.read_bytes()
+        json.loads(data)
+    except (OSError, ValueError) as exc:
+        return f"{path}: array metadata unreadable ({type(exc).__name__})"
+    if written is not None and digest(data) != written:
+        return f"{path}: array metadata differs from what was written (data type, byte order, shape or codecs edited)"
+    return None
+
+
+def check_record(
+    record_dir: Path, attrs: dict[str, Any], arrays: list[str] | None = None, deep: bool = False
+) -> str | None:
     """None when the record's files are as written (only `arrays`, when given), else what is wrong,
     naming the file. Without a listing (a record of an older version) there is nothing to check: None."""
     record_dir = Path(record_dir)
     written = attrs.get(INTEGRITY_ATTR)
     if not isinstance(written, dict):
         return None
+    if "attributes" in written and attributes_digest(attrs) != written["attributes"]:
+        return f"{record_dir / METADATA}: the record's attributes differ from what was written (edited)"
     wanted = set(written.get("arrays", [])) if arrays is None else set(arrays)
+    metadata = written.get("metadata", {})
     for name in sorted(wanted & set(written.get("arrays", []))):
-        try:
-            json.loads((record_dir / name / METADATA).read_bytes())
-        except (OSError, ValueError) as exc:
-            return f"{record_dir / name / METADATA}: array metadata unreadable ({type(exc).__name__})"
+        problem = _metadata_problem(record_dir / name / METADATA, metadata.get(f"{name}/{METADATA}"))
+        if problem:
+            return problem
     for relative, size in written.get("chunks", {}).items():
         if relative.split("/", 1)[0] not in wanted:
             continue
@@ -84,5 +125,6 @@ def array_names(attrs: dict[str, Any]) -> list[str]:
 
 
 def has_listing(attrs: dict[str, Any]) -> bool:
-    """Whether the record was written with checksums and a listing of its files (this version)."""
-    return isinstance(attrs.get(INTEGRITY_ATTR), dict)
+    """Whether the record was written with this version's ledger (its chunks and its metadata)."""
+    written = attrs.get(INTEGRITY_ATTR)
+    return isinstance(written, dict) and written.get("version", 1) >= LEDGER_VERSION

@@ -27,8 +27,10 @@ pre-alignment: original = R^T (normalised / scale + center); the record's attrs 
 *canonical* (hub) frame shared by every shape, in the same units; an asset's vertices are in its target's
 normalised frame.
 
-Every array carries a checksum and every record lists its chunk files (`pipeline.integrity`): a read
-checks them (`DamagedRecordError` names the file), and `record_problem` says whether a record is whole.
+Every array carries a checksum and every record's ledger lists its chunk files and the sha256 of its
+metadata (`pipeline.integrity`): a read checks them (`DamagedRecordError` names the file), and
+`record_problem` says whether a record is whole. The consolidated copy is checked against the files it
+copies (`consolidated_problem`, by `verify`) and rewritten at a stage's end when it differs.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ import shutil
 import time
 import uuid
 import warnings
+from collections.abc import Collection
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -50,7 +53,7 @@ from pipeline.errors import DamagedRecordError, StoreError
 from pipeline.files import TMP_PREFIX, atomic_write, replace_dir
 
 STAGE_GROUPS = ("survey", "shapes", "canonical", "correspondence", "assets", "failures")
-UNCHECKED = "written without checksums (by an older version)"
+UNCHECKED = "written by an older version (without checksums of its metadata)"
 
 
 @dataclass(frozen=True)
@@ -194,9 +197,7 @@ def _require_store(store_path: Path) -> None:
         raise StoreError(f"no store at {store_path}: run the preprocess stage first")
 
 
-def write_record(
-    store_path: Path, group: str, name: str, arrays: dict[str, np.ndarray], attrs: dict[str, Any]
-) -> None:
+def write_record(store_path: Path, group: str, name: str, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
     """Write one record atomically: arrays and attrs land together or not at all."""
     _require_store(store_path)
     group_dir = Path(store_path) / group
@@ -208,7 +209,7 @@ def write_record(
     for key, value in arrays.items():
         create_array(record, group, key, value)
     attrs = json.loads(json.dumps(attrs))  # plain JSON types only, fail here if not
-    record.attrs.update({**attrs, integrity.INTEGRITY_ATTR: integrity.listing(group_dir / tmp_name)})
+    record.attrs.update({**attrs, integrity.INTEGRITY_ATTR: integrity.listing(group_dir / tmp_name, attrs)})
     _stale_marker(store_path).touch()
     replace_dir(group_dir / tmp_name, final_dir)
 
@@ -262,19 +263,19 @@ def list_records(store_path: Path, group: str) -> dict[str, dict[str, Any]]:
 
 
 def record_problem(store_path: Path, group: str, name: str, deep: bool = True) -> str | None:
-    """None when a record is whole (every chunk as written; `deep`: and its checksum holds), else what is
-    wrong with it, naming the file. A record written without checksums (an older version) is not whole."""
+    """None when a record is whole (its metadata and every chunk as written; `deep`: and each chunk's checksum
+    holds), else what is wrong with it, naming the file. A record of an older version (no ledger, or one of
+    its chunks only) is not whole: UNCHECKED, its stage recomputes it once."""
     record_dir = Path(store_path) / group / name
     try:
         attrs = json.loads((record_dir / "zarr.json").read_bytes()).get("attributes", {})
     except (OSError, ValueError, AttributeError) as exc:
         return f"{record_dir / 'zarr.json'}: record metadata unreadable ({type(exc).__name__})"
-    if not integrity.has_listing(attrs):
-        return UNCHECKED
     # and the files it owns outside the store (an asset's PLY and GLB files): pipeline.outputs
-    return integrity.check_record(record_dir, attrs, deep=deep) or outputs.problem(
+    problem = integrity.check_record(record_dir, attrs, deep=deep) or outputs.problem(
         record_dir, attrs.get(outputs.FILES_ATTR), deep
     )
+    return problem or (None if integrity.has_listing(attrs) else UNCHECKED)
 
 
 def remove_record(store_path: Path, group: str, name: str) -> None:
@@ -336,8 +337,39 @@ def write_manifest(store_path: Path, stage: str, manifest: dict[str, Any]) -> No
     document = _root_document(store_path)
     document.setdefault("attributes", {})[stage] = json.loads(json.dumps(manifest))
     atomic_write(Path(store_path) / "zarr.json", json.dumps(document, indent=2))
-    if _stale_marker(store_path).exists() or not document.get("consolidated_metadata"):
+    stale = _stale_marker(store_path).exists() or not document.get("consolidated_metadata")
+    if stale or consolidated_problem(store_path, document):
         consolidate(store_path)
+
+
+def _node(document: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in document.items() if k != "consolidated_metadata"}
+
+
+def consolidated_problem(
+    store_path: Path, document: dict[str, Any] | None = None, damaged: Collection[str] = ()
+) -> str | None:
+    """None when every entry of the root's consolidated metadata (what `zarr.open_consolidated` and xarray
+    read instead of the files) equals its node's own zarr.json, else the first that differs, named; the
+    nodes of the `damaged` records ("group/name", already named as such) are not compared. A store without
+    consolidated metadata, or whose records changed since it was written (the stale marker: it is rewritten
+    when the stage ends), has nothing to compare. The store's own readers never use the copy."""
+    document = _root_document(store_path) if document is None else document
+    entries = (document.get("consolidated_metadata") or {}).get("metadata") or {}
+    if _stale_marker(store_path).exists():
+        return None
+    root = Path(store_path) / "zarr.json"
+    for name, entry in sorted(entries.items()):
+        if any(part.startswith(TMP_PREFIX) for part in name.split("/")) or "/".join(name.split("/")[:2]) in damaged:
+            continue  # a record being written when the copy was made, or one found damaged
+        path = Path(store_path) / name / "zarr.json"
+        try:
+            own = json.loads(path.read_bytes())
+        except (OSError, ValueError):
+            return f"{root}: the consolidated metadata lists {name}, whose {path} is missing or unreadable"
+        if not isinstance(entry, dict) or _node(own) != _node(entry):
+            return f"{root}: the consolidated metadata of {name} differs from {path} (edited)"
+    return None
 
 
 def read_manifest(store_path: Path, stage: str) -> dict[str, Any]:

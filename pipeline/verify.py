@@ -1,14 +1,16 @@
 """`shapeflow verify CATALOG [--repair]`: every record of a catalog's store, and its model, checked.
 
 `verify_catalog` reads every chunk file of every record and checks the CRC32C it carries (nothing is
-decompressed, `pipeline.integrity`), parses every metadata file, and compares the current checkpoint and
-latent table with the sha256 recorded when they were written. It only reads: it takes no lock.
+decompressed, `pipeline.integrity`), every metadata file against the sha256 its record's ledger holds, the
+root's consolidated metadata against the files it copies, and the current checkpoint and latent table
+against the sha256 recorded when they were written. It only reads: it takes no lock.
 
 `repair_catalog` (run under the store's writer lock) removes each damaged record and files a failure for
 it that names the damaged file and is retried by the next run: the stage that owns the record recomputes
 it (its inputs exist) and the failure goes; a record whose shape is no longer listed keeps its failure. A
 damaged root (the stage manifests) is rewritten empty: every stage then finds its records by their keys.
-A damaged model is trained anew by `shapeflow train` (it sees the damage itself).
+A damaged model is trained anew by `shapeflow train` (it sees the damage itself). Consolidated metadata that
+differs from the files is rewritten from them (as the next stage's end does too).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from pipeline.records import ModelManifest
 # The stage that writes (and recomputes) each group's records.
 OWNER = {"shapes": "preprocess", "canonical": "canonicalize", "correspondence": "correspond", "assets": "assets"}
 ROOT = "(root)"
+CONSOLIDATED = "(consolidated metadata)"  # the root's copy of every node's metadata, for zarr and xarray
 EMPTY_ROOT = '{"zarr_format": 3, "node_type": "group", "attributes": {}}'
 
 
@@ -37,7 +40,7 @@ class Verification:
     store: str
     checked: dict[str, int] = field(default_factory=dict)  # records checked per group
     damaged: dict[str, str] = field(default_factory=dict)  # "group/name" (or ROOT) -> what is wrong
-    unchecked: list[str] = field(default_factory=list)  # written without checksums: recomputed by their stage
+    unchecked: list[str] = field(default_factory=list)  # older ledgers (store.UNCHECKED): recomputed once
     model: str | None = None  # what is wrong with the checkpoint or latent table
     repaired: list[str] = field(default_factory=list)
 
@@ -74,6 +77,8 @@ def verify_catalog(catalog: Catalog) -> Verification:
                 found.unchecked.append(f"{group}/{name}")
             elif problem:
                 found.damaged[f"{group}/{name}"] = problem
+    if ROOT not in found.damaged and (problem := store.consolidated_problem(store_path, damaged=found.damaged)):
+        found.damaged[CONSOLIDATED] = problem
     if ROOT not in found.damaged and (model := ModelManifest.read(store_path)) is not None:
         found.model = model.damage()
     return found
@@ -86,8 +91,11 @@ def repair_catalog(catalog: Catalog, found: Verification) -> list[str]:
     if ROOT in found.damaged:
         atomic_write(store_path / "zarr.json", EMPTY_ROOT)
         done.append(f"{ROOT}: rewritten empty; every stage rewrites its manifest on its next run")
+    elif CONSOLIDATED in found.damaged:
+        store.consolidate(store_path)
+        done.append(f"{CONSOLIDATED}: rewritten from the records' own metadata")
     for record, problem in sorted(found.damaged.items()):
-        if record == ROOT:
+        if record in (ROOT, CONSOLIDATED):
             continue
         group, name = record.split("/", 1)
         store.remove_record(store_path, group, name)
@@ -113,8 +121,10 @@ def describe(found: Verification) -> str:
     if found.model:
         lines.append(f"  DAMAGED model: {found.model}; `shapeflow train {found.catalog}` trains it anew")
     if found.unchecked:
-        lines.append(f"  {len(found.unchecked)} record(s) written without checksums (an older version): "
-                     "their stages recompute them on the next run")  # fmt: skip
+        lines.append(
+            f"  {len(found.unchecked)} record(s) written by an older version (without checksums of their metadata): "
+            "their stages recompute them on the next run"
+        )
     lines += [f"  repaired {line}" for line in found.repaired]
     if found.damaged and not found.repaired:
         lines.append(f"  `shapeflow verify {found.catalog} --repair` removes them for the next run to recompute")

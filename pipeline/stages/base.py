@@ -71,7 +71,7 @@ def current_records(stage: ItemStage, store_path: Path, items: Sequence[Item]) -
     """(ids whose record is current: its key and whole files, {id: what is wrong} for the damaged ones).
 
     A record under the item's key is checked against its checksums before it is trusted (reads the
-    files, decompresses nothing); a damaged one, or one written without checksums, is not current."""
+    files, decompresses nothing); a damaged one, or one of an older version's ledger, is not current."""
     records = store.list_records(store_path, stage.group) if stage.group else {}
     current, damaged = set(), {}
     for item in items:

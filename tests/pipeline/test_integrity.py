@@ -20,7 +20,7 @@ from pipeline.errors import CheckpointError, DamagedRecordError
 from pipeline.records import ModelManifest
 from pipeline.stages import canonicalize, preprocess, train
 from pipeline.stages.base import run_items
-from pipeline.verify import repair_catalog, verify_catalog
+from pipeline.verify import CONSOLIDATED, repair_catalog, verify_catalog
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -147,3 +147,96 @@ def test_a_truncated_checkpoint_is_refused_by_every_stage_and_trained_anew(copy_
     state = train.model_state(previous, train.config_key(train_cfg, flow_cfg), train_cfg.steps)
     assert not state.reusable and not state.resume and "damaged" in state.reason
     assert verify_catalog(copy_space).model.startswith(f"the checkpoint {checkpoint} is damaged")
+
+
+def edit_metadata(path: Path, old: str, new: str) -> None:
+    """What `sed -i s/old/new/` does to a metadata file: still valid JSON, the file named in every report."""
+    text = path.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new, 1))
+    json.loads(path.read_text())
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [('"data_type": "float32"', '"data_type": "int32"'), ('"endian": "little"', '"endian": "big"')],
+    ids=["data_type", "endian"],
+)
+def test_an_edited_array_metadata_file_is_damage_named_and_recomputed(copy_space, old, new):
+    """Issue 20, finding 1: an array's zarr.json edited but valid JSON was trusted (the chunks decoded as
+    other numbers, every checksum holding): correspond recomputed from garbage, verify found nothing."""
+    catalog = copy_space
+    meta = catalog.store_path / "canonical" / "chair_0002" / "vertices_canonical" / "zarr.json"
+    good = store.read_record(catalog.store_path, "canonical", "chair_0002")[0]["vertices_canonical"]
+    edit_metadata(meta, old, new)
+
+    with pytest.raises(DamagedRecordError, match=f"canonical/chair_0002 .*: {meta}: array metadata differs"):
+        store.read_record(catalog.store_path, "canonical", "chair_0002", ["vertices_canonical"])
+    problem = store.record_problem(catalog.store_path, "canonical", "chair_0002")
+    assert str(meta) in problem and verify_catalog(catalog).damaged == {"canonical/chair_0002": problem}
+
+    run = canonicalize_in_memory(catalog)
+    assert [(o.id, o.ok) for o in run.outcomes] == [("chair_0002", True)] and str(meta) in run.damaged["chair_0002"]
+    again = store.read_record(catalog.store_path, "canonical", "chair_0002")[0]["vertices_canonical"]
+    np.testing.assert_allclose(again, good, atol=1e-5)  # recomputed: the same numbers as before the edit
+    assert verify_catalog(catalog).ok
+
+
+def test_an_edited_shape_or_record_attribute_is_damage(copy_space):
+    """A shape edited in an array's metadata (one row fewer), or the record's own attrs (its frame), edited
+    as valid JSON: both are named, and preprocess recomputes the record."""
+    catalog = copy_space
+    arrays, _ = store.read_record(catalog.store_path, "shapes", "chair_0001", ["faces"])
+    n = len(arrays["faces"])
+    edit_metadata(catalog.store_path / "shapes" / "chair_0001" / "faces" / "zarr.json", f"{n},", f"{n - 1},")
+    record_meta = catalog.store_path / "shapes" / "chair_0003" / "zarr.json"
+    doc = json.loads(record_meta.read_text())
+    doc["attributes"]["frame"]["to_original"][0][0] *= 2
+    record_meta.write_text(json.dumps(doc))
+
+    damaged = verify_catalog(catalog).damaged
+    assert set(damaged) == {"shapes/chair_0001", "shapes/chair_0003"}
+    assert "faces/zarr.json: array metadata differs" in damaged["shapes/chair_0001"]
+    edited = "the record's attributes differ from what was written (edited)"
+    assert damaged["shapes/chair_0003"] == f"{record_meta}: {edited}"
+    with pytest.raises(DamagedRecordError, match="attributes differ"):
+        store.read_record(catalog.store_path, "shapes", "chair_0003", ["faces"])
+    assert sorted(o.id for o in preprocess_in_memory(catalog).outcomes if o.ok) == ["chair_0001", "chair_0003"]
+    assert verify_catalog(catalog).ok
+
+
+def test_an_edited_entry_of_the_consolidated_metadata_is_named_and_rewritten(copy_space):
+    """zarr.open_consolidated returned garbage from an edited entry of the root's consolidated metadata."""
+    import zarr
+
+    catalog = copy_space
+    root = catalog.store_path / "zarr.json"
+    entry = "canonical/chair_0001/vertices_canonical"
+    assert store.consolidated_problem(catalog.store_path) is None  # the copy agrees with every file
+    doc = json.loads(root.read_text())
+    doc["consolidated_metadata"]["metadata"][entry]["data_type"] = "int32"
+    root.write_text(json.dumps(doc))
+
+    found = verify_catalog(catalog)
+    assert list(found.damaged) == [CONSOLIDATED] and not found.ok
+    assert found.damaged[CONSOLIDATED].startswith(f"{root}: the consolidated metadata of {entry} differs")
+    store.write_manifest(catalog.store_path, "probe", {})  # what the next stage's end does: rewritten
+    assert verify_catalog(catalog).ok
+    assert zarr.open_consolidated(catalog.store_path)[entry].dtype == np.float32
+
+    root.write_text(json.dumps(doc))  # and `verify --repair` rewrites it too
+    assert repair_catalog(catalog, verify_catalog(catalog)) and verify_catalog(catalog).ok
+
+
+def test_a_record_of_the_chunks_only_ledger_is_recomputed_once(copy_space):
+    """Records written before the ledger covered metadata (version 1: chunks only) read as before; their
+    stage recomputes them once, with the full ledger."""
+    meta = copy_space.store_path / "shapes" / "chair_0002" / "zarr.json"
+    doc = json.loads(meta.read_text())
+    ledger = doc["attributes"]["_integrity"]
+    doc["attributes"]["_integrity"] = {"arrays": ledger["arrays"], "chunks": ledger["chunks"]}
+    meta.write_text(json.dumps(doc))
+    store.read_record(copy_space.store_path, "shapes", "chair_0002")
+    assert verify_catalog(copy_space).unchecked == ["shapes/chair_0002"]
+    assert [o.id for o in preprocess_in_memory(copy_space).outcomes] == ["chair_0002"]
+    assert not preprocess_in_memory(copy_space).outcomes and not verify_catalog(copy_space).unchecked
