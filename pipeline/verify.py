@@ -42,6 +42,7 @@ class Verification:
     damaged: dict[str, str] = field(default_factory=dict)  # "group/name" (or ROOT) -> what is wrong
     unchecked: list[str] = field(default_factory=list)  # older ledgers (store.UNCHECKED): recomputed once
     model: str | None = None  # what is wrong with the checkpoint or latent table
+    trained: bool = False  # whether the store names a model (checked above)
     repaired: list[str] = field(default_factory=list)
 
     @property
@@ -79,8 +80,8 @@ def verify_catalog(catalog: Catalog) -> Verification:
                 found.damaged[f"{group}/{name}"] = problem
     if ROOT not in found.damaged and (problem := store.consolidated_problem(store_path, damaged=found.damaged)):
         found.damaged[CONSOLIDATED] = problem
-    if ROOT not in found.damaged and (model := ModelManifest.read(store_path)) is not None:
-        found.model = model.damage()
+    if ROOT not in found.damaged and (model := ModelManifest.read(store_path)) is not None and model.checkpoint:
+        found.trained, found.model = True, model.damage()
     return found
 
 
@@ -114,7 +115,8 @@ def repair_catalog(catalog: Catalog, found: Verification) -> list[str]:
 def describe(found: Verification) -> str:
     """The CLI's report: counts, then one line per damaged record and what the repair did."""
     checked = ", ".join(f"{group} {n}" for group, n in found.checked.items())
-    model = "model ok" if found.model is None else "model DAMAGED"
+    model = "model DAMAGED" if found.model else "model ok" if found.trained else "no model (not trained yet)"
+    model = "model not checked (the root is damaged)" if ROOT in found.damaged else model
     lines = [f"verify {found.catalog}: {sum(found.checked.values())} records checked ({checked}); "
              f"{len(found.damaged)} damaged; {model}"]  # fmt: skip
     lines += [f"  DAMAGED {record}: {problem}" for record, problem in sorted(found.damaged.items())]

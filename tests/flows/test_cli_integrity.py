@@ -67,7 +67,7 @@ def test_readers_are_never_blocked(held, capsys):
     code, out, _ = main(["status", "tiny", "--catalog-file", str(catalog_file)], capsys)
     assert code == 0 and f"RUNNING: shapeflow run tiny (pid {holder.pid}" in out
     code, out, _ = main(["verify", "tiny", "--catalog-file", str(catalog_file)], capsys)
-    assert code == 0 and "0 damaged; model ok" in out
+    assert code == 0 and "0 damaged; no model (not trained yet)" in out
 
 
 @pytest.mark.server

@@ -1,0 +1,22 @@
+"""`shapeflow verify`'s report says what it found: no model is not a model that is ok (issue 20, finding 5)."""
+
+from __future__ import annotations
+
+from flows.registry import load_catalog
+from pipeline import store
+from pipeline.verify import describe, verify_catalog
+from tests.conftest import write_tiny_catalog
+
+
+def test_verify_says_there_is_no_model_when_none_was_trained(tmp_path):
+    catalog = load_catalog(write_tiny_catalog(tmp_path), "tiny")
+    store.init_store(catalog.store_path)
+    found = verify_catalog(catalog)
+    assert found.ok and found.model is None and not found.trained
+    line = describe(found).splitlines()[0]
+    assert "no model (not trained yet)" in line and "model ok" not in line
+
+
+def test_verify_says_model_ok_for_a_whole_trained_model(copy_space):
+    found = verify_catalog(copy_space)
+    assert found.trained and "; model ok" in describe(found).splitlines()[0]
