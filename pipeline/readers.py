@@ -4,7 +4,8 @@
 suffix, or raises `InvalidMeshError(path, reason)`: missing, empty, too large, unknown format, corrupt.
 `read_mesh` asks for triangles (a point cloud is refused, saying so), `read_points` for points (any
 format: a mesh gives its vertices). OBJ goes through a small parser of our own that keeps the file's
-vertex and face order (label files refer to it) and knows which polygon every triangle came from; the
+vertex and face order (label files refer to it), knows which polygon every triangle came from and refuses
+a polygon of more than `MAX_POLYGON_VERTICES` (its fan would be that many slivers); the
 other mesh formats go through trimesh with processing off (vertex order kept), scenes concatenated with
 their node transforms; XYZ (text, first three columns) and NPY ((N, >=3) arrays) are point clouds.
 Before a mesh is parsed, its size is counted cheaply (`count_elements`: OBJ lines counted in blocks, the
@@ -26,6 +27,11 @@ MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
 POINT_SUFFIXES = (".ply", ".xyz", ".npy")
 # Files larger than this are refused before reading (a 5M-face OBJ is ~250 MB).
 DEFAULT_MAX_BYTES = 2_000_000_000
+# A polygon of more vertices is refused: its fan is as many slivers around one vertex, and repairing those
+# costs faster than quadratically (measured on a flat disc, pymeshlab's repair and a 20,000-point winding
+# number: 3 s at 3,000 vertices, 33 s at 10,000; 100,000 ran past the 600-s item bound). Real n-gons (caps,
+# outlines) stay far below it.
+MAX_POLYGON_VERTICES = 4096
 
 
 @dataclass
@@ -75,6 +81,12 @@ def _parse_obj_lines(src: str, lines) -> Geometry:
                 idx = [int(tok.split(b"/", 1)[0]) for tok in parts[1:]]
             except ValueError:
                 raise InvalidMeshError(src, f"line {lineno}: face indices are not integers") from None
+            if len(idx) > MAX_POLYGON_VERTICES:
+                raise InvalidMeshError(
+                    src,
+                    f"line {lineno}: a polygon of {len(idx)} vertices (more than "
+                    f"{MAX_POLYGON_VERTICES}); triangulate the mesh first (in a mesh editor)",
+                )
             resolved = []
             for i in idx:
                 # OBJ indices are 1-based; negative ones count back from the last vertex read.
