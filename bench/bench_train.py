@@ -367,6 +367,13 @@ def run_compare(args) -> str:
         with fused.disabled():
             project_step()
 
+    def on_target(name):
+        def step():
+            with fused.using_target(name), fused.forced(True):
+                project_step()
+
+        return step
+
     def timed(f, n):
         out = []
         for _ in range(n):
@@ -375,28 +382,34 @@ def run_compare(args) -> str:
             out.append(time.perf_counter() - t)
         return out
 
+    targets = [t.name for t in fused.runnable_targets()]
+    native = fused.active_target().name
     with tempfile.TemporaryDirectory() as cache:  # the engine's first-use build, timed from a cold cache
         old = os.environ.get("SHAPEFLOW_CACHE_DIR")
         os.environ["SHAPEFLOW_CACHE_DIR"] = cache
         t = time.perf_counter()
-        fused._build(fused._compiler())
+        fused._build(fused._compiler(), fused.active_target())
         build_s = time.perf_counter() - t
         if old is None:
             del os.environ["SHAPEFLOW_CACHE_DIR"]
         else:
             os.environ["SHAPEFLOW_CACHE_DIR"] = old
     engine = fused.library() is not None
-    for f in (plain_step, project_step, torch_path_step):
-        f()  # warm-up: allocations, lazy imports
-    P, Q, T, G = [], [], [], []
+    steps = {"plain": plain_step, "chosen": project_step, "torch": torch_path_step}
+    if engine:
+        steps.update({f"target {name}": on_target(name) for name in targets})
+    for f in steps.values():
+        f()  # warm-up: allocations, lazy imports, the timing guard's one measurement
+    times: dict[str, list[float]] = {k: [] for k in steps}
+    G = []
     for r in range(args.rounds):
         G.append(matmul_ceiling(torch.device("cpu")))
-        P += timed(plain_step, 3)
-        Q += timed(project_step, 3)
-        T += timed(torch_path_step, 3)
-        print(f"round {r + 1}/{args.rounds}: plain {np.median(P):.3f}  project {np.median(Q):.3f}  "
-              f"torch path {np.median(T):.3f} s/step", flush=True)  # fmt: skip
-    p, q, tp, ceil = float(np.median(P)), float(np.median(Q)), float(np.median(T)), max(G)
+        for k, f in steps.items():
+            times[k] += timed(f, 3)
+        line = "  ".join(f"{k} {np.median(v):.3f}" for k, v in times.items())
+        print(f"round {r + 1}/{args.rounds} (s/step): {line}", flush=True)
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    p, ceil = med["plain"], max(G)
     # the network's useful products only (x part of layer 0, hidden, output): forward + 2 x for backward
     flops = 2 * (3 * 64 + 64 * 64 * 2 + 64 * 3) * rows_per_step * n_pts * (8 * cfg.steps) * 3
 
@@ -419,32 +432,38 @@ def run_compare(args) -> str:
         gf = flops / sec / 1e9
         return f"| {name} | {sec:.3f} | {p / sec:.2f} | {gf:.1f} | {100 * gf / ceil:.0f}% |"
 
+    features = sorted(fused.cpu_features() & {"avx512f", "avx2", "fma", "asimd"})
+    chose = "; ".join(fused.choices_made()) or "nothing timed (mode require, or the engine is off)"
     lines = [
         "# Training step: the project against a plain torchdiffeq step (bench/bench_train.py compare)",
         "",
         f"`python bench/bench_train.py compare --rounds {args.rounds} --threads {torch.get_num_threads()}` on "
-        f"{platform.machine()} ({os.cpu_count()} cores), torch {torch.__version__}, threads "
-        f"{torch.get_num_threads()}, {time.strftime('%Y-%m-%d')}.",
+        f"{fused.cpu_model()} ({platform.machine()}, {os.cpu_count()} cores; {' '.join(features)}), torch "
+        f"{torch.__version__}, threads {torch.get_num_threads()}, {time.strftime('%Y-%m-%d')}.",
         "",
         f"- one step: {pairs} pairs both ways = {rows_per_step} trajectories x {n_pts} points, light preset "
         f"(3 x 64 ELU on [x, z], latent 32), rk4 x {cfg.steps} per leg, two legs (to the hub and from it), "
         "squared Chamfer by argmin-then-gather, backward, Adam",
         "- plain torchdiffeq: nn.Linear MLP on the concatenated [x, z], `odeint(..., method='rk4')` per leg "
         "(as ../shared/bench/plain_step.py); project: `Deformer.pair` + `chamfer` (what "
-        "`train_deformation_space` runs), on the fused CPU engine"
-        + ("" if engine else " (NOT AVAILABLE on this machine: the torch path ran)")
-        + "; project, torch path: the same with the engine off (`SHAPEFLOW_FUSED=0`)",
+        "`train_deformation_space` runs) on the path the engine's timing guard chose"
+        + ("" if engine else " (the engine is NOT AVAILABLE on this machine: the torch path ran)")
+        + f"; project, torch path: the engine off (`SHAPEFLOW_FUSED=0`); project on each target this CPU runs "
+        f"({', '.join(targets)}; {native} is the one chosen by the CPU's flags; the others as "
+        "`SHAPEFLOW_CPU_CAPABILITY` would lower it), the engine forced",
+        f"- the timing guard: {chose}",
         f"- medians of {3 * args.rounds} steps each, interleaved round by round in one process; ceiling: best "
         f"2048^3 float32 matmul of the rounds, **{ceil:.0f} GFLOP/s**",
         "- GFLOP/s counts the network's useful products (x part of the first layer, hidden and output layers; "
-        "backward = 2 x forward); the fused engine also recomputes each tile's forward pass in the backward pass",
-        f"- engine build on first use (C compiler, cached afterwards): {build_s:.1f} s",
+        "backward = 2 x forward)",
+        f"- engine build on first use ({native}, C compiler, cached afterwards): {build_s:.1f} s",
         "",
         "| step | s / step | speed-up over plain | GFLOP/s | % of matmul ceiling |",
         "|---|---:|---:|---:|---:|",
         row("plain torchdiffeq", p),
-        row("project, torch path", tp),
-        row("**project (fused engine)**", q),
+        row("project, torch path", med["torch"]),
+        *(row(f"project, engine target {k.split()[1]}", v) for k, v in med.items() if k.startswith("target ")),
+        row("**project (the path chosen)**", med["chosen"]),
         row(f"train_deformation_space, per step (median of {len(step_times) - 1})", train_s),
     ]
     return "\n".join(lines) + "\n"

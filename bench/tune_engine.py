@@ -3,7 +3,8 @@
     python bench/tune_engine.py [--target avx2] [--rounds 5] [--threads 2] [--out bench/results/engine_tuning.md]
 
 Builds the engine for the target with each candidate block shape (TILE points per tile, PB points by NB
-vectors of outputs per register block of the dense products, RB rows per weight-gradient block) and times
+vectors of outputs per register block of the dense products, RB rows per weight-gradient block) and tape
+(kept by the forward for the backward, or solved again by the backward per tile) and times
 the training step's solves on each, interleaved round by round in one process, at one thread by default
 and in CPU seconds of that thread (so that other work on the machine barely moves the figures): the light preset's pair
 solve (8 pairs both ways = 16 trajectories x 512 points, rk4 x 4 per leg, two legs) with the squared
@@ -26,18 +27,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from shapeflow_model import Deformer, FlowConfig, chamfer, fused  # noqa: E402
 
-# (TILE, PB, NB, RB): TILE a multiple of PB; the dense blocks hold PB x NB accumulators
+# (TILE, PB, NB, RB, keep tape): TILE a multiple of PB; the dense blocks hold PB x NB accumulators
 CANDIDATES = [
-    (16, 4, 4, 4),
-    (16, 4, 2, 4),
-    (16, 2, 4, 4),
-    (16, 8, 1, 4),
-    (24, 6, 2, 4),
-    (48, 6, 2, 4),
-    (12, 6, 2, 4),
-    (24, 3, 4, 4),
-    (24, 6, 2, 8),
-    (32, 4, 2, 4),
+    (16, 4, 4, 4, False),
+    (16, 4, 4, 4, True),
+    (16, 4, 2, 4, False),
+    (16, 4, 2, 4, True),
+    (16, 2, 4, 4, True),
+    (16, 8, 1, 4, True),
+    (24, 6, 2, 4, True),
+    (24, 3, 4, 4, True),
+    (32, 4, 2, 4, True),
+    (16, 4, 2, 8, True),
 ]
 
 
@@ -66,23 +67,19 @@ def main(argv: list[str] | None = None) -> None:
     cfg = FlowConfig.preset("light")
     model = Deformer(cfg, generator=torch.Generator().manual_seed(1))
     variants = {}
-    for tile, pb, nb, rb in CANDIDATES:
+    for tile, pb, nb, rb, keep in CANDIDATES:
         if base.vl * nb > 64 or tile % pb:
             continue
-        v = dataclasses.replace(base, tile=tile, pb=pb, nb=nb, rb=rb)
-        variants[(tile, pb, nb, rb)] = fused._load(fused._build(cc, v), v)
+        v = dataclasses.replace(base, tile=tile, pb=pb, nb=nb, rb=rb, keep_tape=keep)
+        variants[(tile, pb, nb, rb, keep)] = fused._load(fused._build(cc, v), v)
     times: dict = {k: [] for k in variants}
     g = torch.Generator().manual_seed(0)
     with fused.using_target(base.name):
         for r in range(args.rounds):
             for k, lib in variants.items():
                 fused._libs[base.name] = lib
-                os_env = fused._forced
-                fused._forced = True
-                try:
+                with fused.forced(True):
                     times[k] += [step(model, cfg, g) for _ in range(3)]
-                finally:
-                    fused._forced = os_env
             best = min(times, key=lambda k: np.median(times[k]))
             print(f"round {r + 1}/{args.rounds}: best so far {best}: {np.median(times[best]):.4f} s", flush=True)
     fused._libs.pop(base.name, None)
@@ -95,10 +92,13 @@ def main(argv: list[str] | None = None) -> None:
         "CPU seconds of the training step's solves and Chamfer backward (16 x 512 points, rk4 x 4, two legs), "
         f"medians of {3 * args.rounds}.",
         "",
-        "| TILE | PB | NB | RB | s / step |",
-        "|---:|---:|---:|---:|---:|",
+        "| TILE | PB | NB | RB | tape | s / step |",
+        "|---:|---:|---:|---:|---|---:|",
     ]
-    lines += [f"| {t} | {pb} | {nb} | {rb} | {np.median(times[(t, pb, nb, rb)]):.4f} |" for t, pb, nb, rb in rows]
+    lines += [
+        f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {'kept' if k[4] else 'solved again'} | {np.median(times[k]):.4f} |"
+        for k in rows
+    ]
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:

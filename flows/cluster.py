@@ -46,6 +46,9 @@ class Cluster:
         if self._address is None:
             from distributed import LocalCluster
 
+            from shapeflow_model import fused
+
+            fused.prepare()  # the CPU engine found or built once here, before any worker would
             self.local = LocalCluster(n_workers=self.n_workers, **LOCAL_CLUSTER_KWARGS)
             self._address = self.local.scheduler_address
         self.started = True

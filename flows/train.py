@@ -25,6 +25,7 @@ from pipeline.errors import StoreError
 from pipeline.files import content_key
 from pipeline.records import ModelManifest, preprocessed
 from pipeline.stages import train
+from shapeflow_model import fused
 
 
 def check(catalog: Catalog, preset: str | None = None, steps: int | None = None, **options: Any) -> None:
@@ -59,6 +60,8 @@ def train_task(catalog: Catalog, train_cfg, flow_cfg, shape_ids: list[str], key:
             return train.train_space(points, train_cfg, flow_cfg, out, resume, progress, meshes, world_size)
         finally:
             bar.close()
+            for line in fused.choices_made():  # which path the legs ran on, and why: once per run
+                logger.info(f"train {catalog.name}: {line}")
 
 
 @task(name="embed-new-shapes", cache_policy=NO_CACHE)

@@ -46,6 +46,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
+from . import fused
 from .checkpoint import save_checkpoint
 from .config import FlowConfig, TrainConfig, check_world_size
 from .deformer import Deformer, resolve_device
@@ -370,6 +371,7 @@ def launch(
         raise ConfigError(f"world_size {world_size} but {torch.cuda.device_count()} GPU(s) visible (one per rank)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    fused.prepare()  # the CPU engine built here once, not by each rank
     env = dict(os.environ)
     # The ranks import this very package, and share the CPU when they train on it.
     env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).resolve().parents[1]), env.get("PYTHONPATH", "")])

@@ -347,6 +347,18 @@ def disabled():
         set_enabled(old)
 
 
+@contextmanager
+def forced(engine: bool):
+    """Run the block on the engine (True) or the torch path (False) wherever the engine supports the
+    configuration, whatever the mode and the timing guard say (for timings: the guard's own, benchmarks)."""
+    global _forced
+    old, _forced = _forced, bool(engine)
+    try:
+        yield
+    finally:
+        _forced = old
+
+
 def _static_support(cfg, points: Tensor, grad: bool) -> bool:
     return (
         points.device.type == "cpu"
@@ -391,7 +403,6 @@ def _guard_key(cfg, points: int, grad: bool) -> str:
 def _time_leg(cfg, points: int, grad: bool) -> tuple[float, float]:
     """Seconds of one leg on the engine and on the torch path, best of three interleaved, on `points`
     random points (at most PROBE_POINTS) of a freshly initialised network of cfg's shape."""
-    global _forced
     from .deformer import Deformer  # deformer imports this module
 
     model = Deformer(cfg, generator=torch.Generator().manual_seed(0))
@@ -411,14 +422,10 @@ def _time_leg(cfg, points: int, grad: bool) -> tuple[float, float]:
         return time.perf_counter() - start
 
     best = {True: float("inf"), False: float("inf")}
-    old = _forced
-    try:
-        for _ in range(4):  # the first round warms both paths up
-            for engine in (True, False):
-                _forced = engine
+    for _ in range(4):  # the first round warms both paths up
+        for engine in (True, False):
+            with forced(engine):
                 best[engine] = min(best[engine], leg())
-    finally:
-        _forced = old
     return best[True], best[False]
 
 
