@@ -401,11 +401,12 @@ def _guard_key(cfg, points: int, grad: bool) -> str:
 
 
 def _time_leg(cfg, points: int, grad: bool) -> tuple[float, float]:
-    """Seconds of one leg on the engine and on the torch path, best of three interleaved, on `points`
+    """Seconds of one leg on the engine and on the torch path, best of two interleaved, on `points`
     random points (at most PROBE_POINTS) of a freshly initialised network of cfg's shape."""
     from .deformer import Deformer  # deformer imports this module
 
-    model = Deformer(cfg, generator=torch.Generator().manual_seed(0))
+    # Solves without gradient take the training grid here too: the ratio is per step, the probe 4x cheaper.
+    model = Deformer(cfg.replace(inference_steps=None), generator=torch.Generator().manual_seed(0))
     g = torch.Generator().manual_seed(0)
     total = min(max(points, 1), PROBE_POINTS)
     rows = min(16, total)
@@ -422,7 +423,7 @@ def _time_leg(cfg, points: int, grad: bool) -> tuple[float, float]:
         return time.perf_counter() - start
 
     best = {True: float("inf"), False: float("inf")}
-    for _ in range(4):  # the first round warms both paths up
+    for _ in range(3):  # the first round warms both paths up
         for engine in (True, False):
             with forced(engine):
                 best[engine] = min(best[engine], leg())

@@ -10,6 +10,10 @@ from flows.runtime import apply_quiet_env
 from flows.server import start_prefect_server, stop_process
 
 apply_quiet_env()
+# The suite runs on the fused CPU engine wherever it supports the configuration (and fails where it cannot
+# be built), never on whichever path a timing on a busy machine favoured; tests/shapeflow_model/test_fused.py
+# checks the timing guard, the torch path's fallback and their agreement.
+os.environ.setdefault("SHAPEFLOW_FUSED", "require")
 
 
 @pytest.fixture(scope="session")
