@@ -85,8 +85,12 @@ class Manifest:
             return None
         return cls.from_dict(_resolve_paths(cls, data, store_path, _absolute)) if data else None
 
+    def stored(self, store_path: Path) -> dict[str, Any]:
+        """The manifest as the store keeps it: its files named relative to the store's folder."""
+        return _resolve_paths(type(self), self.to_dict(), store_path, _relative)
+
     def write(self, store_path: Path) -> None:
-        store.write_manifest(store_path, self.STAGE, _resolve_paths(type(self), self.to_dict(), store_path, _relative))
+        store.write_manifest(store_path, self.STAGE, self.stored(store_path))
 
 
 def _relative(path: str, base: Path) -> str:

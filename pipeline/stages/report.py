@@ -61,9 +61,11 @@ def _text(path: Path) -> str | None:
 
 def report_key(catalog: Catalog, manifests: dict[str, Manifest | None]) -> str:
     """The page's cache key: what it shows, less the timings that change on every run, and which of the
-    files it may link are there (a file gone is a link gone)."""
+    files it may link are there (a file gone is a link gone). The manifests as stored (their files named
+    relative to the store), so that a data root moved or renamed whole keeps its page."""
     volatile = ("last_run", "seconds", "processed")
-    shown = {s: {k: v for k, v in m.to_dict().items() if k not in volatile} if m else {} for s, m in manifests.items()}
+    stored = {s: m.stored(catalog.store_path) if m else {} for s, m in manifests.items()}
+    shown = {s: {k: v for k, v in m.items() if k not in volatile} for s, m in stored.items()}
     failures = [asdict(f) for f in store.list_failures(catalog.store_path)]
     embedded = [_text(path) for _, path in embedded_tables(catalog)] + [_text(catalog.layout.correspondence_error)]
     present = [href for _, href in _links(catalog, manifests.get("train"))]
