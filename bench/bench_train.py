@@ -9,13 +9,15 @@
         (1 pair, 1 step) and its per-step figures are scaled to 16 pairs (linear in points; labelled);
         --full runs it at the full batch (minutes per step on 2 cores).
 
-    python bench/bench_train.py compare [--rounds 6] [--threads 2] [--out bench/results/train_compare.md]
+    python bench/bench_train.py compare [--rounds 6] [--threads 2] [--out bench/results/train_compare_TARGET.md]
         In ONE process, interleaved round by round: the project's light training step (Deformer.pair, the
-        Chamfer loss, backward, Adam: what train_deformation_space runs per step), the same step on the
-        torch path (fused engine off), a plain torchdiffeq step of the same configuration written from
-        scratch (MLP on [x, z] per point, odeint rk4 x 4 per leg, two legs, argmin-then-gather Chamfer,
-        Adam; as ../shared/bench/plain_step.py), and a 2048^3 matmul for the ceiling. Prints medians,
-        the ratio, GFLOP/s and % of the ceiling, and the s/step of train_deformation_space itself.
+        Chamfer loss, backward, Adam: what train_deformation_space runs per step) on the path the engine's
+        timing guard chose, the same step on the torch path (fused engine off) and on each engine target
+        this CPU runs (avx512, avx2, baseline: what SHAPEFLOW_CPU_CAPABILITY selects), a plain torchdiffeq
+        step of the same configuration written from scratch (MLP on [x, z] per point, odeint rk4 x 4 per
+        leg, two legs, argmin-then-gather Chamfer, Adam; as ../shared/bench/plain_step.py), and a 2048^3
+        matmul for the ceiling. Prints medians, the ratio, GFLOP/s and % of the ceiling, and the s/step of
+        train_deformation_space itself.
 
     Training quality (held-out ratio, SMS gain, per recipe change): bench/ablate_train.py.
 
@@ -480,7 +482,7 @@ def main(argv: list[str] | None = None) -> None:
     sc = sub.add_parser("compare")
     sc.add_argument("--rounds", type=int, default=6)
     sc.add_argument("--train-steps", type=int, default=40, help="steps of the train_deformation_space timing")
-    sc.add_argument("--out", default=str(Path(__file__).parent / "results" / "train_compare.md"))
+    sc.add_argument("--out", help="default: bench/results/train_compare_TARGET.md, TARGET the CPU's engine target")
     sc.add_argument("--threads", type=int)
     args = ap.parse_args(argv)
     if args.threads:
@@ -488,10 +490,15 @@ def main(argv: list[str] | None = None) -> None:
     text = {"speed": run_speed, "compare": run_compare}[args.mode](args)
     print()
     print(text)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text)
-        print(f"written to {args.out}")
+    out = args.out
+    if out is None and args.mode == "compare":
+        from shapeflow_model import fused
+
+        out = str(Path(__file__).parent / "results" / f"train_compare_{fused.active_target().name}.md")
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(text)
+        print(f"written to {out}")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Tune the fused engine's register blocks per target, by measurement on this CPU.
 
-    python bench/tune_engine.py [--target avx2] [--rounds 5] [--threads 2] [--out bench/results/engine_tuning.md]
+    python bench/tune_engine.py [--target avx2] [--rounds 5] [--threads 1] [--out FILE]
 
 Builds the engine for the target with each candidate block shape (TILE points per tile, PB points by NB
 vectors of outputs per register block of the dense products, RB rows per weight-gradient block) and tape
@@ -9,7 +9,9 @@ the training step's solves on each, interleaved round by round in one process, a
 and in CPU seconds of that thread (so that other work on the machine barely moves the figures): the light preset's pair
 solve (8 pairs both ways = 16 trajectories x 512 points, rk4 x 4 per leg, two legs) with the squared
 Chamfer and its backward, as `bench/bench_train.py compare` runs it (without Adam). Medians; the fastest
-shape is what `shapeflow_model.fused.TARGETS` should carry for the target on CPUs like this one.
+shape is what `shapeflow_model.fused.TARGETS` should carry for the target on CPUs like this one. The table
+goes to bench/results/engine_tuning_TARGET.md (one per target: a figure measured on one CPU is about that
+CPU).
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--target", default=None, help="default: the best this CPU runs")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1, help="1: CPU time of this thread, robust to other load")
-    ap.add_argument("--out", default=None)
+    ap.add_argument("--out", help="default: bench/results/engine_tuning_TARGET.md")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -101,8 +103,9 @@ def main(argv: list[str] | None = None) -> None:
     ]
     text = "\n".join(lines) + "\n"
     print(text)
-    if args.out:
-        Path(args.out).write_text(text)
+    out = Path(args.out or Path(__file__).parent / "results" / f"engine_tuning_{base.name}.md")
+    out.write_text(text)
+    print(f"written to {out}")
 
 
 if __name__ == "__main__":
