@@ -4,7 +4,8 @@
 
 Copies the `demo` entry of data_catalog.yaml into a temporary catalog file whose data root is a fresh
 temporary folder, runs the whole pipeline through the CLI (its own Prefect server on loopback, a 2-worker
-LocalCluster), then reruns it unchanged, and writes bench/results/demo.md.
+LocalCluster), then reruns it unchanged, and writes bench/results/demo_TARGET.md (TARGET: the CPU's engine
+target, avx2 or avx512: a figure measured on one CPU is about that CPU).
 """
 
 from __future__ import annotations
@@ -21,9 +22,10 @@ from pathlib import Path
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "bench" / "results" / "demo.md"
 sys.path.insert(0, str(ROOT))
-from shapeflow_model import FlowConfig  # noqa: E402
+from shapeflow_model import FlowConfig, fused  # noqa: E402
+
+RESULTS = ROOT / "bench" / "results" / f"demo_{fused.active_target().name}.md"  # a figure about this CPU
 
 INFERENCE_STEPS = FlowConfig.preset("light").inference_steps  # the demo's canonicalisation grid
 
@@ -47,7 +49,8 @@ def main() -> None:
     best = s["train"].get("best") or {}
     sms = s["correspond"]["sms"]
     lines = [
-        f"`python bench/bench_demo.py` ({platform.machine()}, {os.cpu_count()} cores, "
+        f"`python bench/bench_demo.py` ({fused.cpu_model()}, {platform.machine()}, {os.cpu_count()} cores, "
+        f"engine target {fused.active_target().name}, SHAPEFLOW_FUSED={fused.mode()}, "
         f"{time.strftime('%Y-%m-%d')}): `shapeflow run demo` on a fresh data root, then rerun unchanged.",
         "",
         "| stage | seconds (first run) | what it did | rerun: did work |",
