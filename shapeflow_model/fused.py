@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import ctypes
 import fcntl
+import functools
 import hashlib
 import json
 import logging
@@ -93,13 +94,58 @@ _V3 = ("avx", "avx2", "fma", "bmi1", "bmi2", "f16c", "movbe", "abm")  # x86-64-v
 # accumulators; AVX2 has 16 registers of 8 floats, so its blocks are smaller (bench/results/engine_tuning.md).
 TARGETS = (
     Target(
-        "avx512", _X86, ("-march=x86-64-v4",), _V3 + ("avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"),
-        16, 16, 4, 4, 4, False, "AVX-512, 16-float vectors",
+        name="avx512",
+        machines=_X86,
+        arch=("-march=x86-64-v4",),
+        needs=_V3 + ("avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"),
+        vl=16,
+        tile=16,
+        pb=4,
+        nb=4,
+        rb=4,
+        keep_tape=False,
+        about="AVX-512, 16-float vectors",
     ),
-    Target("avx2", _X86, ("-march=x86-64-v3",), _V3, 8, 16, 4, 2, 4, True, "AVX2 + FMA, 8-float vectors"),
-    Target("neon", ("aarch64", "arm64"), (), (), 4, 16, 4, 2, 4, True, "NEON, 4-float vectors"),
-    Target("baseline", (), (), (), 4, 16, 4, 2, 4, True, "the compiler's default instruction set, 4-float vectors"),
-)  # fmt: skip
+    Target(
+        name="avx2",
+        machines=_X86,
+        arch=("-march=x86-64-v3",),
+        needs=_V3,
+        vl=8,
+        tile=16,
+        pb=4,
+        nb=2,
+        rb=4,
+        keep_tape=True,
+        about="AVX2 + FMA, 8-float vectors",
+    ),
+    Target(
+        name="neon",
+        machines=("aarch64", "arm64"),
+        arch=(),
+        needs=(),
+        vl=4,
+        tile=16,
+        pb=4,
+        nb=2,
+        rb=4,
+        keep_tape=True,
+        about="NEON, 4-float vectors",
+    ),
+    Target(
+        name="baseline",
+        machines=(),
+        arch=(),
+        needs=(),
+        vl=4,
+        tile=16,
+        pb=4,
+        nb=2,
+        rb=4,
+        keep_tape=True,
+        about="the compiler's default instruction set, 4-float vectors",
+    ),
+)
 TARGET_NAMES = tuple(t.name for t in TARGETS)
 
 _lock = threading.RLock()
@@ -126,6 +172,7 @@ def mode() -> str:
 
 
 # ---------------------------------------------------------------------------------------------- targets
+@functools.cache
 def cpu_features() -> frozenset[str]:
     """The CPU's feature flags as /proc/cpuinfo lists them (x86 `flags`, ARM `Features`); empty elsewhere."""
     try:
@@ -139,6 +186,7 @@ def cpu_features() -> frozenset[str]:
     return frozenset()
 
 
+@functools.cache
 def cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -218,6 +266,7 @@ def _compiler() -> str | None:
     return shutil.which(cc) or shutil.which("gcc") or shutil.which("clang")
 
 
+@functools.cache
 def _cpu_signature() -> str:
     """The CPU model and feature flags: a cache shared by machines with different CPUs must not hand one
     of them code it cannot run, nor another CPU's timing."""
@@ -729,8 +778,9 @@ def nearest_both(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     ib = torch.empty(rows, m, dtype=torch.int64)
     k = max(1, min(torch.get_num_threads(), rows))
     bounds = [rows * q // k for q in range(k + 1)]
-    _run([
-        (lambda lo=lo, hi=hi: lib.nearest_both(rows, n, m, _ptr(a), _ptr(b), _ptr(ia), _ptr(ib), lo, hi))
-        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True) if hi > lo
-    ])  # fmt: skip
+
+    def call(lo: int, hi: int):
+        return lambda: lib.nearest_both(rows, n, m, _ptr(a), _ptr(b), _ptr(ia), _ptr(ib), lo, hi)
+
+    _run([call(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True) if hi > lo])
     return ia, ib
