@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import logging
 import os
 import signal
 import sys
@@ -124,6 +125,28 @@ def _write_summary(args: argparse.Namespace, summary: dict | list) -> None:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2, default=str))
 
 
+def _reported(record: logging.LogRecord) -> bool:
+    """Console filter: False for the log of an exception this command reports itself in one line (ours, an
+    interrupt, a full disk), which Prefect would print with its traceback (the API still stores it)."""
+    from pipeline import diskspace
+    from pipeline.errors import ShapeFlowError
+
+    exc = record.exc_info[1] if record.exc_info else None
+    ours = isinstance(exc, ShapeFlowError | KeyboardInterrupt) or diskspace.disk_full(exc) is not None
+    home = os.environ.get("PREFECT_HOME")
+    full = exc is not None and home and diskspace.free_bytes(home) < diskspace.PREFECT_SERVER_BYTES
+    return not (ours or full)
+
+
+def _quiet_console() -> None:
+    """Put `_reported` on Prefect's console handlers (call it with PREFECT_HOME set: it imports Prefect)."""
+    from prefect.logging.handlers import PrefectConsoleHandler
+
+    loggers = [logging.getLogger(), *(v for v in logging.Logger.manager.loggerDict.values() if hasattr(v, "handlers"))]
+    for handler in {h for logger in loggers for h in logger.handlers if isinstance(h, PrefectConsoleHandler)}:
+        handler.addFilter(_reported)
+
+
 def cmd_stage(args: argparse.Namespace) -> int:
     """One stage of the registry on one catalog."""
     from flows.cluster import dask_cluster, dask_task_runner
@@ -134,6 +157,7 @@ def cmd_stage(args: argparse.Namespace) -> int:
     options = {option.param: getattr(args, option.param) for option in stage.options}
     catalog = load_catalog(args.catalog_file, args.catalog)
     home = _prefect_home(catalog)
+    _quiet_console()
     check(stage, catalog, options)  # before any server starts
     run_flow = stage.load_flow()
     dask = (getattr(args, "dask_address", None), getattr(args, "workers", 1))
@@ -155,6 +179,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     catalog = load_catalog(args.catalog_file, args.catalog)
     home = _prefect_home(catalog)
+    _quiet_console()
     for name in parse_stages(args.stages):
         check(BY_NAME[name], catalog, {"preset": args.preset, "steps": args.steps, "world_size": args.world_size,
                                        "gpus": args.gpus})  # fmt: skip
@@ -263,8 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variants", default=None, type=variant_list,
                    help="comma-separated subset of the flow variants (default all)")  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="training steps per variant (paper: 1000)")
-    p.add_argument("--vertices-per-step", type=int, default=None,
-                   help="vertices drawn per step (0: all; CPU default 128)")
+    p.add_argument(
+        "--vertices-per-step", type=int, default=None, help="vertices drawn per step (0: all; CPU default 128)"
+    )
     p.add_argument("--edges-per-step", type=int, default=None, help="edges drawn per step (0: all; CPU default 32)")
     p.add_argument("--max-seconds", type=float, default=None, help="wall-clock budget per variant (CPU default 160)")
     p.add_argument("--frames", type=at_least(2), default=21, help="frames per segment in the outputs (>= 2)")
@@ -293,6 +319,29 @@ def _terminate(signum, frame) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
+def disk_full(args: argparse.Namespace, exc: BaseException):
+    """A DiskFullError naming the stage for a full disk anywhere under `exc`: a write of ours (ENOSPC), or
+    the Prefect server refusing a write because its database's disk is full (its log says so); else None."""
+    from flows.pipeline import RUNNING
+    from pipeline import diskspace
+    from pipeline.errors import DiskFullError
+
+    if isinstance(exc, DiskFullError):
+        return exc
+    stage = RUNNING.get("stage", args.command) if args.command == "run" else args.command
+    if (error := diskspace.disk_full(exc)) is not None:
+        path = error.filename or os.getcwd()
+        return DiskFullError(stage, path, diskspace.free_bytes(path))
+    home = Path(os.environ.get("PREFECT_HOME", ""))
+    log = home / "server.log"
+    with contextlib.suppress(OSError):
+        database, need = home / "prefect.db", diskspace.PREFECT_SERVER_BYTES
+        free = diskspace.free_bytes(database)
+        if free < need and "database or disk is full" in log.read_text(errors="replace")[-100_000:]:
+            return DiskFullError(f"{stage} (the Prefect database)", database, free, need)
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     from pipeline.errors import ShapeFlowError
 
@@ -300,9 +349,15 @@ def main(argv: list[str] | None = None) -> int:
     # SIGTERM (a scheduler, `kill`) unwinds like Ctrl-C, so that the Prefect server this command started,
     # its Dask cluster and the store lock are released instead of being left behind.
     signal.signal(signal.SIGTERM, _terminate)
+    logging.raiseExceptions = False  # a log the Prefect API refuses (its disk full) is no traceback on stderr
     try:
         return args.func(args)
-    except (ShapeFlowError, OSError) as exc:  # an OSError names its file: "[Errno 13] Permission denied: '...'"
+    except Exception as exc:
+        if (full := disk_full(args, exc)) is not None:
+            exc = full
+        elif not isinstance(exc, ShapeFlowError | OSError):
+            raise
+        # an OSError names its file: "[Errno 13] Permission denied: '...'"
         print(f"shapeflow {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -28,6 +28,8 @@ from pipeline.lock import StoreLock
 from pipeline.stages.base import now
 from pipeline.store import init_store
 
+RUNNING: dict[str, str] = {}  # the stage this process's pipeline run is in
+
 
 @flow(name="shapeflow-pipeline")
 def pipeline_flow(
@@ -76,6 +78,7 @@ def pipeline_flow(
                 run_flow = run_flow.with_options(task_runner=dask_task_runner(cluster))
             accepted = inspect.signature(run_flow.fn).parameters
             params = {k: v for k, v in {**options, "run": summaries}.items() if k in accepted}
+            RUNNING["stage"] = stage.name  # what a failure the command reports happened in (flows.cli)
             result = run_flow(catalog_name=catalog_name, catalog_file=catalog_file, **params)
             result["stage_seconds"] = time.perf_counter() - t0
             summaries[stage.name] = result

@@ -23,7 +23,9 @@ from prefect.futures import as_completed
 from tqdm import tqdm
 
 from flows import observe
+from pipeline import diskspace
 from pipeline.catalog import Catalog
+from pipeline.errors import DiskFullError
 from pipeline.stages.base import (
     Item,
     ItemStage,
@@ -80,18 +82,20 @@ def run_stage(
     todo = work.todo
     if todo and stage.check is not None:
         stage.check(context)
+    needed, space = _check_space(stage, catalog, len(todo)) if todo else (0, "")
     limits = catalog.settings.get("limits") or DEFAULT_LIMITS
     submit = stage_chunk.with_options(name=f"{stage.name}-chunk").submit
     futures = {submit(stage, chunk, context, limits): chunk for chunk in chunked(todo, chunk_size or stage.chunk_size)}
     by_id = {item.id: item for item in todo}
     outcomes: list[Outcome] = []
     bar = tqdm(total=len(todo), desc=f"{stage.name} {catalog.name}", unit=stage.unit, disable=not show_progress)
-    log = _progress_log(stage.name, catalog.name, len(items), len(todo))
+    log = _progress_log(stage.name, catalog.name, len(items), len(todo), space)
     for future in as_completed(list(futures)):
         try:
             done = future.result()
         except Exception as exc:  # noqa: BLE001 - isolate the chunk, keep the run going
             done = crashed(futures[future], stage.name, exc)
+        _stop_when_disk_full(stage, catalog, done, needed)
         for outcome in done:
             record_outcome(stage, store_path, by_id[outcome.id], outcome)
         outcomes.extend(done)
@@ -102,14 +106,31 @@ def run_stage(
     return finish_run(stage, store_path, items, todo, outcomes, work.damaged)
 
 
-def _progress_log(stage: str, catalog: str, total: int, todo: int):
+def _check_space(stage: ItemStage, catalog: Catalog, todo: int) -> tuple[int, str]:
+    """(bytes needed, what was checked); DiskFullError when the store's filesystem has less free than the
+    stage's estimate: `todo` records sized like those it holds (the assets' files as much again)."""
+    needed = diskspace.estimate(catalog.store_path / (stage.group or "failures"), todo)
+    needed *= 2 if stage.group == "assets" else 1
+    return needed, diskspace.require(stage.name, catalog.store_path.parent, needed)
+
+
+def _stop_when_disk_full(stage: ItemStage, catalog: Catalog, outcomes: Sequence[Outcome], needed: int) -> None:
+    """An item failed for want of disk space is not its own failure: the stage stops, naming the file."""
+    for outcome in outcomes:
+        path = None if outcome.ok else diskspace.full_in_reason(outcome.reason)
+        if path is not None:
+            where = path or catalog.store_path
+            raise DiskFullError(stage.name, where, diskspace.free_bytes(where), needed)
+
+
+def _progress_log(stage: str, catalog: str, total: int, todo: int, space: str = ""):
     """A function of the outcomes so far that writes a progress line to the run log now and then."""
     if not observe.in_run():
         return lambda outcomes: None
     from prefect import get_run_logger
 
     logger, last = get_run_logger(), [time.monotonic()]
-    logger.info(f"{stage} {catalog}: {todo} of {total} {'item' if total == 1 else 'items'} to do")
+    logger.info(f"{stage} {catalog}: {todo} of {total} {'item' if total == 1 else 'items'} to do; {space}")
 
     def log(outcomes: list[Outcome]) -> None:
         if time.monotonic() - last[0] >= LOG_EVERY_S or len(outcomes) == todo:

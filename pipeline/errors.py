@@ -15,6 +15,7 @@ __all__ = [
     "CheckpointError",
     "ConfigError",
     "DamagedRecordError",
+    "DiskFullError",
     "InvalidMeshError",
     "ShapeFlowError",
     "StoreError",
@@ -49,3 +50,13 @@ class DamagedRecordError(StoreError):
         self.record = record
         self.problem = problem
         super().__init__(f"damaged record {record}: {problem}")
+
+
+class DiskFullError(ShapeFlowError):
+    """No space left where a stage writes (or too little for its estimated need, checked before it starts)."""
+
+    def __init__(self, stage: str, path: str, free: int, needed: int | None = None):
+        self.stage, self.path, self.free, self.needed = stage, str(path), free, needed
+        need = f"about {needed / 2**20:.1f} MB needed" if needed else "more needed"
+        where = f"disk full: {stage} cannot write {path}: {free / 2**20:.1f} MB free there, {need}"
+        super().__init__(f"{where}; free some space and rerun the same command")

@@ -1,0 +1,93 @@
+"""A full disk (issue 20, finding 4) on a real small filesystem (a 30 MB tmpfs, mounted for the test): the
+command stops with one line naming the stage, the path and the space, exits non-zero, leaves no damaged
+record, and a rerun after space is freed completes. Skipped where a tmpfs cannot be mounted."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from flows.registry import PIPELINE, load_catalog
+from pipeline.verify import verify_catalog
+from tests.flows.catalogs import write_folder_catalog
+from tests.flows.test_faults import TRAIN
+
+pytestmark = [pytest.mark.server, pytest.mark.slow]
+ROOT = Path(__file__).resolve().parents[2]
+MB = 1 << 20
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=30m", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        yield disk
+    finally:
+        subprocess.run(["umount", str(disk)], check=True)
+
+
+def fill(disk: Path, leave: int) -> Path:
+    """A ballast file that leaves `leave` bytes free on the disk."""
+    ballast = disk / "ballast"
+    ballast.unlink(missing_ok=True)
+    with open(ballast, "wb") as handle:
+        os.posix_fallocate(handle.fileno(), 0, shutil.disk_usage(disk).free - leave)
+    return ballast
+
+
+def shapeflow(*args: str, env: dict) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "flows.cli", *args]
+    return subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=500)
+
+
+def one_error_line(result: subprocess.CompletedProcess) -> str:
+    errors = [line for line in result.stderr.splitlines() if ": error: " in line]
+    assert result.returncode == 2 and len(errors) == 1, result.stderr[-3000:]
+    assert "Traceback" not in result.stderr and "Error logging to API" not in result.stderr, result.stderr[:4000]
+    return errors[0]
+
+
+def test_a_full_disk_names_the_stage_and_a_rerun_after_freeing_space_completes(small_disk, prefect_server):
+    catalog_file, _ = write_folder_catalog(
+        small_disk, 3, train=TRAIN, correspond={"n_templates": 1, "sms_pairs": 4, "sms_points": 256},
+        assets={"top_k": 1, "formats": ["ply"], "quality_samples": 500},
+    )  # fmt: skip
+    catalog = load_catalog(catalog_file, "chairs")
+    run = ["run", "chairs", "--catalog-file", str(catalog_file), "--workers", "1", "--no-progress"]
+    own_server = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_HOME")}
+    own_server["SHAPEFLOW_FUSED"] = "0"
+
+    # Too little space for the Prefect server's database under the data root: refused before it starts.
+    ballast = fill(small_disk, 4 * MB)
+    line = one_error_line(shapeflow(*run, env=own_server))
+    assert f"disk full: the Prefect server cannot write {catalog.layout.prefect_home}: " in line
+    assert "MB free there, about 8.0 MB needed; free some space and rerun the same command" in line
+    assert not catalog.store_path.exists()
+
+    # Room for the server, not for the whole run (about 10 MB): it fills during a stage.
+    fill(small_disk, 9 * MB)
+    line = one_error_line(shapeflow(*run, env=own_server))
+    stage = line.split("disk full: ", 1)[1].split(" ", 1)[0]
+    assert stage in PIPELINE and " MB free there, " in line, line
+    assert not catalog.store_path.exists() or verify_catalog(catalog).ok  # no half record
+
+    ballast.unlink()
+    done = shapeflow(*run, env=own_server)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert verify_catalog(catalog).ok and catalog.layout.report_page.is_file()
+
+    # A stage checks its estimated need before it starts (here on the session's server: the data root
+    # holds no Prefect database): the assets, with none built, need about 1 MB each and twice for their files.
+    shutil.rmtree(catalog.store_path / "assets")
+    shutil.rmtree(catalog.layout.assets)
+    fill(small_disk, MB)
+    line = one_error_line(shapeflow(*run, "--stages", "assets", env=dict(os.environ, SHAPEFLOW_FUSED="0")))
+    assert f"disk full: assets cannot write {catalog.store_path.parent}: " in line and "about 6.0 MB needed" in line
