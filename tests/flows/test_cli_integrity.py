@@ -151,3 +151,27 @@ def test_a_higher_step_count_continues_training(copy_space, prefect_server, torc
     assert more["trained"] and more["steps"] == 7 and "training continues" in more["reason"]
     assert store.read_manifest(copy_space.store_path, "train")["history"]["resumed_from"] == 5
     assert train(7)["note"] == "up to date: nothing to do"
+
+
+@pytest.mark.server
+@pytest.mark.slow
+def test_a_failed_recompute_is_a_failure_in_the_summary_the_exit_code_status_and_verify(
+    copy_space, prefect_server, capsys
+):
+    """Issue 20, finding 2: with its input damaged too, a damaged record's recompute failed, and the run said
+    "0 failed" and "DAMAGED, recomputed", exit 0, while status showed a failure and verify the damage."""
+    catalog_file = str(copy_space.store_path.parents[2] / "data_catalog.yaml")
+    for group, array in (("shapes", "surface_points"), ("canonical", "surface_canonical")):
+        chunk = copy_space.store_path / group / "chair_0001" / array / "c" / "0" / "0"
+        data = chunk.read_bytes()
+        chunk.write_bytes(data[:20] + bytes([data[20] ^ 0x10]) + data[21:])
+    argv = ["run", "tiny", "--catalog-file", catalog_file, "--stages", "canonicalize"]
+    code, out, err = main(argv, capsys)
+    assert code == 0 and "0 computed, 3 up to date, 1 failed" in out and "FAILED chair_0001" in out, (out, err)
+    assert "DAMAGED canonicalize chair_0001" in out and "recompute failed" in out and "recomputed" not in out
+    code, _, err = main([*argv, "--fail-on-error"], capsys)  # the damaged input is retried, and fails again
+    assert code != 0 and "stage canonicalize: 1 item(s) failed" in err
+    code, out, _ = main(["status", "tiny", "--catalog-file", catalog_file], capsys)
+    assert "failures: 1" in out and "[canonicalize]" in out
+    code, out, _ = main(["verify", "tiny", "--catalog-file", catalog_file], capsys)
+    assert code == 1 and "DAMAGED canonical/chair_0001" in out and "DAMAGED shapes/chair_0001" in out
