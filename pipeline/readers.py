@@ -29,8 +29,8 @@ POINT_SUFFIXES = (".ply", ".xyz", ".npy")
 DEFAULT_MAX_BYTES = 2_000_000_000
 # A polygon of more vertices is refused: its fan is as many slivers around one vertex, and repairing those
 # costs faster than quadratically (measured on a flat disc, pymeshlab's repair and a 20,000-point winding
-# number: 3 s at 3,000 vertices, 33 s at 10,000; 100,000 ran past the 600-s item bound). Real n-gons (caps,
-# outlines) stay far below it.
+# number: 3 s at 3,000 vertices, 33 s at 10,000; 100,000 ran past the 600-s item bound; a flat disc at this
+# limit fails its whole preprocess in 21 s). Real n-gons (caps, outlines) stay far below it.
 MAX_POLYGON_VERTICES = 4096
 
 
