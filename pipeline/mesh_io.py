@@ -2,7 +2,8 @@
 
 ``load_mesh_file`` returns a ``RawShape`` (vertices, triangles, optional per-face labels) or raises
 ``InvalidMeshError(path, reason)``. The file itself is read by ``pipeline.readers`` (the reader registry);
-this module checks what a pipeline shape needs (finite, indices in range, a face budget) and reads the
+this module checks what a pipeline shape needs (finite, indices in range, a face budget, no vertex a corner
+of more than ``MAX_POLYGON_VERTICES`` triangles: the fan of one huge polygon, whatever the format) and reads the
 labels beside it (per-face ``.seg`` or per-vertex ``.json``), which refer to the file's own order.
 """
 
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InvalidMeshError
-from pipeline.readers import DEFAULT_MAX_BYTES, MESH_SUFFIXES, read_mesh
+from pipeline.readers import DEFAULT_MAX_BYTES, MAX_POLYGON_VERTICES, MESH_SUFFIXES, read_mesh
 
 __all__ = [
     "RawShape",
@@ -91,22 +92,16 @@ def read_face_labels(
             values = np.asarray([int(ln) for ln in lines], dtype=np.int64)
         except ValueError:
             raise InvalidMeshError(src, "label file has a line that is not an integer") from None
-        n_poly = (
-            int(polygon_of_face.max()) + 1 if polygon_of_face is not None and len(polygon_of_face) else None
-        )
+        n_poly = int(polygon_of_face.max()) + 1 if polygon_of_face is not None and len(polygon_of_face) else None
         if len(values) == n_faces:
             labels = values
         elif n_poly is not None and len(values) == n_poly:
             labels = values[polygon_of_face]
         else:
-            expect = f"{n_faces} triangles" + (
-                f" or {n_poly} polygons" if n_poly not in (None, n_faces) else ""
-            )
+            expect = f"{n_faces} triangles" + (f" or {n_poly} polygons" if n_poly not in (None, n_faces) else "")
             raise InvalidMeshError(src, f"label file has {len(values)} lines but the mesh has {expect}")
         if len(labels) and labels.min() < -1:
-            raise InvalidMeshError(
-                src, f"label id {int(labels.min())} is negative (only -1 = unlabelled allowed)"
-            )
+            raise InvalidMeshError(src, f"label id {int(labels.min())} is negative (only -1 = unlabelled allowed)")
         if label_names is not None and len(labels) and labels.max() >= len(label_names):
             raise InvalidMeshError(
                 src,
@@ -115,9 +110,7 @@ def read_face_labels(
         return labels.astype(np.int32), 0
     if suffix == ".json":
         if label_names is None:
-            raise InvalidMeshError(
-                src, "a JSON label file needs the catalog's label names to map names to ids"
-            )
+            raise InvalidMeshError(src, "a JSON label file needs the catalog's label names to map names to ids")
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
@@ -129,16 +122,12 @@ def read_face_labels(
         for name, ids in data.items():
             if name not in label_names:
                 raise InvalidMeshError(src, f"unknown label {name!r}; label names: {label_names}")
-            if not isinstance(ids, list) or not all(
-                isinstance(i, int) and not isinstance(i, bool) for i in ids
-            ):
+            if not isinstance(ids, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
                 raise InvalidMeshError(src, f"label {name!r} must map to a list of integer vertex ids")
             arr = np.asarray(ids, dtype=np.int64)
             if len(arr) and (arr.min() < 0 or arr.max() >= n_vertices):
                 bad = int(arr.min()) if arr.min() < 0 else int(arr.max())
-                raise InvalidMeshError(
-                    src, f"label {name!r}: vertex id {bad} out of range for {n_vertices} vertices"
-                )
+                raise InvalidMeshError(src, f"label {name!r}: vertex id {bad} out of range for {n_vertices} vertices")
             lid = label_names.index(name)
             taken = (vertex_labels[arr] != -1) & (vertex_labels[arr] != lid)
             if taken.any() and overlap == "error":
@@ -198,6 +187,14 @@ def load_mesh_file(
     if faces.min() < 0 or faces.max() >= len(vertices):
         worst = int(faces.min()) if faces.min() < 0 else int(faces.max())
         raise InvalidMeshError(src, f"face index {worst} out of range for {len(vertices)} vertices")
+    corners = np.bincount(faces.ravel(), minlength=len(vertices))
+    if corners.max() > MAX_POLYGON_VERTICES:  # the repair of so many slivers around one vertex is unbounded
+        k = int(np.argmax(corners))
+        raise InvalidMeshError(
+            src,
+            f"vertex {k} is a corner of {int(corners[k])} triangles (more than {MAX_POLYGON_VERTICES}): the fan of "
+            "one polygon of that many vertices? triangulate the mesh first (in a mesh editor)",
+        )
 
     face_labels = None
     metadata = {"format": path.suffix.lower().lstrip("."), "file_bytes": int(path.stat().st_size)}

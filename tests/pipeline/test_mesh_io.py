@@ -202,3 +202,22 @@ def test_bad_label_files_raise_naming_the_label_file(tmp_path, label_file, conte
 
 def test_suffixes_cover_the_catalog_formats():
     assert {".obj", ".off", ".ply", ".stl", ".glb", ".gltf"} <= set(MESH_SUFFIXES)
+
+
+@pytest.mark.parametrize("suffix", [".off", ".ply"])
+def test_the_fan_of_one_huge_polygon_is_refused_in_every_format(tmp_path, suffix):
+    """Issue 20, finding 5, in the formats trimesh reads (it fans polygons too): one face of 100,000 vertices."""
+    n = 100_000
+    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    vertices = "\n".join(f"{np.cos(a):.6f} {np.sin(a):.6f} 0" for a in angles)
+    face = f"{n} " + " ".join(map(str, range(n)))
+    if suffix == ".off":
+        text = f"OFF\n{n} 1 0\n{vertices}\n{face}\n"
+    else:
+        properties = "property float x\nproperty float y\nproperty float z"
+        faces = "element face 1\nproperty list int int vertex_indices"
+        text = f"ply\nformat ascii 1.0\nelement vertex {n}\n{properties}\n{faces}\nend_header\n{vertices}\n{face}\n"
+    path = tmp_path / f"fan{suffix}"
+    path.write_text(text)
+    with pytest.raises(InvalidMeshError, match=f"{path}: vertex 0 is a corner of 99998 triangles \\(more than 4096\\)"):
+        load_mesh_file(path)
