@@ -131,7 +131,11 @@ def _reported(record: logging.LogRecord) -> bool:
     from pipeline import diskspace
     from pipeline.errors import ShapeFlowError
 
-    exc = record.exc_info[1] if record.exc_info else None
+    exc = record.exc_info[1] if record.exc_info else sys.exc_info()[1]  # or the one being handled
+    if _interrupted(exc):  # Prefect's TerminationSignal on SIGTERM: quiet from now on
+        INTERRUPTED.append(0)
+        logging.getLogger("distributed").setLevel(logging.CRITICAL)
+        return False
     ours = isinstance(exc, ShapeFlowError | KeyboardInterrupt) or diskspace.disk_full(exc) is not None
     home = os.environ.get("PREFECT_HOME")
     full = exc is not None and home and diskspace.free_bytes(home) < diskspace.PREFECT_SERVER_BYTES
@@ -315,7 +319,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+INTERRUPTED: list[int] = []  # the signal that interrupted this command, once it came
+
+
 def _terminate(signum, frame) -> None:
+    """SIGTERM and Ctrl-C: unwind, with the console quiet from now on (what is shut down logs nothing there:
+    Prefect's "Crash detected!", Dask's closed connections); the command says it was interrupted."""
+    INTERRUPTED.append(signum)
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
     raise KeyboardInterrupt(f"signal {signum}")
 
 
@@ -346,13 +357,17 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.errors import ShapeFlowError
 
     args = build_parser().parse_args(argv)
+    INTERRUPTED.clear()
     # SIGTERM (a scheduler, `kill`) unwinds like Ctrl-C, so that the Prefect server this command started,
     # its Dask cluster and the store lock are released instead of being left behind.
     signal.signal(signal.SIGTERM, _terminate)
+    signal.signal(signal.SIGINT, _terminate)
     logging.raiseExceptions = False  # a log the Prefect API refuses (its disk full) is no traceback on stderr
     try:
         return args.func(args)
     except Exception as exc:
+        if _interrupted(exc):
+            return _interrupted_message(args)
         if (full := disk_full(args, exc)) is not None:
             exc = full
         elif not isinstance(exc, ShapeFlowError | OSError):
@@ -361,8 +376,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"shapeflow {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"shapeflow {args.command}: interrupted; rerun the same command to resume", file=sys.stderr)
-        return 130
+        return _interrupted_message(args)
+
+
+def _interrupted(exc: BaseException | None) -> bool:
+    """Whether an exception came of an interrupt: a signal came (INTERRUPTED), or Prefect's TerminationSignal
+    is in it (raised inside a library that wraps what it catches, pydantic's serializer)."""
+    while exc is not None:
+        if INTERRUPTED or not isinstance(exc, Exception) or "TerminationSignal" in str(exc):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def _interrupted_message(args: argparse.Namespace) -> int:
+    print(f"shapeflow {args.command}: interrupted; rerun the same command to resume", file=sys.stderr)
+    return 130
 
 
 if __name__ == "__main__":

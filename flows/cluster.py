@@ -17,7 +17,7 @@ from collections.abc import Iterator
 
 from prefect_dask import DaskTaskRunner
 
-from flows.runtime import WORKER_ENV
+from flows.runtime import WORKER_ENV, kill_workers
 
 LOCAL_CLUSTER_KWARGS = {
     "threads_per_worker": 1,
@@ -86,6 +86,8 @@ def dask_cluster(address: str | None = None, n_workers: int = 2) -> Iterator[Clu
     try:
         yield cluster
     finally:
+        if not isinstance(sys.exc_info()[1], Exception | None):  # interrupted: Ctrl-C, Prefect's TerminationSignal
+            kill_workers(cluster.local)
         cluster.close()
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -38,6 +39,15 @@ def apply_quiet_env() -> None:
     """Set QUIET_ENV defaults (the user's own settings win). Call before Prefect is imported."""
     for key, value in QUIET_ENV.items():
         os.environ.setdefault(key, value)
+
+
+def kill_workers(cluster) -> None:
+    """Kill a LocalCluster's worker processes by PID, not restarted (a command interrupted: a busy worker
+    outlived the scheduler, logging tracebacks); their items' children die with them, every write is atomic."""
+    for nanny in list(cluster.workers.values()) if cluster is not None else []:
+        nanny.close_gracefully("interrupted")  # its nanny restarts it no more
+        with contextlib.suppress(ProcessLookupError, TypeError):
+            os.kill(nanny.pid, signal.SIGKILL)
 
 
 @contextlib.contextmanager
