@@ -59,8 +59,9 @@ def test_results_come_back_and_isolate_false_runs_in_process(monkeypatch):
         ItemLimits(max_seconds=0)
 
 
-def test_a_single_polygon_of_100000_vertices_fails_on_the_time_bound(tmp_path):
-    """Case 4: such a polygon kept the winding-number repair busy for over 10 minutes."""
+def test_a_single_polygon_of_100000_vertices_fails_as_it_is_read(tmp_path):
+    """Case 4: such a polygon kept the winding-number repair busy for over 10 minutes; bounded, it failed on
+    the time bound (issue 12); refused as it is read, it fails at once, naming the line (issue 20)."""
     folder = tmp_path / "data" / "01_raw" / "hostile"
     folder.mkdir(parents=True)
     angle = np.linspace(0, 2 * np.pi, 100_000, endpoint=False)
@@ -79,4 +80,4 @@ def test_a_single_polygon_of_100000_vertices_fails_on_the_time_bound(tmp_path):
     assert time.monotonic() - started < 60
     assert run.ready == ["tetra"]
     (failure,) = run.failures
-    assert failure.shape_id == "polygon" and "time bound of 5 s" in failure.reason
+    assert failure.shape_id == "polygon" and "line 100001: a polygon of 100000 vertices" in failure.reason
