@@ -170,24 +170,56 @@ def _stale_marker(store_path: Path) -> Path:
 
 
 def consolidate(store_path: Path) -> None:
-    """Rewrite the root's consolidated metadata (flows only, when a stage ends: see the module docstring)."""
+    """Rewrite the root's consolidated metadata (flows only, when a stage ends: see the module docstring).
+    While a record's metadata is unreadable (named by `verify`, recomputed by its stage) the copy cannot be
+    made: it is left marked stale, and rewritten at the end of a stage once the store is whole."""
+    restore_groups(store_path)
     _stale_marker(store_path).unlink(missing_ok=True)  # before: a record written meanwhile marks it again
-    with warnings.catch_warnings():
-        # zarr notes that consolidated metadata is not (yet) in the v3 spec; zarr and xarray read it.
-        warnings.filterwarnings("ignore", message="Consolidated metadata", category=UserWarning)
-        zarr.consolidate_metadata(str(store_path))
+    try:
+        with warnings.catch_warnings():
+            # zarr notes that consolidated metadata is not (yet) in the v3 spec; zarr and xarray read it.
+            warnings.filterwarnings("ignore", message="Consolidated metadata", category=UserWarning)
+            zarr.consolidate_metadata(str(store_path))
+    except Exception:  # noqa: BLE001 - zarr raises JSON, value and type errors for a damaged node's metadata
+        _stale_marker(store_path).touch()
+
+
+PLAIN_GROUP = {"attributes": {}, "zarr_format": 3, "node_type": "group"}  # every stage group's zarr.json
+
+
+def group_problem(store_path: Path, group: str) -> str | None:
+    """None when a stage group's zarr.json is what it always is (an empty group; or the group is not there
+    yet), else what is wrong with it, naming the file (`restore_groups` rewrites it)."""
+    path = Path(store_path) / group / "zarr.json"
+    try:
+        document = json.loads(path.read_bytes())
+    except FileNotFoundError:
+        return f"{path}: missing" if path.parent.is_dir() else None
+    except (OSError, ValueError) as exc:
+        return f"{path}: unreadable ({type(exc).__name__})"
+    if not isinstance(document, dict) or _node(document) != PLAIN_GROUP:
+        return f"{path}: not the empty group's metadata it was written as (edited)"
+    return None
+
+
+def restore_groups(store_path: Path) -> None:
+    """Write each stage group's zarr.json that is missing or not what it always is (it holds nothing else)."""
+    for group in STAGE_GROUPS:
+        path = Path(store_path) / group / "zarr.json"
+        if not path.is_file() or group_problem(store_path, group):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(path, json.dumps(PLAIN_GROUP, indent=2))
 
 
 def init_store(store_path: Path) -> None:
-    """Create the store and its stage groups if missing (called once by a flow before any task runs)."""
+    """Create the store and its stage groups if missing, or their metadata if edited (called once by a flow
+    before any task runs)."""
     path = Path(store_path)
     if path.exists() and not path.is_dir():
         raise StoreError(f"{store_path} is a file, not a Zarr store folder: move it away or change the layout")
-    if all((path / name / "zarr.json").is_file() for name in ("", *STAGE_GROUPS)):
-        return  # nothing to create (and the root's consolidated tree need not be parsed)
-    root = zarr.open_group(store_path, mode="a", use_consolidated=False)
-    for name in STAGE_GROUPS:
-        root.require_group(name)
+    if not (path / "zarr.json").is_file():  # (an existing root is not opened: its consolidated tree is big)
+        zarr.open_group(store_path, mode="a", use_consolidated=False)
+    restore_groups(path)
 
 
 def _require_store(store_path: Path) -> None:
@@ -203,9 +235,10 @@ def write_record(store_path: Path, group: str, name: str, arrays: dict[str, np.n
     group_dir = Path(store_path) / group
     final_dir = group_dir / name
     tmp_name = f"{TMP_PREFIX}{name}-{uuid.uuid4().hex[:8]}"
-    # The group is opened at its own folder: the root's zarr.json holds the whole consolidated tree, and
-    # parsing it for every record would cost more than writing the record.
-    record = zarr.open_group(group_dir, mode="a").create_group(tmp_name)
+    # The record is opened at its own folder: the root's zarr.json holds the whole consolidated tree, and
+    # parsing it for every record would cost more than writing the record; nor does a record depend on its
+    # stage group's metadata (rewritten by `restore_groups` when it is damaged).
+    record = zarr.open_group(group_dir / tmp_name, mode="w")
     for key, value in arrays.items():
         create_array(record, group, key, value)
     attrs = json.loads(json.dumps(attrs))  # plain JSON types only, fail here if not

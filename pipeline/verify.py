@@ -70,6 +70,8 @@ def verify_catalog(catalog: Catalog) -> Verification:
     except Exception as exc:  # noqa: BLE001 - unreadable root metadata, whatever zarr raises for it
         found.damaged[ROOT] = f"{store_path / 'zarr.json'}: the stage manifests are unreadable ({type(exc).__name__})"
     for group in store.STAGE_GROUPS:
+        if problem := store.group_problem(store_path, group):
+            found.damaged[group] = problem
         names = _records(store_path / group)
         found.checked[group] = len(names)
         for name in names:
@@ -95,8 +97,11 @@ def repair_catalog(catalog: Catalog, found: Verification) -> list[str]:
     elif CONSOLIDATED in found.damaged:
         store.consolidate(store_path)
         done.append(f"{CONSOLIDATED}: rewritten from the records' own metadata")
+    if groups := sorted(set(found.damaged) & set(store.STAGE_GROUPS)):
+        store.restore_groups(store_path)
+        done += [f"{group}: its metadata rewritten (an empty group)" for group in groups]
     for record, problem in sorted(found.damaged.items()):
-        if record in (ROOT, CONSOLIDATED):
+        if record in (ROOT, CONSOLIDATED) or record in store.STAGE_GROUPS:
             continue
         group, name = record.split("/", 1)
         store.remove_record(store_path, group, name)

@@ -1,6 +1,5 @@
 """The Zarr store: records land whole, keys survive, failures are kept (the lock: test_lock.py)."""
 
-
 import numpy as np
 import pytest
 
@@ -18,8 +17,9 @@ def store_path(tmp_path):
 
 def test_record_round_trip_and_overwrite(store_path):
     points = np.random.default_rng(0).normal(size=(100, 3)).astype(np.float32)
-    store.write_record(store_path, "shapes", "a", {"points": points, "empty": np.zeros((0, 3))},
-                       {"key": "k1", "nested": {"x": [1, 2]}})
+    store.write_record(
+        store_path, "shapes", "a", {"points": points, "empty": np.zeros((0, 3))}, {"key": "k1", "nested": {"x": [1, 2]}}
+    )
     arrays, attrs = store.read_record(store_path, "shapes", "a")
     np.testing.assert_array_equal(arrays["points"], points)
     assert arrays["empty"].shape == (0, 3)
@@ -87,3 +87,38 @@ def test_consolidated_metadata_follows_the_records_at_each_manifest(store_path):
     assert sorted(zarr.open_consolidated(store_path)["shapes"].group_keys()) == ["a", "b"]
     store.remove_record(store_path, "shapes", "b")
     assert stale.exists()
+
+
+def test_an_edited_stage_group_metadata_is_named_and_rewritten(store_path):
+    """A stage group's zarr.json (an empty group, always) edited or unreadable: records are still written,
+    `group_problem` names the file, and the stage's end (or init_store) rewrites it (issue 20, finding 1)."""
+    import zarr
+
+    store.write_record(store_path, "shapes", "a", {"vertices": np.ones((4, 3), np.float32)}, {"key": "k"})
+    group = store_path / "shapes" / "zarr.json"
+    group.write_text("{bad")
+    assert store.group_problem(store_path, "shapes").startswith(f"{group}: unreadable")
+    store.write_record(store_path, "shapes", "b", {"vertices": np.ones((2, 3), np.float32)}, {"key": "k"})
+    store.write_manifest(store_path, "preprocess", {"ready": ["a", "b"]})
+    assert store.group_problem(store_path, "shapes") is None
+    assert sorted(zarr.open_consolidated(store_path)["shapes"].group_keys()) == ["a", "b"]
+
+    group.write_text('{"attributes": {"x": 1}, "zarr_format": 3, "node_type": "array"}')
+    assert "edited" in store.group_problem(store_path, "shapes")
+    store.init_store(store_path)
+    assert store.group_problem(store_path, "shapes") is None and store.consolidated_problem(store_path) is None
+
+
+def test_a_record_with_unreadable_metadata_does_not_stop_the_stage_end(store_path):
+    """A record whose zarr.json is unreadable (its recompute failed, say) made consolidation raise a bare
+    JSONDecodeError at the stage's end: the manifest is written, the copy left marked stale."""
+    store.write_record(store_path, "shapes", "a", {"vertices": np.ones((4, 3), np.float32)}, {"key": "k"})
+    store.write_manifest(store_path, "preprocess", {"ready": ["a"]})
+    store.write_record(store_path, "shapes", "b", {"vertices": np.ones((4, 3), np.float32)}, {"key": "k"})
+    (store_path / "shapes" / "b" / "zarr.json").write_text("{not json")
+    store.write_manifest(store_path, "preprocess", {"ready": ["a"], "failed": ["b"]})
+    assert store.read_manifest(store_path, "preprocess")["failed"] == ["b"]
+    assert store_path.with_name(store_path.name + ".stale").exists()
+    store.remove_record(store_path, "shapes", "b")
+    store.write_manifest(store_path, "preprocess", {"ready": ["a"]})
+    assert not store_path.with_name(store_path.name + ".stale").exists()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from flows.registry import load_catalog
 from pipeline import store
-from pipeline.verify import describe, verify_catalog
+from pipeline.verify import describe, repair_catalog, verify_catalog
 from tests.conftest import write_tiny_catalog
 
 
@@ -20,3 +20,12 @@ def test_verify_says_there_is_no_model_when_none_was_trained(tmp_path):
 def test_verify_says_model_ok_for_a_whole_trained_model(copy_space):
     found = verify_catalog(copy_space)
     assert found.trained and "; model ok" in describe(found).splitlines()[0]
+
+
+def test_an_edited_stage_group_is_named_and_repaired(copy_space):
+    group = copy_space.store_path / "canonical" / "zarr.json"
+    group.write_text(group.read_text().replace('"group"', '"array"'))
+    found = verify_catalog(copy_space)
+    assert found.damaged == {"canonical": f"{group}: not the empty group's metadata it was written as (edited)"}
+    assert repair_catalog(copy_space, found) == ["canonical: its metadata rewritten (an empty group)"]
+    assert verify_catalog(copy_space).ok
