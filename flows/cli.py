@@ -78,6 +78,19 @@ def version() -> str:
         return "unknown (not installed)"
 
 
+class _VersionAction(argparse.Action):
+    """`--version`: the package's version and which CPU engine this machine runs (built only when asked)."""
+
+    def __init__(self, option_strings, dest, help=None):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from shapeflow_model import fused
+
+        print(f"shapeflow {version()}\n{fused.describe()}")
+        parser.exit()
+
+
 def _add_common(parser: argparse.ArgumentParser, dask: bool = True) -> None:
     parser.add_argument("catalog", help="catalog name in the catalog file (the built-in one is `demo`)")
     parser.add_argument("--catalog-file", default="data_catalog.yaml", help="path of data_catalog.yaml")
@@ -262,7 +275,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="shapeflow",
         description="ShapeFlow pipeline: learnable deformation spaces among 3D shapes, on Prefect + Dask.",
     )
-    parser.add_argument("--version", action="version", version=f"shapeflow {version()}")
+    parser.add_argument("--version", action=_VersionAction, help="the version, and the CPU engine of this machine")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for stage in STAGES:
         p = sub.add_parser(stage.name, help=stage.help)

@@ -441,7 +441,10 @@ def _size_bucket(points: int) -> int:
 
 def _guard_key(cfg, points: int, grad: bool) -> str:
     lib = library()
-    shape = (cfg.widths, cfg.latent_size, cfg.activation, cfg.skip_input, cfg.symmetry_plane)
+    shape = f"{' x '.join(map(str, cfg.widths))} {cfg.activation}, latent {cfg.latent_size}" + (
+        ", x fed to every layer" if cfg.skip_input else ""
+    )
+    shape += f", mirror {cfg.symmetry_plane}" if cfg.symmetry_plane else ""
     cpu = hashlib.sha256(_cpu_signature().encode()).hexdigest()[:12]
     return (
         f"{cpu}|{lib.path.name}|{shape}|{'train' if grad else 'solve'}|points<2^{_size_bucket(points)}"

@@ -72,7 +72,9 @@ def test_version_and_status_as_json(tmp_path, capsys):
 
     with pytest.raises(SystemExit) as exited:
         cli.main(["--version"])
-    assert exited.value.code == 0 and capsys.readouterr().out.startswith("shapeflow ")
+    out = capsys.readouterr().out
+    assert exited.value.code == 0 and out.startswith("shapeflow ")
+    assert "\nfused CPU engine: " in out  # which engine this machine runs, and how it was chosen
     catalog_file, out = write_tiny_catalog(tmp_path), tmp_path / "status.json"
     assert cli.main(["status", "tiny", "--catalog-file", str(catalog_file), "--json", "--summary-json", str(out)]) == 0
     printed = json.loads(capsys.readouterr().out)
