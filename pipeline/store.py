@@ -368,7 +368,10 @@ def write_manifest(store_path: Path, stage: str, manifest: dict[str, Any]) -> No
     metadata kept), then consolidate when records changed since the last time (flows only, once per stage
     run)."""
     document = _root_document(store_path)
-    document.setdefault("attributes", {})[stage] = json.loads(json.dumps(manifest))
+    attributes = document.setdefault("attributes", {})
+    attributes[stage] = json.loads(json.dumps(manifest))
+    digests = attributes.get(MANIFEST_DIGESTS)
+    attributes[MANIFEST_DIGESTS] = {**(digests if isinstance(digests, dict) else {}), stage: _digest(attributes[stage])}
     atomic_write(Path(store_path) / "zarr.json", json.dumps(document, indent=2))
     stale = _stale_marker(store_path).exists() or not document.get("consolidated_metadata")
     if stale or consolidated_problem(store_path, document):
@@ -405,5 +408,38 @@ def consolidated_problem(
     return None
 
 
+MANIFEST_DIGESTS = "_manifests"  # root attr: {stage: sha256 of its manifest as written}
+
+
+def _digest(manifest: Any) -> str:
+    return integrity.digest(json.dumps(manifest, sort_keys=True).encode())
+
+
+def manifest_problem(store_path: Path, stage: str, attributes: dict[str, Any] | None = None) -> str | None:
+    """None when the stage's manifest in the root attrs is as written (or absent, or of an older version
+    without a digest), else what is wrong, naming the file."""
+    attributes = read_root_attrs(store_path) if attributes is None else attributes
+    digests = attributes.get(MANIFEST_DIGESTS)
+    written = digests.get(stage) if isinstance(digests, dict) else None
+    if stage in attributes and written is not None and _digest(attributes[stage]) != written:
+        return f"{Path(store_path) / 'zarr.json'}: the {stage} manifest differs from what was written (edited)"
+    return None
+
+
+def manifest_stages(store_path: Path) -> list[str]:
+    """The stages with a manifest in the root attrs."""
+    return sorted(k for k in read_root_attrs(store_path) if k != MANIFEST_DIGESTS)
+
+
 def read_manifest(store_path: Path, stage: str) -> dict[str, Any]:
-    return read_root_attrs(store_path).get(stage, {})
+    """The stage's manifest; an edited one reads as none (`verify` names it): the stage runs again and
+    writes it anew, finding its records by their keys."""
+    attributes = read_root_attrs(store_path)
+    return {} if manifest_problem(store_path, stage, attributes) else attributes.get(stage, {})
+
+
+def drop_manifest(store_path: Path, stage: str) -> None:
+    """Remove a stage's manifest from the root attrs (`verify --repair` of an edited one)."""
+    document = _root_document(store_path)
+    document.get("attributes", {}).pop(stage, None)
+    atomic_write(Path(store_path) / "zarr.json", json.dumps(document, indent=2))

@@ -80,6 +80,9 @@ def verify_catalog(catalog: Catalog) -> Verification:
                 found.unchecked.append(f"{group}/{name}")
             elif problem:
                 found.damaged[f"{group}/{name}"] = problem
+    for stage in store.manifest_stages(store_path) if ROOT not in found.damaged else []:
+        if problem := store.manifest_problem(store_path, stage):
+            found.damaged[f"{ROOT} {stage} manifest"] = problem
     if ROOT not in found.damaged and (problem := store.consolidated_problem(store_path, damaged=found.damaged)):
         found.damaged[CONSOLIDATED] = problem
     if ROOT not in found.damaged and (model := ModelManifest.read(store_path)) is not None and model.checkpoint:
@@ -101,7 +104,11 @@ def repair_catalog(catalog: Catalog, found: Verification) -> list[str]:
         store.restore_groups(store_path)
         done += [f"{group}: its metadata rewritten (an empty group)" for group in groups]
     for record, problem in sorted(found.damaged.items()):
-        if record in (ROOT, CONSOLIDATED) or record in store.STAGE_GROUPS:
+        if record.startswith(f"{ROOT} ") and ROOT not in found.damaged:  # an edited manifest: its stage rewrites it
+            stage = record.split(" ")[1]
+            store.drop_manifest(store_path, stage)
+            done.append(f"{record}: removed; the next `shapeflow {stage} {catalog.name}` writes it anew")
+        if record.startswith(ROOT) or record == CONSOLIDATED or record in store.STAGE_GROUPS:
             continue
         group, name = record.split("/", 1)
         store.remove_record(store_path, group, name)

@@ -122,3 +122,32 @@ def test_a_record_with_unreadable_metadata_does_not_stop_the_stage_end(store_pat
     store.remove_record(store_path, "shapes", "b")
     store.write_manifest(store_path, "preprocess", {"ready": ["a"]})
     assert not store_path.with_name(store_path.name + ".stale").exists()
+
+
+def test_an_edited_manifest_reads_as_none_and_is_named(store_path):
+    """The stage manifests (the root's attrs) are metadata too: one edited as valid JSON is not trusted."""
+    import json
+
+    store.write_manifest(store_path, "preprocess", {"ready": ["a", "b"]})
+    store.write_manifest(store_path, "train", {"checkpoint": "c"})
+    root = store_path / "zarr.json"
+    document = json.loads(root.read_text())
+    document["attributes"]["preprocess"]["ready"] = ["a"]
+    root.write_text(json.dumps(document))
+    assert store.read_manifest(store_path, "preprocess") == {}  # as if the stage had not run: it runs again
+    assert (
+        store.manifest_problem(store_path, "preprocess")
+        == f"{root}: the preprocess manifest differs from what was written (edited)"
+    )
+    assert (
+        store.read_manifest(store_path, "train") == {"checkpoint": "c"}
+        and store.manifest_problem(store_path, "train") is None
+    )
+    store.write_manifest(store_path, "preprocess", {"ready": ["a", "b"]})
+    assert store.read_manifest(store_path, "preprocess") == {"ready": ["a", "b"]}
+
+    document = json.loads(root.read_text())
+    del document["attributes"][store.MANIFEST_DIGESTS]  # a store of an older version: accepted as it is
+    document["attributes"]["preprocess"]["ready"] = ["a"]
+    root.write_text(json.dumps(document))
+    assert store.read_manifest(store_path, "preprocess") == {"ready": ["a"]}
