@@ -50,6 +50,10 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         yield tmp
         make_readable(tmp)
         os.replace(tmp, final)
+    except OSError as exc:
+        if exc.filename is None:  # a write() that found no space names no file: name the one written
+            raise OSError(exc.errno, exc.strerror, str(final)) from exc
+        raise
     finally:
         tmp.unlink(missing_ok=True)
 

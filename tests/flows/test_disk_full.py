@@ -31,7 +31,7 @@ def small_disk(tmp_path):
     try:
         yield disk
     finally:
-        subprocess.run(["umount", str(disk)], check=True)
+        subprocess.run(["umount", "--lazy", str(disk)], check=True)
 
 
 def fill(disk: Path, leave: int) -> Path:
@@ -91,3 +91,45 @@ def test_a_full_disk_names_the_stage_and_a_rerun_after_freeing_space_completes(s
     fill(small_disk, MB)
     line = one_error_line(shapeflow(*run, "--stages", "assets", env=dict(os.environ, SHAPEFLOW_FUSED="0")))
     assert f"disk full: assets cannot write {catalog.store_path.parent}: " in line and "about 6.0 MB needed" in line
+
+
+def _fill_the_disk(item, state):
+    from pipeline.files import atomic_write
+
+    atomic_write(state / f"{item.id}.bin", b"\0" * (64 * MB))  # more than the disk holds
+
+
+def test_an_item_that_fills_the_disk_stops_its_stage_naming_the_file(small_disk):
+    """The item runs in its own process (pipeline.stages.limits) and its failure comes back as text; the
+    runner reads the full disk and the file out of it and stops the stage instead of filing the item as
+    failed (a reason naming no file names the store)."""
+    from flows.runner import _stop_when_disk_full
+    from pipeline.errors import DiskFullError
+    from pipeline.stages.base import Item, ItemStage, process_items
+
+    catalog = load_catalog(write_folder_catalog(small_disk, 1)[0], "chairs")
+    stage = ItemStage(name="fill", group=None, prepare=lambda folder: folder, run=_fill_the_disk)
+    outcomes = process_items(stage, [Item("a", "k")], small_disk)
+    assert not outcomes[0].ok and "[Errno 28]" in outcomes[0].reason
+    with pytest.raises(DiskFullError) as raised:
+        _stop_when_disk_full(stage, catalog, outcomes, 2 * MB)
+    assert str(raised.value).startswith(f"disk full: fill cannot write {small_disk / 'a.bin'}: ")
+    assert str(raised.value).endswith(" MB free there, about 2.0 MB needed; free some space and rerun the same command")
+
+
+def test_a_full_disk_in_the_flow_is_one_line_naming_the_stage(copy_space, prefect_server, monkeypatch, capsys):
+    """A write of the flow itself (here the report page) that finds no space: one line, exit 2."""
+    from flows import cli
+    from tests.flows.test_cli_integrity import main
+
+    page = copy_space.layout.report_page
+
+    def full(path, data):
+        raise OSError(28, "No space left on device", str(path))
+
+    monkeypatch.setattr("pipeline.stages.report.write_report", full)
+    catalog_file = str(copy_space.store_path.parents[2] / "data_catalog.yaml")
+    code, _, err = main(["report", "tiny", "--catalog-file", catalog_file, "--no-progress"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith(f"shapeflow report: error: disk full: report cannot write {page}: ")
+    assert cli.INTERRUPTED == []
