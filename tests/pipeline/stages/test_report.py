@@ -12,6 +12,7 @@ from pipeline.records import ModelManifest, ReportManifest, read_manifest
 from pipeline.report import render_report_html
 from pipeline.stages import assets, report
 from pipeline.stages.base import run_items
+from pipeline.verify import verify_catalog
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 STAGES = ("preprocess", "train", "canonicalize", "correspond", "assets")
@@ -85,7 +86,9 @@ def test_a_damaged_page_or_rendering_is_rewritten_and_a_stray_one_removed(copy_s
     assert _page(catalog) == f"{page}: not written yet" and _page(catalog) is None
     written = page.read_bytes()
     page.write_bytes(written.replace(b"<html", b"<HTML", 1))  # same size, other bytes
-    assert _page(catalog) == f"{page}: checksum mismatch (the file's bytes changed)"
+    problem = f"{page}: checksum mismatch (the file's bytes changed)"
+    assert verify_catalog(catalog).damaged == {"(report)": problem}  # verify names it too
+    assert _page(catalog) == problem and verify_catalog(catalog).ok
     rendering = sorted(renderings.iterdir())[0]
     rendering.unlink()
     (renderings / "canonical_gone.png").write_bytes(b"a shape no longer shown")
