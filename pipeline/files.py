@@ -93,11 +93,16 @@ def remove_temporaries(*folders: Path) -> int:
     so that no writer of the catalog is running). Returns how many were removed."""
     found = [p for folder in folders if Path(folder).is_dir() for p in Path(folder).rglob(f"{TMP_PREFIX}*")]
     for path in sorted(found, reverse=True):  # deepest first
-        if path.is_dir() and not path.is_symlink():
-            shutil.rmtree(path, ignore_errors=True)
-        else:
-            path.unlink(missing_ok=True)
+        remove_path(path)
     return len(found)
+
+
+def remove_path(path: Path) -> None:
+    """Remove a folder with what it holds, or a file (or a link) in its place."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)
 
 
 def replace_dir(new: Path, final: Path) -> None:
@@ -108,7 +113,7 @@ def replace_dir(new: Path, final: Path) -> None:
         os.rename(final, trash)
     os.rename(new, final)
     if trash is not None:
-        shutil.rmtree(trash, ignore_errors=True)
+        remove_path(trash)
 
 
 def file_sha256(path: str | os.PathLike) -> str:

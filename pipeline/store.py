@@ -36,7 +36,6 @@ copies (`consolidated_problem`, by `verify`) and rewritten at a stage's end when
 from __future__ import annotations
 
 import json
-import shutil
 import time
 import uuid
 import warnings
@@ -50,7 +49,7 @@ import zarr
 
 from pipeline import integrity, outputs
 from pipeline.errors import DamagedRecordError, StoreError
-from pipeline.files import TMP_PREFIX, atomic_write, replace_dir
+from pipeline.files import TMP_PREFIX, atomic_write, remove_path, replace_dir
 
 STAGE_GROUPS = ("survey", "shapes", "canonical", "correspondence", "assets", "failures")
 UNCHECKED = "written by an older version (without checksums of its metadata)"
@@ -314,7 +313,7 @@ def record_problem(store_path: Path, group: str, name: str, deep: bool = True) -
 def remove_record(store_path: Path, group: str, name: str) -> None:
     if (Path(store_path) / group / name).exists():
         _stale_marker(store_path).touch()
-        shutil.rmtree(Path(store_path) / group / name, ignore_errors=True)
+        remove_path(Path(store_path) / group / name)
 
 
 def clean_temporaries(store_path: Path) -> int:
@@ -325,7 +324,7 @@ def clean_temporaries(store_path: Path) -> int:
         if group_dir.is_dir():
             for child in group_dir.iterdir():
                 if child.name.startswith(TMP_PREFIX):
-                    shutil.rmtree(child, ignore_errors=True)
+                    remove_path(child)
                     removed += 1
     return removed
 

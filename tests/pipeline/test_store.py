@@ -151,3 +151,15 @@ def test_an_edited_manifest_reads_as_none_and_is_named(store_path):
     document["attributes"]["preprocess"]["ready"] = ["a"]
     root.write_text(json.dumps(document))
     assert store.read_manifest(store_path, "preprocess") == {"ready": ["a"]}
+
+
+def test_a_file_in_the_place_of_a_record_is_replaced_and_leaves_nothing_behind(store_path):
+    (store_path / "shapes" / "a").write_text("not a record")
+    (store_path / "shapes" / f"{TMP_PREFIX}b-1234").write_text("left by a killed writer")
+    assert store.list_records(store_path, "shapes") == {}
+    store.write_record(store_path, "shapes", "a", {"x": np.ones(3)}, {"key": "k"})
+    assert store.clean_temporaries(store_path) == 1
+    assert sorted(p.name for p in (store_path / "shapes").iterdir()) == ["a", "zarr.json"]
+    (store_path / "shapes" / "c").write_text("x")
+    store.remove_record(store_path, "shapes", "c")
+    assert not (store_path / "shapes" / "c").exists()
