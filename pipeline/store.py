@@ -390,10 +390,13 @@ def consolidated_problem(
     consolidated metadata, or whose records changed since it was written (the stale marker: it is rewritten
     when the stage ends), has nothing to compare. The store's own readers never use the copy."""
     document = _root_document(store_path) if document is None else document
-    entries = (document.get("consolidated_metadata") or {}).get("metadata") or {}
+    copy = document.get("consolidated_metadata") or {}
+    entries = (copy.get("metadata") or {}) if isinstance(copy, dict) else None
     if _stale_marker(store_path).exists():
         return None
     root = Path(store_path) / "zarr.json"
+    if not isinstance(entries, dict):
+        return f"{root}: the consolidated metadata is not a listing of nodes (edited)"
     for name, entry in sorted(entries.items()):
         if any(part.startswith(TMP_PREFIX) for part in name.split("/")) or "/".join(name.split("/")[:2]) in damaged:
             continue  # a record being written when the copy was made, or one found damaged

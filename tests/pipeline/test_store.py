@@ -163,3 +163,17 @@ def test_a_file_in_the_place_of_a_record_is_replaced_and_leaves_nothing_behind(s
     (store_path / "shapes" / "c").write_text("x")
     store.remove_record(store_path, "shapes", "c")
     assert not (store_path / "shapes" / "c").exists()
+
+
+@pytest.mark.parametrize("copy", [5, "x", {"metadata": 5}, {"metadata": {"shapes/a": 3}}])
+def test_a_consolidated_copy_edited_out_of_shape_is_named_and_rewritten(store_path, copy):
+    import json
+
+    store.write_record(store_path, "shapes", "a", {"x": np.ones(3)}, {"key": "k"})
+    store.write_manifest(store_path, "preprocess", {})
+    document = json.loads((store_path / "zarr.json").read_text())
+    document["consolidated_metadata"] = copy
+    (store_path / "zarr.json").write_text(json.dumps(document))
+    assert str(store_path / "zarr.json") in store.consolidated_problem(store_path)
+    store.write_manifest(store_path, "preprocess", {})
+    assert store.consolidated_problem(store_path) is None
