@@ -93,6 +93,9 @@ def check_record(
     written = attrs.get(INTEGRITY_ATTR)
     if not isinstance(written, dict):
         return None
+    shapes = (("arrays", list), ("chunks", dict), ("metadata", dict), ("version", int))
+    if not all(isinstance(written.get(key, kind()), kind) for key, kind in shapes):
+        return f"{record_dir / METADATA}: the record's ledger is not one (edited)"
     if "attributes" in written and attributes_digest(attrs) != written["attributes"]:
         return f"{record_dir / METADATA}: the record's attributes differ from what was written (edited)"
     wanted = set(written.get("arrays", [])) if arrays is None else set(arrays)
@@ -120,11 +123,12 @@ def check_record(
 
 def array_names(attrs: dict[str, Any]) -> list[str]:
     """The arrays a record was written with (none listed for a record of an older version)."""
-    written = attrs.get(INTEGRITY_ATTR)
-    return list(written.get("arrays", [])) if isinstance(written, dict) else []
+    arrays = attrs.get(INTEGRITY_ATTR, {}).get("arrays") if isinstance(attrs.get(INTEGRITY_ATTR), dict) else None
+    return [name for name in arrays if isinstance(name, str)] if isinstance(arrays, list) else []
 
 
 def has_listing(attrs: dict[str, Any]) -> bool:
     """Whether the record was written with this version's ledger (its chunks and its metadata)."""
     written = attrs.get(INTEGRITY_ATTR)
-    return isinstance(written, dict) and written.get("version", 1) >= LEDGER_VERSION
+    version = written.get("version", 1) if isinstance(written, dict) else 0
+    return isinstance(version, int) and version >= LEDGER_VERSION

@@ -240,3 +240,22 @@ def test_a_record_of_the_chunks_only_ledger_is_recomputed_once(copy_space):
     assert verify_catalog(copy_space).unchecked == ["shapes/chair_0002"]
     assert [o.id for o in preprocess_in_memory(copy_space).outcomes] == ["chair_0002"]
     assert not preprocess_in_memory(copy_space).outcomes and not verify_catalog(copy_space).unchecked
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [{"chunks": 5}, {"arrays": "faces"}, {"metadata": []}, {"version": "2"}, {"chunks": {"faces/c/0/0": 1}}],
+    ids=["chunks", "arrays", "metadata", "version", "size"],
+)
+def test_an_edited_ledger_is_damage_not_a_crash(tmp_path, edit):
+    """The ledger itself edited (valid JSON, another shape or other figures): named, never a traceback."""
+    store_path = tmp_path / "s.zarr"
+    store.init_store(store_path)
+    store.write_record(store_path, "shapes", "a", {"faces": np.arange(12).reshape(4, 3)}, {"key": "k"})
+    meta = store_path / "shapes" / "a" / "zarr.json"
+    doc = json.loads(meta.read_text())
+    doc["attributes"]["_integrity"].update(edit)
+    meta.write_text(json.dumps(doc))
+    assert str(meta.parent) in store.record_problem(store_path, "shapes", "a")
+    with pytest.raises(DamagedRecordError):
+        store.read_record(store_path, "shapes", "a")
