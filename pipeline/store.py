@@ -289,6 +289,8 @@ def list_records(store_path: Path, group: str) -> dict[str, dict[str, Any]]:
             attrs = json.loads(meta.read_text()).get("attributes", {})
         except (OSError, ValueError, AttributeError):
             continue  # unreadable metadata: treated as absent, so the stage redoes it
+        if not isinstance(attrs, dict):
+            continue  # as unreadable
         attrs.pop(integrity.INTEGRITY_ATTR, None)
         records[child.name] = attrs
     return records
@@ -303,6 +305,8 @@ def record_problem(store_path: Path, group: str, name: str, deep: bool = True) -
         attrs = json.loads((record_dir / "zarr.json").read_bytes()).get("attributes", {})
     except (OSError, ValueError, AttributeError) as exc:
         return f"{record_dir / 'zarr.json'}: record metadata unreadable ({type(exc).__name__})"
+    if not isinstance(attrs, dict):
+        return f"{record_dir / 'zarr.json'}: record metadata unreadable (its attributes are not a mapping)"
     # and the files it owns outside the store (an asset's PLY and GLB files): pipeline.outputs
     problem = integrity.check_record(record_dir, attrs, deep=deep) or outputs.problem(
         record_dir, attrs.get(outputs.FILES_ATTR), deep

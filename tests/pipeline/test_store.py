@@ -177,3 +177,16 @@ def test_a_consolidated_copy_edited_out_of_shape_is_named_and_rewritten(store_pa
     assert str(store_path / "zarr.json") in store.consolidated_problem(store_path)
     store.write_manifest(store_path, "preprocess", {})
     assert store.consolidated_problem(store_path) is None
+
+
+def test_a_record_whose_attributes_are_not_a_mapping_is_unreadable_not_a_crash(store_path):
+    import json
+
+    store.write_record(store_path, "shapes", "a", {"x": np.ones(3)}, {"key": "k"})
+    meta = store_path / "shapes" / "a" / "zarr.json"
+    meta.write_text(json.dumps({**json.loads(meta.read_text()), "attributes": ["key", "k"]}))
+    assert store.list_records(store_path, "shapes") == {}  # as absent: its stage writes it anew
+    assert (
+        store.record_problem(store_path, "shapes", "a")
+        == f"{meta}: record metadata unreadable (its attributes are not a mapping)"
+    )
