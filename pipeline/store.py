@@ -30,7 +30,9 @@ normalised frame.
 Every array carries a checksum and every record's ledger lists its chunk files and the sha256 of its
 metadata (`pipeline.integrity`): a read checks them (`DamagedRecordError` names the file), and
 `record_problem` says whether a record is whole. The consolidated copy is checked against the files it
-copies (`consolidated_problem`, by `verify`) and rewritten at a stage's end when it differs.
+copies (`consolidated_problem`, by `verify`) and rewritten at a stage's end when it differs; the stage
+groups' own zarr.json (empty groups) are rewritten when edited (`restore_groups`); each manifest's sha256
+is kept beside it (`MANIFEST_DIGESTS`): an edited manifest reads as none, and its stage writes it anew.
 """
 
 from __future__ import annotations
