@@ -68,7 +68,8 @@ def report_key(catalog: Catalog, manifests: dict[str, Manifest | None]) -> str:
     shown = {s: {k: v for k, v in m.items() if k not in volatile} for s, m in stored.items()}
     failures = [asdict(f) for f in store.list_failures(catalog.store_path)]
     embedded = [_text(path) for _, path in embedded_tables(catalog)] + [_text(catalog.layout.correspondence_error)]
-    present = [href for _, href in _links(catalog, manifests.get("train"))]
+    runs = _href(catalog, catalog.layout.runs)  # there from the end of the first run on: no reason to redo it
+    present = [href for _, href in _links(catalog, manifests.get("train")) if href != runs]
     present += [href for row in _asset_rows(catalog, manifests.get("assets")) for href in row["files"].values()]
     return content_key(STAGE, shown, failures, embedded, present)
 
