@@ -164,10 +164,16 @@ def create_array(record: zarr.Group, group: str, name: str, value: np.ndarray) -
         array.attrs.update(attrs)
 
 
-def _stale_marker(store_path: Path) -> Path:
-    """A file beside the store that says records changed since the metadata was last consolidated."""
+def _stale_marker(store_path: Path, suffix: str = ".stale") -> Path:
+    """A file beside the store that says records changed since the metadata was last consolidated (or, with
+    `.consolidating`, that a consolidation began and has not ended)."""
     store_path = Path(store_path)
-    return store_path.with_name(store_path.name + ".stale")
+    return store_path.with_name(store_path.name + suffix)
+
+
+def _stale(store_path: Path) -> bool:
+    """Whether the consolidated copy may lag the records (it is rewritten when a stage ends)."""
+    return _stale_marker(store_path).exists() or _stale_marker(store_path, ".consolidating").exists()
 
 
 def consolidate(store_path: Path) -> None:
@@ -175,6 +181,8 @@ def consolidate(store_path: Path) -> None:
     While a record's metadata is unreadable (named by `verify`, recomputed by its stage) the copy cannot be
     made: it is left marked stale, and rewritten at the end of a stage once the store is whole."""
     restore_groups(store_path)
+    busy = _stale_marker(store_path, ".consolidating")
+    busy.touch()  # a command killed before the copy is whole leaves it known to lag
     _stale_marker(store_path).unlink(missing_ok=True)  # before: a record written meanwhile marks it again
     try:
         with warnings.catch_warnings():
@@ -183,6 +191,7 @@ def consolidate(store_path: Path) -> None:
             zarr.consolidate_metadata(str(store_path))
     except Exception:  # noqa: BLE001 - zarr raises JSON, value and type errors for a damaged node's metadata
         _stale_marker(store_path).touch()
+    busy.unlink(missing_ok=True)
 
 
 PLAIN_GROUP = {"attributes": {}, "zarr_format": 3, "node_type": "group"}  # every stage group's zarr.json
@@ -378,7 +387,7 @@ def write_manifest(store_path: Path, stage: str, manifest: dict[str, Any]) -> No
     digests = attributes.get(MANIFEST_DIGESTS)
     attributes[MANIFEST_DIGESTS] = {**(digests if isinstance(digests, dict) else {}), stage: _digest(attributes[stage])}
     atomic_write(Path(store_path) / "zarr.json", json.dumps(document, indent=2))
-    stale = _stale_marker(store_path).exists() or not document.get("consolidated_metadata")
+    stale = _stale(store_path) or not document.get("consolidated_metadata")
     if stale or consolidated_problem(store_path, document):
         consolidate(store_path)
 
@@ -398,7 +407,7 @@ def consolidated_problem(
     document = _root_document(store_path) if document is None else document
     copy = document.get("consolidated_metadata") or {}
     entries = (copy.get("metadata") or {}) if isinstance(copy, dict) else None
-    if _stale_marker(store_path).exists():
+    if _stale(store_path):
         return None
     root = Path(store_path) / "zarr.json"
     if not isinstance(entries, dict):

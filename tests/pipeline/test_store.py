@@ -190,3 +190,18 @@ def test_a_record_whose_attributes_are_not_a_mapping_is_unreadable_not_a_crash(s
         store.record_problem(store_path, "shapes", "a")
         == f"{meta}: record metadata unreadable (its attributes are not a mapping)"
     )
+
+
+def test_a_consolidation_killed_half_way_leaves_the_copy_known_to_lag(store_path):
+    """kill -9 after the stale marker went but before the copy was written: the copy lags the records and
+    is not damage; the next stage's end rewrites it."""
+    store.write_record(store_path, "shapes", "a", {"x": np.ones(3)}, {"key": "k"})
+    store.write_manifest(store_path, "preprocess", {})
+    store.write_record(store_path, "shapes", "a", {"x": np.zeros(3)}, {"key": "k2"})
+    store_path.with_name(store_path.name + ".stale").unlink()  # what consolidate does first ...
+    store_path.with_name(store_path.name + ".consolidating").touch()  # ... after it marks that it began
+    assert store.consolidated_problem(store_path) is None
+    store.write_manifest(store_path, "preprocess", {})
+    assert store.consolidated_problem(store_path) is None
+    assert not store_path.with_name(store_path.name + ".consolidating").exists()
+    assert store.read_record(store_path, "shapes", "a")[1]["key"] == "k2"
