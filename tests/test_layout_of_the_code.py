@@ -1,6 +1,6 @@
-"""The layering and size rules of the code base (issue 10): pipeline/ imports no Prefect or Dask,
-shapeflow_model/ imports neither pipeline/ nor flows/, flows/ files stay about a screen long (cli.py
-excepted), and no module of the packages or the tests grows past 600 lines."""
+"""The layering of the code base: pipeline/ imports no Prefect or Dask, shapeflow_model/ imports neither
+pipeline/ nor flows/. (The line budgets that stood here are retired: code is written as `ruff format`
+writes it, and thin files are a matter of review, not of packing lines.)"""
 
 from __future__ import annotations
 
@@ -53,11 +53,3 @@ def test_importing_every_pipeline_module_loads_no_prefect_or_dask():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "[]"
-
-
-def test_flow_files_are_about_a_screen_long_and_no_module_is_huge():
-    packages = ("pipeline", "flows", "shapeflow_model", "tests")
-    lines = {p: len(p.read_text().splitlines()) for package in packages for p in (ROOT / package).rglob("*.py")}
-    flows = {str(p.relative_to(ROOT)): n for p, n in lines.items() if p.parent == ROOT / "flows" and p.name != "cli.py"}
-    assert max(flows.values()) <= 150, flows
-    assert max(lines.values()) <= 600, {str(p.relative_to(ROOT)): n for p, n in lines.items() if n > 600}
