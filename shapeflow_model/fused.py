@@ -747,7 +747,8 @@ class _Leg(torch.autograd.Function):
             )
 
         _run([call(r, lo, hi) for r, (lo, hi) in enumerate(ranges)])
-        if ctx.kept:
+        if ctx.kept:  # a second backward (retain_graph) solves the leg again: the buffer is reused
+            ctx.kept = False
             _tapes.give_back(tapes)
         g_params = layout.unpack_grads(grads.sum(0))
         return (None, g_x, g_a.sum(0), g_d.sum(0), g_s.sum(0), None, *g_params)

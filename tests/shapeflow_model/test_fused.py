@@ -93,6 +93,19 @@ def test_the_backward_is_the_same_with_the_tape_kept_or_solved_again(target, mon
         assert torch.equal(a, b)  # the same arithmetic: the tape is what the solve computes again
 
 
+def test_a_second_backward_through_a_retained_graph_gives_the_same_gradients():
+    # The first backward hands the kept tape back for reuse; the second must not read a reused buffer.
+    cfg = FlowConfig.preset("light")
+    model = Deformer(cfg, generator=torch.Generator().manual_seed(6))
+    x, z = torch.rand(2, 40, 3) - 0.5, torch.randn(2, cfg.latent_size)
+    loss = model.to_hub(x, z).square().sum()
+    first = torch.autograd.grad(loss, list(model.parameters()), retain_graph=True)
+    model.to_hub(torch.rand(2, 40, 3), z).sum().backward()  # another leg takes the pooled buffer
+    second = torch.autograd.grad(loss, list(model.parameters()))
+    for a, b in zip(first, second, strict=True):
+        assert torch.equal(a, b)
+
+
 def test_constant_field_moves_every_point_by_scale_times_velocity():
     # w_o = 0: h(x, z) = b_o everywhere, so RK4 is exact: Phi_i0(x) = x + |z| b_o.
     model = Deformer(FlowConfig.preset("light"))
