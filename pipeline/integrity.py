@@ -33,8 +33,6 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 ARRAY_CODECS: dict[str, Any] = {"compressors": (ZstdCodec(level=0), Crc32cCodec())}
 INTEGRITY_ATTR = "_integrity"
 METADATA = "zarr.json"
-
-
 LEDGER_VERSION = 2  # 2: chunks, array metadata and the record's attributes; 1 (older): chunks only
 
 
@@ -84,6 +82,15 @@ def _metadata_problem(path: Path, written: str | None) -> str | None:
     return None
 
 
+def _unlisted(record_dir: Path, array: str, chunks: dict[str, int]) -> Path | None:
+    """The first file of an array's folder that is neither its metadata nor a chunk the ledger lists (a
+    chunk of fill values is never written: one added there would be read)."""
+    for path in sorted((record_dir / array).rglob("*")):
+        if path.is_file() and path.name != METADATA and path.relative_to(record_dir).as_posix() not in chunks:
+            return path
+    return None
+
+
 def check_record(
     record_dir: Path, attrs: dict[str, Any], arrays: list[str] | None = None, deep: bool = False
 ) -> str | None:
@@ -94,16 +101,28 @@ def check_record(
     if not isinstance(written, dict):
         return None
     shapes = (("arrays", list), ("chunks", dict), ("metadata", dict), ("version", int))
-    if not all(isinstance(written.get(key, kind()), kind) for key, kind in shapes):
+    if not all(isinstance(written.get(key, kind()), kind) for key, kind in shapes) or not all(
+        isinstance(name, str) for name in written.get("arrays", [])
+    ):
         return f"{record_dir / METADATA}: the record's ledger is not one (edited)"
-    if "attributes" in written and attributes_digest(attrs) != written["attributes"]:
+    current = written.get("version", 1) >= LEDGER_VERSION  # everything listed: a digest missing is damage
+    if (current or "attributes" in written) and attributes_digest(attrs) != written.get("attributes"):
         return f"{record_dir / METADATA}: the record's attributes differ from what was written (edited)"
-    wanted = set(written.get("arrays", [])) if arrays is None else set(arrays)
+    listed = set(written.get("arrays", []))
+    wanted = listed if arrays is None else set(arrays)
     metadata = written.get("metadata", {})
-    for name in sorted(wanted & set(written.get("arrays", []))):
-        problem = _metadata_problem(record_dir / name / METADATA, metadata.get(f"{name}/{METADATA}"))
+    for name in sorted(wanted):
+        if name not in listed:
+            if current and (record_dir / name).exists():
+                return f"{record_dir / name}: an array its record's ledger does not list (added or the ledger edited)"
+            continue
+        problem = _metadata_problem(
+            record_dir / name / METADATA, metadata.get(f"{name}/{METADATA}", "" if current else None)
+        )
         if problem:
             return problem
+        if deep and current and (extra := _unlisted(record_dir, name, written["chunks"])):
+            return f"{extra}: a chunk file its record's ledger does not list (added)"
     for relative, size in written.get("chunks", {}).items():
         if relative.split("/", 1)[0] not in wanted:
             continue

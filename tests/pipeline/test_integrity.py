@@ -10,6 +10,7 @@ checkpoint is refused by every stage that uses the model, even when nothing need
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -259,3 +260,26 @@ def test_an_edited_ledger_is_damage_not_a_crash(tmp_path, edit):
     assert str(meta.parent) in store.record_problem(store_path, "shapes", "a")
     with pytest.raises(DamagedRecordError):
         store.read_record(store_path, "shapes", "a")
+
+
+def test_an_array_or_chunk_file_the_ledger_does_not_list_is_damage(tmp_path):
+    """A chunk of fill values is never written: one added (with a valid checksum) would be read as data;
+    an array folder added and asked for by name would be read unchecked."""
+    store_path = tmp_path / "s.zarr"
+    store.init_store(store_path)
+    arrays = {"zeros": np.zeros((4, 3), np.float32), "ones": np.ones((4, 3), np.float32)}
+    store.write_record(store_path, "shapes", "a", arrays, {"key": "k"})
+    record = store_path / "shapes" / "a"
+    assert not (record / "zeros" / "c").exists()  # all fill value: no chunk written
+    added = record / "zeros" / "c" / "0" / "0"
+    added.parent.mkdir(parents=True)
+    added.write_bytes((record / "ones" / "c" / "0" / "0").read_bytes())  # a valid chunk of ones
+    assert (
+        store.record_problem(store_path, "shapes", "a")
+        == f"{added}: a chunk file its record's ledger does not list (added)"
+    )
+    shutil.rmtree(record / "zeros" / "c")
+    assert store.record_problem(store_path, "shapes", "a") is None
+    shutil.copytree(record / "ones", record / "extra")
+    with pytest.raises(DamagedRecordError, match="an array its record's ledger does not list"):
+        store.read_record(store_path, "shapes", "a", ["extra"])
