@@ -30,3 +30,21 @@ def test_the_report_key_does_not_change_when_the_data_root_is_moved(copy_space, 
 
     store.write_failure(catalog.store_path, store.FailureRecord("preprocess", "other", "other", "bad", "k"))
     assert key_of(catalog) != before  # what the page shows still changes it
+
+
+def test_a_moved_file_catalog_redoes_nothing_and_keeps_its_report_key(tmp_path):
+    """A catalog of mesh files (one of them corrupt: its failure names its file) moved whole: preprocess
+    finds every record current and the failure known, and the report's key is the one before the move."""
+    from pipeline.stages import preprocess
+    from tests.flows.catalogs import write_folder_catalog
+
+    catalog_file, folder = write_folder_catalog(tmp_path / "before", 2)
+    (folder / "corrupt.obj").write_bytes(b"\x00\xff not a mesh \x13" * 40)
+    catalog = load_catalog(catalog_file, "chairs")
+    run, _ = preprocess.run_in_memory(catalog)
+    assert sorted(run.ready) == ["chair0", "chair1"] and [f.shape_id for f in run.failures] == ["corrupt"]
+    before = key_of(catalog)
+    moved = load_catalog(shutil.move(tmp_path / "before", tmp_path / "after") / "data_catalog.yaml", "chairs")
+    again, _ = preprocess.run_in_memory(moved)
+    assert not again.outcomes and sorted(again.ready) == ["chair0", "chair1"]
+    assert key_of(moved) == before
