@@ -145,3 +145,38 @@ def test_one_mesh_under_rigid_motions_and_a_warp_has_zero_error_for_the_true_map
         expected.append(E.map_errors(other, perm))  # d -> x: lands on x's vertex perm(v)
     mean = (np.concatenate(expected).sum()) / (12 * len(rest))  # the 3 other pairs score 0
     assert shuffled["canonical"]["mean_error"] == pytest.approx(mean, rel=1e-6)
+
+
+def test_an_edited_canonical_metadata_file_fails_the_recompute_naming_it_never_garbage(copy_space):
+    """Issue 20, finding 1, as found: canonical/X/vertices_canonical/zarr.json edited (float32 -> int32, valid
+    JSON) and X's correspondence forced to recompute: it recomputed from garbage (distances up to 1.9e9).
+    Now the read names the file, X fails (retried next run), and once canonicalize has recomputed the
+    record, X's maps are the ones of a clean run."""
+    from pipeline.stages import canonicalize
+
+    catalog = copy_space
+    model = ModelManifest.current(catalog.store_path, "tiny")
+    items, context = correspond.plan(catalog, model)
+    run_items(correspond.SHAPES, catalog.store_path, items, context)
+    shape = next(item.id for item in items if item.id not in context.templates)
+    reference, _ = store.read_record(catalog.store_path, "correspondence", shape)
+    meta = catalog.store_path / "canonical" / shape / "vertices_canonical" / "zarr.json"
+    meta.write_text(meta.read_text().replace('"data_type": "float32"', '"data_type": "int32"'))
+    chunk = next(p for p in (catalog.store_path / "correspondence" / shape).rglob("c/*") if p.is_file())
+    data = chunk.read_bytes()
+    chunk.write_bytes(data[:8] + bytes(b ^ 0xFF for b in data[8:12]) + data[12:])
+
+    run = run_items(correspond.SHAPES, catalog.store_path, items, context)
+    (failure,) = run.failures
+    assert failure.shape_id == shape and failure.retry and str(meta) in failure.reason
+    assert "array metadata differs" in failure.reason and shape not in run.ready
+
+    ctx = canonicalize.Context(catalog.store_path, model.checkpoint, model.latent_table, 4096)
+    fixed = run_items(canonicalize.SHAPES, catalog.store_path, canonicalize.plan(model), ctx)
+    assert [(o.id, o.ok) for o in fixed.outcomes] == [(shape, True)]
+    again = run_items(correspond.SHAPES, catalog.store_path, items, context)
+    assert [(o.id, o.ok) for o in again.outcomes] == [(shape, True)] and not again.failures
+    maps, _ = store.read_record(catalog.store_path, "correspondence", shape)
+    assert maps.keys() == reference.keys()
+    for name, values in reference.items():
+        np.testing.assert_allclose(maps[name], values, atol=1e-5, err_msg=name)
