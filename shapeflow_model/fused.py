@@ -74,7 +74,7 @@ class Target:
 
     name: str
     machines: tuple[str, ...]  # platform.machine() values it exists on ((): every machine)
-    arch: tuple[str, ...]  # compiler flags selecting the instruction set
+    arch: tuple[tuple[str, ...], ...]  # compiler flags selecting the instruction set, tried in turn
     needs: tuple[str, ...]  # CPU feature flags (/proc/cpuinfo) the code uses
     vl: int  # floats per vector
     tile: int  # points integrated together
@@ -90,13 +90,14 @@ class Target:
 
 _X86 = ("x86_64", "AMD64", "amd64")
 _V3 = ("avx", "avx2", "fma", "bmi1", "bmi2", "f16c", "movbe", "abm")  # x86-64-v3 (abm: lzcnt)
+_V3_FLAGS = ("-mavx", "-mavx2", "-mfma", "-mbmi", "-mbmi2", "-mf16c", "-mmovbe", "-mlzcnt")
 # Best first. Blocks: AVX-512's 4 points x 4 vectors of 16 floats use 16 of its 32 registers as
 # accumulators; AVX2 has 16 registers of 8 floats, so its blocks are smaller (bench/results/engine_tuning.md).
 TARGETS = (
     Target(
         name="avx512",
         machines=_X86,
-        arch=("-march=x86-64-v4",),
+        arch=(("-march=x86-64-v4",), _V3_FLAGS + ("-mavx512f", "-mavx512bw", "-mavx512cd", "-mavx512dq", "-mavx512vl")),
         needs=_V3 + ("avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"),
         vl=16,
         tile=16,
@@ -109,7 +110,7 @@ TARGETS = (
     Target(
         name="avx2",
         machines=_X86,
-        arch=("-march=x86-64-v3",),
+        arch=(("-march=x86-64-v3",), _V3_FLAGS),  # the second for compilers older than the level names
         needs=_V3,
         vl=8,
         tile=16,
@@ -122,7 +123,7 @@ TARGETS = (
     Target(
         name="neon",
         machines=("aarch64", "arm64"),
-        arch=(),
+        arch=((),),
         needs=(),
         vl=4,
         tile=16,
@@ -135,7 +136,7 @@ TARGETS = (
     Target(
         name="baseline",
         machines=(),
-        arch=(),
+        arch=((),),
         needs=(),
         vl=4,
         tile=16,
@@ -309,12 +310,13 @@ def _build(cc: str, target: Target, rebuild: bool = False) -> Path:
         fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=folder)
         os.close(fd)
         try:
-            cmd = [cc, *_FLAGS, *target.arch, *target.defines(), "-o", tmp, str(SOURCE)]
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-            if proc.returncode != 0:
-                raise RuntimeError(f"{cc} failed on {SOURCE.name} for {target.name}: {proc.stderr.strip()[-500:]}")
-            os.replace(tmp, out)
-            return out
+            for arch in target.arch:
+                cmd = [cc, *_FLAGS, *arch, *target.defines(), "-o", tmp, str(SOURCE)]
+                proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+                if proc.returncode == 0:
+                    os.replace(tmp, out)
+                    return out
+            raise RuntimeError(f"{cc} failed on {SOURCE.name} for {target.name}: {proc.stderr.strip()[-500:]}")
         finally:
             if os.path.exists(tmp):
                 os.unlink(tmp)
@@ -343,32 +345,48 @@ def _load(path: Path, target: Target) -> ctypes.CDLL:
     return lib
 
 
-def library(target: str | None = None) -> ctypes.CDLL | None:
-    """The loaded engine for `target` (default: the active one), building it on first use; None (with one
-    warning) when it cannot be built, unless SHAPEFLOW_FUSED=require, where that raises."""
-    tgt = target_named(target) if target else active_target()
-    lib = _libs.get(tgt.name)
-    if lib is None and tgt.name not in _lib_errors:
-        with _lock:
-            if tgt.name not in _libs and tgt.name not in _lib_errors:
+def _load_target(tgt: Target) -> ctypes.CDLL | None:
+    """The target's engine, built and loaded once per process; None (its error kept) when that fails."""
+    if tgt.name in _libs or tgt.name in _lib_errors:
+        return _libs.get(tgt.name)
+    with _lock:
+        if tgt.name not in _libs and tgt.name not in _lib_errors:
+            try:
+                cc = _compiler()
+                if cc is None:
+                    raise RuntimeError("no C compiler found (set $CC)")
                 try:
-                    cc = _compiler()
-                    if cc is None:
-                        raise RuntimeError("no C compiler found (set $CC)")
-                    try:
-                        _libs[tgt.name] = _load(_build(cc, tgt), tgt)
-                    except OSError:  # a damaged file in the cache: build it again, once
-                        _libs[tgt.name] = _load(_build(cc, tgt, rebuild=True), tgt)
-                except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
-                    _lib_errors[tgt.name] = str(exc)
-                    if mode() != "require":
-                        warnings.warn(f"fused CPU engine unavailable, using the torch path: {exc}", stacklevel=3)
-        lib = _libs.get(tgt.name)
-    if lib is None and mode() == "require":
-        raise RuntimeError(
-            f"SHAPEFLOW_FUSED=require, but the {tgt.name} engine cannot be built: {_lib_errors[tgt.name]}"
-        )
-    return lib
+                    _libs[tgt.name] = _load(_build(cc, tgt), tgt)
+                except OSError:  # a damaged file in the cache: build it again, once
+                    _libs[tgt.name] = _load(_build(cc, tgt, rebuild=True), tgt)
+            except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+                _lib_errors[tgt.name] = str(exc)
+    return _libs.get(tgt.name)
+
+
+def library(target: str | None = None) -> ctypes.CDLL | None:
+    """The loaded engine for `target` (default: the active one, or where its build fails, as with a compiler
+    that does not know its instruction set, the next target down the CPU's list), building it on first use;
+    None (with one warning) when none can be built, unless SHAPEFLOW_FUSED=require, where that raises."""
+    if target or _target_override:
+        candidates = [target_named(target) if target else active_target()]
+    else:
+        runnable, active = runnable_targets(), active_target()
+        candidates = runnable[runnable.index(active) :]
+    for tgt in candidates:
+        lib = _load_target(tgt)
+        if lib is not None:
+            return lib
+    errors = "; ".join(f"{t.name}: {_lib_errors[t.name]}" for t in candidates)
+    if mode() == "require":
+        raise RuntimeError(f"SHAPEFLOW_FUSED=require, but the engine cannot be built ({errors})")
+    if errors not in _warned:
+        _warned.add(errors)
+        warnings.warn(f"fused CPU engine unavailable, using the torch path: {errors}", stacklevel=3)
+    return None
+
+
+_warned: set[str] = set()
 
 
 def prepare() -> ctypes.CDLL | None:

@@ -244,6 +244,25 @@ def test_the_engine_is_built_once_for_parallel_processes(tmp_path):
     assert len(paths) == 1 and log.read_text().count("x") == 1
 
 
+@pytest.mark.skipif(HERE[0] not in ("avx512", "avx2"), reason="an x86 CPU with AVX2 or AVX-512")
+def test_a_compiler_that_lacks_a_target_falls_back_to_flags_then_to_the_next_target(tmp_path):
+    code = "from shapeflow_model import fused; print(fused.library().target.name)"
+
+    def with_compiler(*refused: str) -> subprocess.CompletedProcess:
+        wrapper = tmp_path / f"cc-{len(refused)}"
+        patterns = "|".join(f"*{r}*" for r in refused)
+        wrapper.write_text(f'#!/bin/sh\ncase "$*" in {patterns}) exit 1;; esac\nexec cc "$@"\n')
+        wrapper.chmod(0o755)
+        return _python(code, CC=str(wrapper), SHAPEFLOW_CACHE_DIR=str(tmp_path / f"cache-{len(refused)}"))
+
+    levels = {"avx512": ("-march=x86-64-v4", "-mavx512"), "avx2": ("-march=x86-64-v3", "-mavx2")}
+    # an older compiler without the -march level names: the same target from its feature flags
+    assert with_compiler(levels[HERE[0]][0]).stdout.strip() == HERE[0]
+    # a compiler that cannot build the best target at all: the next one down, not the torch path
+    out = with_compiler(*levels[HERE[0]])
+    assert out.returncode == 0 and out.stdout.strip() == HERE[1], out.stderr
+
+
 def test_an_unwritable_cache_folder_falls_back_to_the_temporary_directory(tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("")  # a folder cannot be made under a file (root ignores permission bits)
