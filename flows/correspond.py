@@ -41,12 +41,13 @@ def correspond_flow(
     run = run_stage(correspond.SHAPES, catalog, items, context, retry_failed, shapes_per_task, show_progress)
     cfg = catalog.config("correspond")
     previous = CorrespondManifest.read(catalog.store_path)
-    if previous is not None and previous.sms_key == correspond.scores_key(run, cfg):
-        sms, errors = previous.sms, previous.correspondence_error or None
-    else:
+    current = previous is not None and previous.sms_key == correspond.scores_key(run, cfg)
+    if current and correspond.scores_problem(catalog, previous) is None:
+        sms, errors, files = previous.sms, previous.correspondence_error or None, previous.files
+    else:  # the maps or the config changed, or a score file is missing or altered: scored and written anew
         sms, errors = scores_task(catalog.store_path, run.ready, cfg)
-        correspond.write_scores(catalog, sms, errors)
-    summary = correspond.finish(catalog, run, context.templates, sms, errors, time.perf_counter() - started)
+        files = correspond.write_scores(catalog, sms, errors)
+    summary = correspond.finish(catalog, run, context.templates, sms, errors, time.perf_counter() - started, files)
     observe.materialize(catalog.store_path / "correspondence", f"correspondence {catalog.name}",
                         "dense maps to the reference templates (Zarr)", [catalog.store_path / "canonical"],
                         {"templates": list(context.templates), "sms": summary["sms"]})  # fmt: skip

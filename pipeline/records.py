@@ -202,6 +202,8 @@ class CorrespondManifest(Manifest):
     # against ground truth (shapes sharing connectivity): {"canonical"|"original": {mean_error, within, n,
     # pairs}}; empty without ground truth. The curves are in the catalog's correspondence.json.
     correspondence_error: dict[str, Any] = field(default_factory=dict)
+    # the score files in the catalog's reports (sms.json, sms.md, correspondence.json): pipeline.outputs.ledger
+    files: dict[str, dict[str, int]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -23,12 +23,13 @@ from pipeline import outputs, store
 from pipeline.catalog import Catalog
 from pipeline.errors import StoreError
 from pipeline.files import TMP_PREFIX, atomic_write
-from pipeline.records import ModelManifest, ReportManifest
+from pipeline.records import CorrespondManifest, ModelManifest, ReportManifest
 
 # The stage that writes (and recomputes) each group's records.
 OWNER = {"shapes": "preprocess", "canonical": "canonicalize", "correspondence": "correspond", "assets": "assets"}
 ROOT = "(root)"
 REPORT = "(report)"  # the report page and its renderings (their ledger in the report's manifest)
+SCORES = "(scores)"  # the SMS files beside the report (their ledger in the correspond manifest)
 CONSOLIDATED = "(consolidated metadata)"  # the root's copy of every node's metadata, for zarr and xarray
 EMPTY_ROOT = '{"zarr_format": 3, "node_type": "group", "attributes": {}}'
 
@@ -89,6 +90,9 @@ def verify_catalog(catalog: Catalog) -> Verification:
     page = ReportManifest.read(store_path) if ROOT not in found.damaged else None
     if page is not None and (problem := outputs.problem(catalog.layout.reports, page.files)):
         found.damaged[REPORT] = problem
+    scores = CorrespondManifest.read(store_path) if ROOT not in found.damaged else None
+    if scores is not None and (problem := outputs.problem(catalog.layout.reports, scores.files)):
+        found.damaged[SCORES] = problem
     if ROOT not in found.damaged and (model := ModelManifest.read(store_path)) is not None and model.checkpoint:
         found.trained, found.model = True, model.damage()
     return found
@@ -114,7 +118,9 @@ def repair_catalog(catalog: Catalog, found: Verification) -> list[str]:
             done.append(f"{record}: removed; the next `shapeflow {stage} {catalog.name}` writes it anew")
         if record == REPORT:  # the report stage sees it itself and writes the page anew
             done.append(f"{record}: the next `shapeflow report {catalog.name}` writes it anew")
-        if record.startswith(ROOT) or record in (CONSOLIDATED, REPORT) or record in store.STAGE_GROUPS:
+        if record == SCORES:  # the correspond stage sees it itself and scores anew
+            done.append(f"{record}: the next `shapeflow correspond {catalog.name}` writes them anew")
+        if record.startswith(ROOT) or record in (CONSOLIDATED, REPORT, SCORES) or record in store.STAGE_GROUPS:
             continue
         group, name = record.split("/", 1)
         store.remove_record(store_path, group, name)

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline import store
+from pipeline import outputs, store
 from pipeline.catalog import Catalog
 from pipeline.config import config_dict
 from pipeline.correspondence import nearest_correspondence, random_pairs, sms_markdown, sms_table, transfer_labels
@@ -151,9 +151,7 @@ def error_pairs(connectivity: dict[str, str], n_pairs: int, seed: int) -> list[t
     return pairs
 
 
-def correspondence_errors(
-    pairs: list[tuple[str, str]], load: Callable[[str], CanonicalShape]
-) -> dict[str, Any] | None:
+def correspondence_errors(pairs: list[tuple[str, str]], load: Callable[[str], CanonicalShape]) -> dict[str, Any] | None:
     """The correspondence error against ground truth of the maps between every pair, both ways (the
     error file's content: `pipeline.correspondence_error.error_record`); None without pairs."""
     if not pairs:
@@ -230,15 +228,27 @@ def score(store_path: Path, shape_ids: list[str], cfg: CorrespondConfig) -> tupl
     return sms_scores(shapes, cfg), correspondence_errors(pairs, full)
 
 
-def write_scores(catalog: Catalog, sms: dict[str, Any], errors: dict[str, Any] | None) -> None:
+def write_scores(catalog: Catalog, sms: dict[str, Any], errors: dict[str, Any] | None) -> dict[str, dict[str, int]]:
     """The SMS table as JSON and Markdown in the catalog's reports (the HTML report embeds the Markdown), and
-    the correspondence error file when there is ground truth (else no such file)."""
-    write_json(catalog.layout.sms_json, sms)
-    atomic_write(catalog.layout.sms_table, sms_markdown(sms) + "\n")
+    the correspondence error file when there is ground truth (else no such file); returns their ledger (the
+    manifest keeps it: a score file deleted or altered is written again by the next run)."""
+    layout = catalog.layout
+    write_json(layout.sms_json, sms)
+    atomic_write(layout.sms_table, sms_markdown(sms) + "\n")
     if errors is None:
-        catalog.layout.correspondence_error.unlink(missing_ok=True)
+        layout.correspondence_error.unlink(missing_ok=True)
     else:
-        write_json(catalog.layout.correspondence_error, errors)
+        write_json(layout.correspondence_error, errors)
+    written = [layout.sms_json, layout.sms_table] + ([] if errors is None else [layout.correspondence_error])
+    return outputs.ledger(layout.reports, written)
+
+
+def scores_problem(catalog: Catalog, previous: CorrespondManifest | None) -> str | None:
+    """None when the score files are the ones the manifest's ledger lists, else what is wrong, naming the file
+    (a manifest of an older version, with no ledger, has its files written again once)."""
+    if previous is None or not previous.files:
+        return "the score files were written without a ledger"
+    return outputs.problem(catalog.layout.reports, previous.files)
 
 
 def error_summary(errors: dict[str, Any] | None) -> dict[str, Any]:
@@ -260,7 +270,7 @@ def error_markdown(errors: dict[str, Any]) -> str:
 
 
 def finish(catalog: Catalog, run: StageRun, templates: tuple[str, ...], sms: dict, errors: dict | None,
-           seconds: float) -> dict:  # fmt: skip
+           seconds: float, files: dict[str, dict[str, int]] | None = None) -> dict:  # fmt: skip
     """Write the stage's manifest; returns its summary."""
     summary = {
         "catalog": catalog.name,
@@ -279,6 +289,7 @@ def finish(catalog: Catalog, run: StageRun, templates: tuple[str, ...], sms: dic
         sms_key=scores_key(run, catalog.config(STAGE)),
         sms={k: v for k, v in sms.items() if k != "pairs"} | {"pairs": []},
         correspondence_error=error_summary(errors),
+        files=files or {},
         last_run=now(),
         processed=summary["processed"],
         seconds=seconds,

@@ -180,3 +180,30 @@ def test_an_edited_canonical_metadata_file_fails_the_recompute_naming_it_never_g
     assert maps.keys() == reference.keys()
     for name, values in reference.items():
         np.testing.assert_allclose(maps[name], values, atol=1e-5, err_msg=name)
+
+
+def test_an_altered_score_file_is_named_and_written_anew_never_embedded(copy_space):
+    """Issue 20's random draws: sms.md or sms.json altered or deleted after a finished run was trusted (no
+    ledger held them): `verify` said nothing, the next run said "up to date" and the report embedded the
+    altered table. Now the correspond manifest keeps their ledger; a changed file is named and scored anew."""
+    from pipeline.records import CorrespondManifest
+    from pipeline.verify import SCORES, verify_catalog
+
+    catalog = copy_space
+    items, context = correspond.plan(catalog, ModelManifest.current(catalog.store_path, "tiny"))
+    run = run_items(correspond.SHAPES, catalog.store_path, items, context)
+    sms, errors = correspond.score(catalog.store_path, run.ready, catalog.config("correspond"))
+    files = correspond.write_scores(catalog, sms, errors)
+    correspond.finish(catalog, run, context.templates, sms, errors, 0.0, files)
+    manifest = CorrespondManifest.read(catalog.store_path)
+    assert set(manifest.files) == {"sms.json", "sms.md"} and correspond.scores_problem(catalog, manifest) is None
+    assert verify_catalog(catalog).ok
+    table = catalog.layout.sms_table
+    table.write_text(table.read_text().replace("0.", "0.9", 1))  # same size or not: another table
+    assert f"{table}:" in correspond.scores_problem(catalog, manifest)
+    found = verify_catalog(catalog)
+    assert list(found.damaged) == [SCORES] and str(table) in found.damaged[SCORES]
+    catalog.layout.sms_json.unlink()
+    assert correspond.scores_problem(catalog, manifest) == f"{catalog.layout.sms_json}: file missing"
+    rewritten = correspond.write_scores(catalog, sms, errors)
+    assert rewritten == manifest.files  # the same scores: the same bytes
