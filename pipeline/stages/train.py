@@ -247,12 +247,15 @@ def record_model(
 ) -> ModelManifest:
     """Write the latent table and the model manifest (the contract of every later stage)."""
     latents = {sid: np.asarray(v, np.float32) for sid, v in latents.items()}
-    table = layout.latent_table(content_key(sorted(latents), checkpoint))
+    # Named by the checkpoint's bytes, not its path: the same model trained again (or a data root moved) names
+    # the same table, instead of leaving the first beside a copy of it.
+    checkpoint_sha = file_sha256(checkpoint)
+    table = layout.latent_table(content_key(sorted(latents), checkpoint_sha))
     table_sha = save_latent_table(table, latents)
     manifest = ModelManifest(
         ready=tuple(sorted(latents)),
         checkpoint=str(checkpoint),
-        checkpoint_sha=file_sha256(checkpoint),
+        checkpoint_sha=checkpoint_sha,
         config_key=key,
         preset=preset,
         latent_table=str(table),

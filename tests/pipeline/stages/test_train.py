@@ -128,3 +128,29 @@ def test_the_readme_torchrun_commands_train_a_catalog(copy_space, tmp_path):
         assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     assert "trained 2 steps on 2 rank(s)" in done.stdout
     assert (tmp_path / "runs" / "demo" / "best.pt").is_file() and (tmp_path / "demo.npz").is_file()
+
+
+def test_the_latent_table_is_named_by_the_checkpoint_bytes_not_its_path(tiny_space, tmp_path):
+    """Issue 20's random draws: a damaged checkpoint or latent table is trained anew; the same weights came
+    back, but the table was named by the checkpoint's absolute path, so in a data root that had been moved
+    (or copied) the new table got another name and the first was left beside it."""
+    import shutil
+    from pathlib import Path
+
+    from pipeline import store
+    from pipeline.layout import CatalogLayout
+
+    model = ModelManifest.read(tiny_space / "data" / "02_store" / "tiny.zarr")
+    names = []
+    for where in ("a", "b"):
+        folder = tmp_path / where
+        (folder / "models").mkdir(parents=True)
+        checkpoint = shutil.copy(model.checkpoint, folder / "models" / "best.pt")
+        layout = CatalogLayout(*(folder / f for f in ("raw", "store.zarr", "models", "assets", "reports")))
+        store.init_store(layout.store)
+        ids = sorted(model.shapes)
+        recorded = train.record_model(layout, str(checkpoint), model.latents(), dict.fromkeys(ids, "train"),
+                                      {sid: model.shapes[sid].preprocess_key for sid in ids}, model.config_key,
+                                      model.preset, model.history)  # fmt: skip
+        names.append(Path(recorded.latent_table).name)
+    assert names[0] == names[1]
