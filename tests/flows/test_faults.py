@@ -1,11 +1,12 @@
-"""The fault test (issue 12): `shapeflow run` killed with kill -9 at a seeded random point in each stage,
-then run to the end, then run again.
+"""The fault test (issues 12, 20): `shapeflow run` killed with kill -9 at a seeded random point in each
+stage (assets and report included), then run to the end, then run again.
 
 After every kill: no process the command started is left (its own Prefect server, its Dask workers, the
 items' child processes), no record is damaged (`verify`), no record finished before the run was redone.
 At the end: every shape is processed or recorded failed, and a rerun does no work at all. The Prefect
 server keeps its database under the data root, never in ~/.prefect. Tiny on purpose (4 files, one of
-them corrupt; a training budget of a few seconds): about 3 minutes on 2 busy cores.
+them corrupt; a training budget of a few seconds): about 3 minutes on 2 busy cores. The last kill comes in
+the report stage; after each kill every file of the model, assets and report folders is read by its reader.
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ from tests.flows.test_deployment import BIN
 pytestmark = [pytest.mark.server, pytest.mark.slow]
 SEED = 12
 # The longest a kill waits after its stage starts (s): about the stage's length on this tiny catalog.
-KILL_WITHIN = {"preprocess": 4.0, "train": 6.0, "canonicalize": 3.0, "correspond": 3.0, "assets": 4.0}
+# The report stage is short (a second or two here): its kill comes early in it.
+KILL_WITHIN = {"preprocess": 4.0, "train": 6.0, "canonicalize": 3.0, "correspond": 3.0, "assets": 4.0, "report": 0.8}
 TRAIN = {"train": {"steps": 60, "val_every": 0, "val_fraction": 0.0, "checkpoint_every": 10, "batch_pairs": 2,
                    "points_per_shape": 128}}  # fmt: skip
 GROUPS = ("shapes", "canonical", "correspondence", "assets")
@@ -76,6 +78,32 @@ def finished_records(store_path: Path) -> dict[str, int]:
     """{group/record: inode} of every complete record (a recomputed record gets a new folder)."""
     return {f"{g}/{name}": (store_path / g / name).stat().st_ino for g in GROUPS
             for name in store.list_records(store_path, g)}  # fmt: skip
+
+
+def unloadable(*folders: Path) -> list[str]:
+    """Every file under `folders` (the model, assets and report folders) that its reader refuses, and why; a
+    temporary (a write the kill cut short) is left for the next command to remove, so it is not read."""
+    import matplotlib.image
+    import numpy as np
+    import pandas
+    import torch
+    import trimesh
+
+    readers = {".ply": lambda p: trimesh.load(p, force="mesh", process=False),
+               ".glb": lambda p: trimesh.load(p, force="mesh", process=False),
+               ".json": lambda p: json.loads(p.read_text()), ".png": matplotlib.image.imread,
+               ".parquet": pandas.read_parquet, ".csv": pandas.read_csv, ".npz": lambda p: dict(np.load(p)),
+               ".pt": lambda p: torch.load(p, map_location="cpu", weights_only=False), ".md": Path.read_text,
+               ".html": lambda p: p.read_text().rstrip().endswith("</html>") or 1 / 0}  # fmt: skip
+    bad = []
+    for path in sorted(p for folder in folders if folder.is_dir() for p in folder.rglob("*") if p.is_file()):
+        if path.name.startswith(TMP_PREFIX):
+            continue
+        try:
+            readers.get(path.suffix, Path.read_bytes)(path)
+        except Exception as exc:  # noqa: BLE001 - whatever the reader raises: the file is not whole
+            bad.append(f"{path}: {type(exc).__name__}: {exc}")
+    return bad
 
 
 def run_until(command, env, log: Path, store_path: Path, stage: str | None, delay: float):
@@ -127,6 +155,8 @@ def test_kill_9_at_random_points_in_each_stage_then_rerun(tmp_path):
         assert seen  # its own Prefect server at least (Dask starts with a stage's first chunk)
         found = verify_catalog(catalog)
         assert found.ok, found.damaged
+        layout = catalog.layout
+        assert not unloadable(layout.models, layout.assets, layout.reports), f"after the kill in {killed_in}"
         after = finished_records(catalog.store_path)
         assert {r: after.get(r) for r in before} == before, "a record finished before the run was redone"
         figures.append(f"{stage}: killed in {killed_in} after {time.monotonic() - started:.0f} s, "
