@@ -39,7 +39,7 @@ SECTIONS = {"correspond": {"n_templates": 2, "sms_pairs": 4, "sms_points": 256},
 # - the store's lock file (02_store/tiny.zarr.lock): it holds no data, only who writes the store now;
 # - 05_reports/tiny/runs/*.json: one log entry per run, written anew by every run (a log, not an output).
 # - 03_models/tiny/run-*/last.pt: the training run's resume state, read only when training continues to more
-#   steps; no ledger lists it, so its loss is not seen (left alone: see the module's note).
+#   steps; no ledger lists it yet, so a deleted or altered one is not seen (a known gap, left for its own fix).
 # The catalog is procedural: there is no source file under the data root (an edited source is another input,
 # whose different results are right, not damage).
 ACTIONS = ("delete", "truncate", "flip")
