@@ -258,6 +258,13 @@ static void context_at(const Net *net, const float *a, const float *d, float t, 
     for (int j = 0; j < net->S; j++) lat[j] = a[j] + t * d[j];
 }
 
+/* Ask for the tape slots of stage `idx` to be brought into the cache (a hint; no fault if it is wrong). */
+static void prefetch_slot(const Net *net, const float *tape, size_t idx) {
+    size_t n = (size_t)net->slots * net->tape_floats * TILE;
+    const float *p = tape + idx * n;
+    for (size_t i = 0; i < n; i += 16) __builtin_prefetch(p + i, 0, 3);
+}
+
 /* Bind the tape slots of stage `idx` (slot 0: the MLP at y; slot 1 with a mirror: at Ry). */
 static void stage_bind(const Net *net, float *tape, size_t idx, Eval *e) {
     for (int m = 0; m < net->slots; m++)
@@ -540,7 +547,10 @@ int leg_backward(const int32_t *meta, const float *params, int B, int N, const f
                     a[stage][i] = 0.0f;
                 }
                 Eval e[2] = {{0}};
-                stage_bind(&net, tape, (size_t)(4 * step + stage), e);
+                size_t idx = (size_t)(4 * step + stage);
+                stage_bind(&net, tape, idx, e);
+                if (tapes && idx > 0) /* the kept tape comes from memory: fetch the next stage while this one runs */
+                    prefetch_slot(&net, tape, idx - 1);
                 /* k = s f: dL/ds = sum gk . f; dL/dg = s gk (the MLP at y), and with a mirror s gk / 2 at y
                  * and R (s gk / 2) at Ry, whose input gradient is reflected back. */
                 float f[TILE * 3], gg[TILE * 3], gm[TILE * 3];
