@@ -49,17 +49,20 @@ def step(model: Deformer, cfg: FlowConfig, g: torch.Generator) -> float:
     zs = torch.randn(16, cfg.latent_size, generator=g) * 0.3
     zd = torch.cat((zs[8:], zs[:8]))
     tg = torch.cat((xs[8:], xs[:8]))
-    start = time.thread_time()
+    clock = time.thread_time if torch.get_num_threads() == 1 else time.perf_counter  # CPU time of one thread
+    start = clock()
     loss = chamfer(model.pair(xs, zs, zd), tg, "squared").mean()
     loss.backward()
-    return time.thread_time() - start
+    return clock() - start
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--target", default=None, help="default: the best this CPU runs")
     ap.add_argument("--rounds", type=int, default=5)
-    ap.add_argument("--threads", type=int, default=1, help="1: CPU time of this thread, robust to other load")
+    ap.add_argument(
+        "--threads", type=int, default=1, help="1: CPU time of this thread, robust to other load; more: wall time"
+    )
     ap.add_argument("--out", help="default: bench/results/engine_tuning_TARGET.md")
     args = ap.parse_args(argv)
     if args.threads:
@@ -91,7 +94,8 @@ def main(argv: list[str] | None = None) -> None:
         "",
         f"`python bench/tune_engine.py --target {base.name} --rounds {args.rounds} --threads "
         f"{torch.get_num_threads()}` on {fused.cpu_model()} ({base.about}), {time.strftime('%Y-%m-%d')}: "
-        "CPU seconds of the training step's solves and Chamfer backward (16 x 512 points, rk4 x 4, two legs), "
+        f"{'CPU' if torch.get_num_threads() == 1 else 'wall'} seconds of the training step's solves and Chamfer "
+        "backward (16 x 512 points, rk4 x 4, two legs), "
         f"medians of {3 * args.rounds}.",
         "",
         "| TILE | PB | NB | RB | tape | s / step |",
