@@ -510,24 +510,41 @@ def _engine_wins(cfg, points: int, grad: bool) -> bool:
         if key not in _choices:
             folder = cache_dir()
             table = folder / "engine-choices.json"
-            with _cache_lock(folder):
-                known = _read_choices(table)
-                if key not in known:
-                    engine_s, torch_s = _time_leg(cfg, points, grad)
-                    known[key] = {"engine_s": engine_s, "torch_s": torch_s, "engine": engine_s <= torch_s}
-                    _write_choices(table, known)
-            entry = known[key]
-            _choices[key] = bool(entry["engine"])
+            entry = None
+            try:
+                with _cache_lock(folder):
+                    entry = _read_choices(table).get(key)
+                    if entry is None:
+                        entry = _measure(cfg, points, grad)
+                        _write_choices(table, {**_read_choices(table), key: entry})
+            except OSError as exc:  # a cache that cannot be written (disk full, ...): decided for this process only
+                warnings.warn(f"fused CPU engine: cannot record its timing in {table} ({exc})", stacklevel=3)
+                entry = entry or _measure(cfg, points, grad)
+            _choices[key] = entry["engine"]
             _say_choice(key, entry)
     return _choices[key]
 
 
+def _measure(cfg, points: int, grad: bool) -> dict:
+    engine_s, torch_s = _time_leg(cfg, points, grad)
+    return {"engine_s": engine_s, "torch_s": torch_s, "engine": engine_s <= torch_s}
+
+
 def _read_choices(table: Path) -> dict:
+    """The recorded decisions; an unreadable file or a malformed entry counts as not measured."""
     try:
         data = json.loads(table.read_text())
-        return data if isinstance(data, dict) else {}
     except (OSError, ValueError):
         return {}
+    if not isinstance(data, dict):
+        return {}
+    return {
+        k: v
+        for k, v in data.items()
+        if isinstance(v, dict)
+        and isinstance(v.get("engine"), bool)
+        and all(isinstance(v.get(f), float) and v[f] > 0 for f in ("engine_s", "torch_s"))
+    }
 
 
 def _write_choices(table: Path, known: dict) -> None:
@@ -541,10 +558,11 @@ _said: list[str] = []
 
 def _say_choice(key: str, entry: dict) -> None:
     what = key.split("|")
+    target = what[1].split("-")[1]  # fused_flow-TARGET-KEY.so
     line = (
-        f"fused CPU engine ({active_target().name}) {'used' if entry['engine'] else 'NOT used (slower here)'} "
-        f"for {what[3]} legs of {what[4]} at {what[5]}: {entry['engine_s'] * 1e3:.1f} ms against the torch "
-        f"path's {entry['torch_s'] * 1e3:.1f} ms"
+        f"fused CPU engine ({target}) {'used' if entry['engine'] else 'NOT used (slower here)'} "
+        f"for {what[3]} legs of {what[2]} ({what[4]}, {what[5]}): {entry['engine_s'] * 1e3:.1f} ms against "
+        f"the torch path's {entry['torch_s'] * 1e3:.1f} ms"
     )
     if line not in _said:
         _said.append(line)

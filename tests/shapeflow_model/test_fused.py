@@ -312,6 +312,30 @@ def test_the_timing_guard_keeps_the_faster_path_and_remembers_it(tmp_path, monke
     assert fused.supports(cfg, torch.rand(4, 3000, 3), grad=False)
 
 
+def test_a_damaged_or_unwritable_timing_record_is_measured_again(tmp_path, monkeypatch):
+    monkeypatch.setenv("SHAPEFLOW_FUSED", "auto")
+    monkeypatch.setenv("SHAPEFLOW_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(fused, "_choices", {})
+    timed = []
+    monkeypatch.setattr(fused, "_time_leg", lambda cfg, points, grad: timed.append(points) or (0.001, 0.002))
+    cfg, x = FlowConfig.preset("light"), torch.rand(2, 50, 3)
+    key = fused._guard_key(cfg, 100, True)
+    (tmp_path / "engine-choices.json").write_text(json.dumps({key: {"engine": "yes", "engine_s": -1}}))
+    assert fused.supports(cfg, x, grad=True) and timed == [100]  # the malformed entry is not trusted
+    assert json.loads((tmp_path / "engine-choices.json").read_text())[key]["engine"] is True
+    # a record that cannot be written (a full disk): the decision holds for this process, with a warning
+    monkeypatch.setattr(fused, "_choices", {})
+    (tmp_path / "engine-choices.json").unlink()
+
+    def disk_full(table, known):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(fused, "_write_choices", disk_full)
+    with pytest.warns(UserWarning, match="cannot record its timing"):
+        assert fused.supports(cfg, x, grad=True)
+    assert timed == [100, 100]  # measured once, not again because it could not be written
+
+
 def test_the_real_guard_times_both_paths():
     engine_s, torch_s = fused._time_leg(FlowConfig.preset("light"), 300, True)
     assert 0 < engine_s < 10 and 0 < torch_s < 10
