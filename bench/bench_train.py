@@ -34,8 +34,13 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
+# As every process of the pipeline runs (flows/runtime.py QUIET_ENV): torch's OpenMP threads sleep when
+# they wait instead of spinning on the cores the fused engine's threads need. Set it to ACTIVE to measure
+# the other way.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -441,7 +446,8 @@ def run_compare(args) -> str:
         "",
         f"`python bench/bench_train.py compare --rounds {args.rounds} --threads {torch.get_num_threads()}` on "
         f"{fused.cpu_model()} ({platform.machine()}, {os.cpu_count()} cores; {' '.join(features)}), torch "
-        f"{torch.__version__}, threads {torch.get_num_threads()}, {time.strftime('%Y-%m-%d')}.",
+        f"{torch.__version__}, threads {torch.get_num_threads()}, OMP_WAIT_POLICY "
+        f"{os.environ['OMP_WAIT_POLICY']}, {time.strftime('%Y-%m-%d')}.",
         "",
         f"- one step: {pairs} pairs both ways = {rows_per_step} trajectories x {n_pts} points, light preset "
         f"(3 x 64 ELU on [x, z], latent 32), rk4 x {cfg.steps} per leg, two legs (to the hub and from it), "
