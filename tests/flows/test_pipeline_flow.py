@@ -134,7 +134,8 @@ def test_the_prefect_server_holds_logs_artifacts_and_asset_lineage(first_run):
     with get_client(sync_client=True) as client:
         keys = ["sms-chairs", "asset-quality-chairs", "report-chairs", "training-chairs"]
         artifacts = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=keys)))
-        by_key = {a.key: a for a in artifacts}
+        # the latest of each key: other modules' runs of a catalog also named "chairs" came before this one's
+        by_key = {a.key: a for a in sorted(artifacts, key=lambda a: a.created)}
         assert set(by_key) == set(keys)
         assert "Semantic Matching Score" in by_key["sms-chairs"].data
         assert len(json.loads(by_key["asset-quality-chairs"].data)) == N_CHAIRS * TOP_K  # a row per asset
