@@ -32,8 +32,19 @@ INFERENCE_STEPS = FlowConfig.preset("light").inference_steps  # the demo's canon
 
 def run_pipeline(catalog_file: Path, summary: Path) -> tuple[dict, float]:
     started = time.perf_counter()
-    subprocess.run([str(Path(sys.executable).with_name("shapeflow")), "run", "demo", "--catalog-file",
-                    str(catalog_file), "--no-progress", "--summary-json", str(summary)], check=True)
+    subprocess.run(
+        [
+            str(Path(sys.executable).with_name("shapeflow")),
+            "run",
+            "demo",
+            "--catalog-file",
+            str(catalog_file),
+            "--no-progress",
+            "--summary-json",
+            str(summary),
+        ],
+        check=True,
+    )
     return json.loads(summary.read_text()), time.perf_counter() - started
 
 
@@ -41,8 +52,15 @@ def main() -> None:
     document = yaml.safe_load((ROOT / "data_catalog.yaml").read_text())
     with tempfile.TemporaryDirectory() as tmp:
         catalog_file = Path(tmp) / "data_catalog.yaml"
-        catalog_file.write_text(yaml.safe_dump({"data_root": "data", "layout": document.get("layout", {}),
-                                                "catalogs": {"demo": document["catalogs"]["demo"]}}))
+        catalog_file.write_text(
+            yaml.safe_dump(
+                {
+                    "data_root": "data",
+                    "layout": document.get("layout", {}),
+                    "catalogs": {"demo": document["catalogs"]["demo"]},
+                }
+            )
+        )
         first, first_wall = run_pipeline(catalog_file, Path(tmp) / "first.json")
         second, second_wall = run_pipeline(catalog_file, Path(tmp) / "second.json")
     s = first["summaries"]
@@ -65,8 +83,10 @@ def main() -> None:
         "report": "report.html",
     }
     for stage in first["stages"]:
-        lines.append(f"| {stage} | {s[stage]['stage_seconds']:.1f} | {did[stage]} | "
-                     f"{'yes' if second['did_work'][stage] else 'no'} |")
+        lines.append(
+            f"| {stage} | {s[stage]['stage_seconds']:.1f} | {did[stage]} | "
+            f"{'yes' if second['did_work'][stage] else 'no'} |"
+        )
     lines += [
         f"| **whole command** (server start and cluster included) | **{first_wall:.0f}** | | "
         f"rerun: {second_wall:.0f} s |",

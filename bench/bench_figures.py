@@ -83,8 +83,12 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--steps", type=int, default=None, help="training steps (default: the catalog's)")
     parser.add_argument("--keep", default=None, help="copy the run's catalog file and data root here (a new folder)")
-    parser.add_argument("--recipe", default=None, type=json.loads,
-                        help='JSON {"train": {...}, "flow": {...}}: merged into the catalog\'s train: section')
+    parser.add_argument(
+        "--recipe",
+        default=None,
+        type=json.loads,
+        help='JSON {"train": {...}, "flow": {...}}: merged into the catalog\'s train: section',
+    )
     parser.add_argument("--results", default=str(RESULTS), help=f"the Markdown file written (default {RESULTS})")
     args = parser.parse_args()
     results = Path(args.results).absolute()

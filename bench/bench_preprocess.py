@@ -37,9 +37,7 @@ def run_once(root: Path, family: str, count: int, workers: int) -> dict:
         yaml.safe_dump(
             {
                 "data_root": f"data-{workers}",
-                "catalogs": {
-                    "bench": {"source": {"kind": "procedural", "family": family, "count": count, "seed": 0}}
-                },
+                "catalogs": {"bench": {"source": {"kind": "procedural", "family": family, "count": count, "seed": 0}}},
             }
         )
     )

@@ -62,9 +62,15 @@ def reconstruct_task(catalog: Catalog, model: ModelManifest, inputs: Inputs, rec
                      show_progress: bool):  # fmt: skip
     bar = tqdm(total=len(inputs.observations), desc="fine-tune", unit="shape", disable=not show_progress)
     try:
-        return reconstruct.reconstruct_all(catalog.store_path, model, inputs.observations, rec_cfg,
-                                           inputs.gt_store is not None, lambda _, done, total: bar.update(done - bar.n),
-                                           exclude)
+        return reconstruct.reconstruct_all(
+            catalog.store_path,
+            model,
+            inputs.observations,
+            rec_cfg,
+            inputs.gt_store is not None,
+            lambda _, done, total: bar.update(done - bar.n),
+            exclude,
+        )
     finally:
         bar.close()
 

@@ -61,10 +61,24 @@ PRESET = Option(("--preset",), "preset", {"default": None, "choices": PRESETS,
                                           "help": "model preset: light (CPU default) or paper"})  # fmt: skip
 STEPS = Option(("--steps",), "steps", {"type": int, "default": None, "help": "training steps (overrides the catalog)"})
 RETRAIN = Option(("--retrain",), "retrain", {"action": "store_true", "help": "train anew even if reusable"})
-WORLD = Option(("--world-size",), "world_size", {"type": int, "default": None,
-               "help": "data-parallel training processes (torchrun; one GPU each); default: --gpus, or 1"})
-GPUS = Option(("--gpus",), "gpus", {"type": int, "default": None,
-              "help": "GPUs the train task asks a --dask-address cluster for (workers: --resources GPU=n)"})
+WORLD = Option(
+    ("--world-size",),
+    "world_size",
+    {
+        "type": int,
+        "default": None,
+        "help": "data-parallel training processes (torchrun; one GPU each); default: --gpus, or 1",
+    },
+)
+GPUS = Option(
+    ("--gpus",),
+    "gpus",
+    {
+        "type": int,
+        "default": None,
+        "help": "GPUs the train task asks a --dask-address cluster for (workers: --resources GPU=n)",
+    },
+)
 FAIL = Option(("--fail-on-error",), "fail_on_error", {"action": "store_true", "help": "exit non-zero on failures"})
 
 STAGES: tuple[Stage, ...] = (

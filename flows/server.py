@@ -83,7 +83,10 @@ def start_prefect_server(
     log = open(log_path or default_log, "ab")  # noqa: SIM115 - handed to the child, closed with it
     process = subprocess.Popen(
         [
-            sys.executable, "-m", "shapeflow_model.lifeline", str(os.getpid()),  # dies with this process
+            sys.executable,
+            "-m",
+            "shapeflow_model.lifeline",
+            str(os.getpid()),  # dies with this process
             _prefect_executable(),
             "server",
             "start",

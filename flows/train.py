@@ -126,8 +126,13 @@ def train_flow(
             summary["embedded"] = sorted(new)
     preset = preset or settings.preset
     model = train.record_model(catalog.layout, checkpoint, latents, origins, pkeys, key, preset, history)
-    observe.materialize(Path(model.checkpoint).parent, f"model {catalog.name}", "the deformation space",
-                        [catalog.store_path / "shapes"], {"shapes": len(latents), "best": history.get("best")})
+    observe.materialize(
+        Path(model.checkpoint).parent,
+        f"model {catalog.name}",
+        "the deformation space",
+        [catalog.store_path / "shapes"],
+        {"shapes": len(latents), "best": history.get("best")},
+    )
     summary |= {"checkpoint": model.checkpoint, "latent_table": model.latent_table, "did_work": True,
                 "seconds": time.perf_counter() - started}  # fmt: skip
     return observe.publish("train", summary, describe)
@@ -138,8 +143,10 @@ def describe(summary: dict[str, Any]) -> str:
     if summary.get("note"):
         return f"train {name}: {summary['note']} ({summary['shapes']} shapes)\n  checkpoint: {summary['checkpoint']}"
     if summary["trained"]:
-        lines = [f"train {name}: trained on {summary['trained_on']} shapes, {summary['held_out']} held out for "
-                 f"validation ({summary['reason']}), {summary['steps']} steps in {summary['train_seconds']:.0f} s"]
+        lines = [
+            f"train {name}: trained on {summary['trained_on']} shapes, {summary['held_out']} held out for "
+            f"validation ({summary['reason']}), {summary['steps']} steps in {summary['train_seconds']:.0f} s"
+        ]
         if summary["held_out"]:
             lines.append(f"  the {summary['held_out']} held-out shapes are embedded (their latents fitted at the best "
                          "checkpoint): canonicalised, mapped and retrievable like the others")  # fmt: skip

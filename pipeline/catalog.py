@@ -137,8 +137,7 @@ class Catalog:
         if self.source["kind"] == "procedural":
             family, count, seed = self.source["family"], self.source["count"], self.source["seed"]
             return [
-                ShapeEntry(shape_id=f"{family}_{index:04d}", procedural=(family, index, seed))
-                for index in range(count)
+                ShapeEntry(shape_id=f"{family}_{index:04d}", procedural=(family, index, seed)) for index in range(count)
             ]
         folder: Path = self.source["path"]
         if not folder.is_dir():

@@ -315,5 +315,3 @@ def sms_markdown(table: Mapping[str, Any], digits: int = 3, paper: bool = True) 
 
 # ---------------------------------------------------------------------------------------------------
 # Templates and latent-space retrieval
-
-

@@ -224,9 +224,7 @@ def _parse_ply_header(raw: bytes, source: str) -> tuple[str, list[str], list[dic
                 raise InvalidMeshError(source, "PLY property before any element")
             try:
                 if parts[1] == "list":
-                    elements[-1]["props"].append(
-                        (parts[4], "list", _PLY_TYPES[parts[2]], _PLY_TYPES[parts[3]])
-                    )
+                    elements[-1]["props"].append((parts[4], "list", _PLY_TYPES[parts[2]], _PLY_TYPES[parts[3]]))
                 else:
                     elements[-1]["props"].append((parts[2], _PLY_TYPES[parts[1]]))
             except (KeyError, IndexError) as exc:
@@ -281,9 +279,7 @@ def read_asset_ply(path: str | os.PathLike) -> dict[str, Any]:
     out.setdefault("faces", np.zeros((0, 3), dtype=np.int64))
     if {"red", "green", "blue"} <= props.keys():
         alpha = props.get("alpha", np.full(len(props["x"]), 255, dtype=np.uint8))
-        out["colors"] = np.stack([props["red"], props["green"], props["blue"], alpha], axis=1).astype(
-            np.uint8
-        )
+        out["colors"] = np.stack([props["red"], props["green"], props["blue"], alpha], axis=1).astype(np.uint8)
     if {"canonical_x", "canonical_y", "canonical_z"} <= props.keys():
         out["canonical"] = np.stack([props[f"canonical_{k}"] for k in "xyz"], axis=1)
     for key in ("label", "target_vertex"):
@@ -422,9 +418,7 @@ def read_asset_glb(path: str | os.PathLike) -> dict[str, Any]:
         "colors": np.asarray(m.visual.vertex_colors, dtype=np.uint8),
         "canonical": np.asarray(attrs["_CANONICAL"], dtype=np.float32).reshape(-1, 3),
         "label": np.rint(np.asarray(attrs["_LABEL"], dtype=np.float64).reshape(-1)).astype(np.int64),
-        "target_vertex": np.rint(np.asarray(attrs["_TARGET_VERTEX"], dtype=np.float64).reshape(-1)).astype(
-            np.int64
-        ),
+        "target_vertex": np.rint(np.asarray(attrs["_TARGET_VERTEX"], dtype=np.float64).reshape(-1)).astype(np.int64),
         "metadata": _glb_extras(path),
     }
 
@@ -452,4 +446,3 @@ def load_asset_trimesh(path: str | os.PathLike):
             mesh.vertex_attributes[name] = data[name]
     mesh.metadata.update(data["metadata"])
     return mesh
-

@@ -15,9 +15,7 @@ from shapeflow_model import enclosed_volume
 
 
 def _orient2d(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    return (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (
-        c[..., 0] - a[..., 0]
-    )
+    return (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
 
 
 def _snap(x: np.ndarray, eps: float | np.ndarray) -> np.ndarray:
@@ -350,9 +348,7 @@ def asset_quality(
     r = np.asarray(rest_vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     if v.ndim != 2 or v.shape[1] != 3 or r.shape != v.shape:
-        raise InvalidMeshError(
-            name, f"deformed vertices {v.shape} and rest vertices {r.shape} must be (V, 3)"
-        )
+        raise InvalidMeshError(name, f"deformed vertices {v.shape} and rest vertices {r.shape} must be (V, 3)")
     if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or f.min() < 0 or f.max() >= len(v):
         raise InvalidMeshError(name, f"faces must be (F, 3) indices into {len(v)} vertices, got {f.shape}")
     if not (np.isfinite(v).all() and np.isfinite(r).all()):
@@ -386,11 +382,7 @@ def asset_quality(
     if check_rest:
         rest_collapsed = rest_area <= 0
         out["rest_self_intersects"] = bool(
-            len(
-                self_intersecting_pairs(
-                    r, f, vertex_ids=welded, skip_faces=rest_collapsed, stop_at_first=True
-                )
-            )
+            len(self_intersecting_pairs(r, f, vertex_ids=welded, skip_faces=rest_collapsed, stop_at_first=True))
         )
     out["n_vertices"] = int(len(v))
     out["n_faces"] = int(len(f))

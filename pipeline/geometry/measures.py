@@ -40,7 +40,6 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
 
 
-
 def mesh_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     """Signed enclosed volume (``enclosed_volume``) about the vertex mean, so that it keeps its precision
     far from the origin; positive for a closed, outward-facing mesh."""
@@ -152,7 +151,6 @@ def face_components(faces: np.ndarray) -> np.ndarray:
     return csgraph.connected_components(incidence @ incidence.T, directed=False)[1]
 
 
-
 def as_mesh_arrays(vertices, faces, face_labels, source):
     """(vertices float64, faces int64, labels int32 (-1 when None)) checked for shape; InvalidMeshError."""
     v = np.asarray(vertices)
@@ -210,9 +208,7 @@ def inside_mesh(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> 
     return winding_number(vertices, faces, points) > 0.5
 
 
-def closest_faces(
-    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def closest_faces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact distance from each point to the mesh and the index of the closest face.
 
     Returns (distances (P,) float64, face indices (P,) int64).
@@ -228,9 +224,7 @@ def closest_faces(
 
 # Barycentric points inside a face that vote for its label: the centroid (counted twice, so it
 # breaks ties) and one point towards each corner.
-_VOTE_BARY = np.array(
-    [[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]]
-)
+_VOTE_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
 _VOTE_WEIGHT = np.array([2.0, 1.0, 1.0, 1.0])
 
 
@@ -281,4 +275,3 @@ def normalise_to_unit_cube(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray
     center = (lo + hi) / 2.0
     scale = 1.0 / extent
     return (v - center) * scale, center, scale
-

@@ -125,7 +125,6 @@ def clean_mesh(
     return v, f, labels, stats
 
 
-
 # --------------------------------------------------------------------------------------------
 # Watertight repair
 # --------------------------------------------------------------------------------------------
@@ -229,9 +228,7 @@ def _pymeshlab_repair(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     return np.asarray(m.vertex_matrix(), dtype=np.float64), np.asarray(m.face_matrix(), dtype=np.int64)
 
 
-def _winding_remesh(
-    vertices: np.ndarray, faces: np.ndarray, resolution: int
-) -> tuple[np.ndarray, np.ndarray]:
+def _winding_remesh(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray]:
     """Iso-surface w = 0.5 of the generalised winding number, extracted by manifold3d's level set.
 
     The winding number bridges holes (it is ~0.5 across them), its absolute value does not care
@@ -272,9 +269,7 @@ def _winding_remesh(
     bounds = list(lo_g + h) + list(lo_g + h * (n - 2))
     solid = manifold3d.Manifold.level_set(field_at, bounds, h)
     mesh = solid.to_mesh()
-    return np.asarray(mesh.vert_properties[:, :3], dtype=np.float64), np.asarray(
-        mesh.tri_verts, dtype=np.int64
-    )
+    return np.asarray(mesh.vert_properties[:, :3], dtype=np.float64), np.asarray(mesh.tri_verts, dtype=np.int64)
 
 
 def _union_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -440,9 +435,7 @@ def make_watertight(
             method = name
             break
     if candidate is None:
-        detail = "; ".join(
-            f"{k}: {stats[k]}" for k in ("pymeshlab_error", "winding_remesh_error") if k in stats
-        )
+        detail = "; ".join(f"{k}: {stats[k]}" for k in ("pymeshlab_error", "winding_remesh_error") if k in stats)
         raise InvalidMeshError(
             source,
             f"cannot be made watertight (tried {', '.join(methods)})" + (f": {detail}" if detail else ""),
@@ -470,5 +463,3 @@ def _topo_dict(t: MeshTopology) -> dict:
         "components": t.n_components,
         "genus": t.genus,
     }
-
-

@@ -89,8 +89,6 @@ def sample_occupancy(
     n_uniform = n - n_near
     half = 0.5 + padding / 2.0
     uniform = rng.uniform(-half, half, size=(n_uniform, 3))
-    near = sample_surface(vertices, faces, n_near, rng).points + rng.normal(
-        0.0, near_surface_sigma, (n_near, 3)
-    )
+    near = sample_surface(vertices, faces, n_near, rng).points + rng.normal(0.0, near_surface_sigma, (n_near, 3))
     points = np.concatenate([uniform, near])
     return OccupancySamples(points, inside_mesh(vertices, faces, points), n_uniform)

@@ -81,5 +81,3 @@ def simplify_mesh(
         target *= 2
     stats.update(simplified=False, reason="every attempt broke the mesh; kept unsimplified", faces=len(f))
     return SimplifyResult(v, f, labels, stats)
-
-

@@ -24,6 +24,7 @@ _PALETTE = (
     "#17becf",
 )
 
+
 def _nice_ticks(lo: float, hi: float, n: int = 6) -> list[float]:
     if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
         return [lo]
@@ -56,9 +57,7 @@ def svg_scatter(z: np.ndarray, ids: Sequence[str], width: int = 640, height: int
         f'<svg class="chart" id="latent-scatter" xmlns="http://www.w3.org/2000/svg" width="{width}" '
         f'height="{height}" viewBox="0 0 {width} {height}">'
     ]
-    out += _svg_axes(
-        _nice_ticks(x0, x1), _nice_ticks(y0, y1), sx, sy, x0, x1, y0, y1, "PC 1", "PC 2", width, height, m
-    )
+    out += _svg_axes(_nice_ticks(x0, x1), _nice_ticks(y0, y1), sx, sy, x0, x1, y0, y1, "PC 1", "PC 2", width, height, m)
     for (x, y), sid in zip(z, ids, strict=True):
         out.append(
             f'<circle class="pt" cx="{sx(x):.1f}" cy="{sy(y):.1f}" r="4" fill="{_PALETTE[0]}" '
@@ -179,18 +178,12 @@ def _svg_axes(xt, yt, sx, sy, x0, x1, y0, y1, xlabel, ylabel, width, height, m, 
                 f'<line class="grid" x1="{left}" y1="{y:.1f}" x2="{right}" y2="{y:.1f}"/>'
                 f'<text x="{left - 6}" y="{y + 4:.1f}" text-anchor="end">{lab}</text>'
             )
+    out.append(f'<rect class="axis" x="{left}" y="{top}" width="{right - left}" height="{bottom - top}" fill="none"/>')
     out.append(
-        f'<rect class="axis" x="{left}" y="{top}" width="{right - left}" height="{bottom - top}" '
-        f'fill="none"/>'
-    )
-    out.append(
-        f'<text x="{(left + right) / 2:.1f}" y="{bottom + 36}" text-anchor="middle">'
-        f"{html.escape(xlabel)}</text>"
+        f'<text x="{(left + right) / 2:.1f}" y="{bottom + 36}" text-anchor="middle">{html.escape(xlabel)}</text>'
     )
     out.append(
         f'<text transform="translate(14,{(top + bottom) / 2:.1f}) rotate(-90)" text-anchor="middle">'
         f"{html.escape(ylabel)}</text>"
     )
     return out
-
-

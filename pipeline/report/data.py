@@ -146,9 +146,7 @@ def render_colored_points_png(
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"render_colored_points_png({path}): points must be (N, 3), got {p.shape}")
     if c.ndim != 2 or c.shape[0] != p.shape[0] or c.shape[1] not in (3, 4):
-        raise ValueError(
-            f"render_colored_points_png({path}): colors must be (N, 3|4) for N={len(p)}, got {c.shape}"
-        )
+        raise ValueError(f"render_colored_points_png({path}): colors must be (N, 3|4) for N={len(p)}, got {c.shape}")
     if len(p) > max_points:
         keep = np.sort(np.random.default_rng(0).choice(len(p), max_points, replace=False))
         p, c = p[keep], c[keep]
@@ -175,4 +173,3 @@ def render_colored_points_png(
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return atomic_write(path, buf.getvalue())
-

@@ -63,8 +63,7 @@ def render_report_html(data: ReportData, limits: ReportLimits | None = None) -> 
     e = html.escape
     nav = "".join(f'<a href="#sec-{sid}">{e(name)}</a>' for sid, name, _ in sections)
     body = "\n".join(
-        f'<section id="sec-{sid}"><h2>{e(name)}</h2>\n{content}\n</section>'
-        for sid, name, content in sections
+        f'<section id="sec-{sid}"><h2>{e(name)}</h2>\n{content}\n</section>' for sid, name, content in sections
     )
     generated = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
     sub = [f"catalog <b>{e(str(data.catalog))}</b>"] if data.catalog else []
@@ -101,10 +100,7 @@ def render_report_html(data: ReportData, limits: ReportLimits | None = None) -> 
 
 
 # The page may use only what it carries inline: no request can leave it, even by a bug.
-_CSP = (
-    "default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; img-src data:; "
-    "connect-src 'none'"
-)
+_CSP = "default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; img-src data:; connect-src 'none'"
 
 # First script of the page: records errors for anyone checking the page (the browser test reads
 # window.reportErrors) and still passes them on to the console.
@@ -172,9 +168,7 @@ def _section_latents(data: ReportData, limits: ReportLimits) -> str:
             f"Projection on the two principal directions through the hub "
             f"({share[0]:.0%} and {share[1]:.0%} of the squared latent norm)."
         )
-    ids = (
-        [str(s) for s in data.latent_ids] if data.latent_ids is not None else [f"#{i}" for i in range(len(z))]
-    )
+    ids = [str(s) for s in data.latent_ids] if data.latent_ids is not None else [f"#{i}" for i in range(len(z))]
     if len(ids) != len(z):
         return empty(f"The latent table has {len(z)} rows but {len(ids)} shape ids were given.")
     finite = np.isfinite(z).all(axis=1)
@@ -220,9 +214,7 @@ def _section_losses(data: ReportData, limits: ReportLimits) -> str:
 def _section_volume(data: ReportData) -> str:
     if data.volume_plot_png is None:
         return empty("No volume-ratio plot for this run.")
-    return figure(
-        data.volume_plot_png, "Enclosed volume along the interpolation, relative to the start shape."
-    )
+    return figure(data.volume_plot_png, "Enclosed volume along the interpolation, relative to the start shape.")
 
 
 def _section_images(data: ReportData) -> str:

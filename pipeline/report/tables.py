@@ -138,7 +138,6 @@ def read_script(path: Path) -> str:
     return text
 
 
-
 def link_list(links: Sequence[tuple[str, str]]) -> str:
     """A list of links to files beside the page (hrefs relative to it)."""
     items = "".join(
@@ -161,7 +160,7 @@ def asset_table(rows: Sequence[Mapping[str, Any]]) -> str:
             v = r.get(c)
             number = isinstance(v, int | float | np.number) and not isinstance(v, bool)
             sort = f' data-sort="{float(v)!r}"' if number and math.isfinite(float(v)) else ""
-            cells.append(f'<td{sort}{" class=num" if number else ""}>{html.escape(fmt(v))}</td>')
+            cells.append(f"<td{sort}{' class=num' if number else ''}>{html.escape(fmt(v))}</td>")
         files = " ".join(
             f'<a href="{html.escape(href, quote=True)}">{html.escape(kind)}</a>'
             for kind, href in (r.get("files") or {}).items()

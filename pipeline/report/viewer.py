@@ -64,9 +64,11 @@ def section_viewer(data: ReportData, limits: ReportLimits) -> tuple[str, str, bo
             return empty("No assets for this run (the asset stage has not run)."), "", False
         return empty("None of the assets could be embedded.") + problem_html + note_html, "", False
     payload = {"meshes": meshes, "views": views, "label_names": list((data.library or {}).get("label_names", []))}
-    return _controls(views) + problem_html + note_html, json.dumps(payload, separators=(",", ":")).replace(
-        "<", "\\u003c"
-    ), True
+    return (
+        _controls(views) + problem_html + note_html,
+        json.dumps(payload, separators=(",", ":")).replace("<", "\\u003c"),
+        True,
+    )
 
 
 def _controls(views: list[dict[str, Any]]) -> str:

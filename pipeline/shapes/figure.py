@@ -112,6 +112,7 @@ def _layout(seed: int) -> tuple[list[_Capsule], dict[str, np.ndarray]]:
     head_c = neck_base + 0.06 + p["head_r"] * 0.9
     caps.append(_Capsule((0.0, neck_base, 0.0), (0.0, head_c, 0.0), 0.035, "head"))
     caps.append(_Capsule((0.0, head_c, 0.0), (0.0, head_c + 0.01, 0.0), p["head_r"], "head"))
+
     def limb(start, d, bones: tuple[str, str], radii: tuple[str, str], joint_names: tuple[str, str]):
         """Two capsules (bones, their lengths in `p`) from `start` along unit direction `d`; returns the end."""
         mid = start + p[bones[0]] * d
@@ -258,8 +259,9 @@ def make_figure(n_faces_target: int = 4000, seed: int = 0, blend_width: float = 
     labels = cap_bone[nearest]
     parts = np.array([PART_NAMES.index(c.part or c.bone) for c in caps])[nearest]
     weights = _skinning_weights(vertices, faces, labels, len(bones), blend_width)
-    return Figure(_readonly(vertices), _readonly(faces), skeleton, _readonly(weights), _readonly(labels),
-                  _readonly(parts))
+    return Figure(
+        _readonly(vertices), _readonly(faces), skeleton, _readonly(weights), _readonly(labels), _readonly(parts)
+    )
 
 
 def _check_pose(pose: Mapping[str, object]) -> dict[str, np.ndarray]:
@@ -380,9 +382,7 @@ def load_pose_sequence(paths: list[str | Path]) -> tuple[np.ndarray, np.ndarray]
                 if v.shape != v0.shape or f.shape != f0.shape
                 else f"{int((f != f0).any(axis=1).sum())} faces differ"
             )
-            raise InvalidMeshError(
-                f"{p} (vs {paths[0]})", f"connectivity differs from the first mesh: {detail}"
-            )
+            raise InvalidMeshError(f"{p} (vs {paths[0]})", f"connectivity differs from the first mesh: {detail}")
         frames.append(v)
     return np.stack(frames), f0
 

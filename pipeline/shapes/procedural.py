@@ -162,9 +162,7 @@ def _chair(rng: np.random.Generator) -> tuple[list[_Part], dict]:
         p["slat_count"] = ns = int(rng.integers(1, 5))
         top = h + bh
         for sx in (-1, 1):
-            back_parts.append(
-                _box([pw, top - y_foot, bt], [sx * (bw / 2 - pw / 2), (y_foot + top) / 2, z_back])
-            )
+            back_parts.append(_box([pw, top - y_foot, bt], [sx * (bw / 2 - pw / 2), (y_foot + top) / 2, z_back]))
         back_parts.append(_box([bw, rh, bt], [0, top - rh / 2, z_back]))
         inner_w = bw - 2 * pw
         inner_h = bh - rh
@@ -197,9 +195,7 @@ def _chair(rng: np.random.Generator) -> tuple[list[_Part], dict]:
         x_arm = min(w / 2 - aw / 2 - 0.006, bw / 2 + aw / 2 - 0.012)
         for sx in (-1, 1):
             rest = _box([aw, at, z_front - z_rear], [sx * x_arm, h + ah, (z_front + z_rear) / 2])
-            post = _box(
-                [0.7 * aw, ah + _EMBED, 0.7 * aw], [sx * x_arm, h + ah / 2 - _EMBED / 2, z_front - 0.6 * aw]
-            )
+            post = _box([0.7 * aw, ah + _EMBED, 0.7 * aw], [sx * x_arm, h + ah / 2 - _EMBED / 2, z_front - 0.6 * aw])
             parts.append(_Part(rest, "arm"))
             parts.append(_Part(post, "arm"))
     return parts, p
@@ -236,9 +232,7 @@ def _table(rng: np.random.Generator) -> tuple[list[_Part], dict]:
         for sx in (-1, 1):
             for sz in (-1, 1):
                 parts.append(_Part(_vertical_member(prof, lt, 0.0, under + _EMBED, sx * xs, sz * zs), "leg"))
-        p["support"] = sup = str(
-            rng.choice(["none", "apron", "shelf", "stretchers"], p=[0.3, 0.25, 0.2, 0.25])
-        )
+        p["support"] = sup = str(rng.choice(["none", "apron", "shelf", "stretchers"], p=[0.3, 0.25, 0.2, 0.25]))
         if sup == "apron":
             # Boards under the top between the legs, fused to the top (no loop).
             ah = _u(rng, 0.06, 0.12)
@@ -287,8 +281,7 @@ FAMILIES: dict[str, Callable[[np.random.Generator], tuple[list[_Part], dict]]] =
 def _union_with_labels(parts: list[_Part], family: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     originals = [part.solid.as_original() for part in parts]
     id_to_label = {
-        solid.original_id(): label_id(family, part.label)
-        for solid, part in zip(originals, parts, strict=True)
+        solid.original_id(): label_id(family, part.label) for solid, part in zip(originals, parts, strict=True)
     }
     union = m3.Manifold.batch_boolean(originals, m3.OpType.Add)
     if union.status() != m3.Error.NoError:

@@ -174,9 +174,7 @@ class ProcessedShape:
     surface_points: np.ndarray  # (n_surface, 3) float32, area-weighted on the simplified mesh
     surface_normals: np.ndarray  # (n_surface, 3) float32, unit
     surface_labels: np.ndarray  # (n_surface,) int32
-    occupancy_points: (
-        np.ndarray
-    )  # (n_occupancy, 3) float32; the first stats["n_occupancy_uniform"] are uniform
+    occupancy_points: np.ndarray  # (n_occupancy, 3) float32; the first stats["n_occupancy_uniform"] are uniform
     occupancy: np.ndarray  # (n_occupancy,) bool, True inside
     center: np.ndarray  # (3,) float64: normalised = (rotation @ original - center) * scale
     scale: float
@@ -229,9 +227,7 @@ def preprocess_shape(raw: RawShape, cfg: PreprocessConfig, frame: Frame | None =
     target = cfg.target_faces if cfg.target_faces is not None else int(round(cfg.simplify_ratio * n_wt))
     target = max(target, cfg.min_faces)
     with _step(src, "simplify", seconds):
-        simp = geo.simplify_mesh(
-            nv, wt.faces, wt.face_labels, target, src, max_volume_change=cfg.max_volume_change
-        )
+        simp = geo.simplify_mesh(nv, wt.faces, wt.face_labels, target, src, max_volume_change=cfg.max_volume_change)
     with _step(src, "surface", seconds):
         surf = geo.sample_surface(
             simp.vertices, simp.faces, cfg.n_surface, np.random.default_rng([cfg.seed, 1]), simp.face_labels
@@ -484,9 +480,14 @@ def finish(catalog: Catalog, run: StageRun, frames: CatalogFrames, gone: list[st
         "seconds": seconds,
         "shape_seconds": [o.seconds for o in run.outcomes if o.ok],
         "alignment": frames.summary(),
-        "warning": "; ".join(w for w in (
-            f"the catalog lists no shape ({catalog.source.get('path')})" if not run.items else "",
-            frames.warning()) if w),  # fmt: skip
+        "warning": "; ".join(
+            w
+            for w in (
+                f"the catalog lists no shape ({catalog.source.get('path')})" if not run.items else "",
+                frames.warning(),
+            )
+            if w
+        ),  # fmt: skip
     }
     PreprocessManifest(
         ready=tuple(run.ready),
@@ -495,8 +496,11 @@ def finish(catalog: Catalog, run: StageRun, frames: CatalogFrames, gone: list[st
         gone=tuple(gone),
         label_names=catalog.label_names,
         config=config_dict(cfg),
-        alignment={**frames.to_dict(), "key": frames_key(cfg, keys),
-                   "reference_survey": keys.get(frames.reference, "")},  # fmt: skip
+        alignment={
+            **frames.to_dict(),
+            "key": frames_key(cfg, keys),
+            "reference_survey": keys.get(frames.reference, ""),
+        },  # fmt: skip
         last_run=now(),
         processed=summary["processed"],
         seconds=seconds,

@@ -10,8 +10,17 @@ import yaml
 from pipeline.shapes.procedural import LABEL_NAMES, generate_shape
 
 SMALL_PREPROCESS = {"n_surface": 1024, "n_occupancy": 4096}
-TINY_TRAIN = {"train": {"steps": 30, "val_every": 0, "val_fit_steps": 10, "val_pairs": 4,
-                        "checkpoint_every": 10, "batch_pairs": 4, "points_per_shape": 256}}
+TINY_TRAIN = {
+    "train": {
+        "steps": 30,
+        "val_every": 0,
+        "val_fit_steps": 10,
+        "val_pairs": 4,
+        "checkpoint_every": 10,
+        "batch_pairs": 4,
+        "points_per_shape": 256,
+    }
+}
 
 
 def write_chair(folder: Path, index: int, seed: int = 5, name: str | None = None) -> Path:
@@ -28,8 +37,12 @@ def write_folder_catalog(tmp_path: Path, n_chairs: int, name: str = "chairs", **
     folder.mkdir(parents=True)
     for index in range(n_chairs):
         write_chair(folder, index)
-    entry = {"source": {"kind": "directory", "path": f"01_raw/{name}"}, "label_names": LABEL_NAMES["chair"],
-             "preprocess": SMALL_PREPROCESS, **sections}
+    entry = {
+        "source": {"kind": "directory", "path": f"01_raw/{name}"},
+        "label_names": LABEL_NAMES["chair"],
+        "preprocess": SMALL_PREPROCESS,
+        **sections,
+    }
     path = tmp_path / "data_catalog.yaml"
     path.write_text(yaml.safe_dump({"data_root": "data", "catalogs": {name: entry}}))
     return path, folder

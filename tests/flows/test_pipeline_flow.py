@@ -31,19 +31,23 @@ TOP_K = 2
 
 
 def run(catalog_file, address):
-    return pipeline_flow(catalog_name="chairs", catalog_file=str(catalog_file), dask_address=address,
-                         show_progress=False)
+    return pipeline_flow(
+        catalog_name="chairs", catalog_file=str(catalog_file), dask_address=address, show_progress=False
+    )
 
 
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory, dask_cluster):
     tmp_path = tmp_path_factory.mktemp("pipeline")
     catalog_file, folder = write_folder_catalog(
-        tmp_path, N_CHAIRS, train=TINY_TRAIN, correspond={"n_templates": 2, "sms_pairs": 10},
-        assets={"top_k": TOP_K, "quality_samples": 2000})
+        tmp_path,
+        N_CHAIRS,
+        train=TINY_TRAIN,
+        correspond={"n_templates": 2, "sms_pairs": 10},
+        assets={"top_k": TOP_K, "quality_samples": 2000},
+    )
     result = run(catalog_file, dask_cluster)
-    return {"run": result, "catalog": load_catalog(catalog_file, "chairs"), "file": catalog_file,
-            "folder": folder}
+    return {"run": result, "catalog": load_catalog(catalog_file, "chairs"), "file": catalog_file, "folder": folder}
 
 
 def test_every_stage_ran_and_reported(first_run):
@@ -81,8 +85,7 @@ def test_correspondence_maps_are_valid_and_a_template_maps_to_itself(first_run):
     catalog = first_run["catalog"]
     templates = first_run["run"]["summaries"]["correspond"]["templates"]
     assert len(templates) == 2
-    sizes = {t: len(store.read_record(catalog.store_path, "shapes", t, ["vertices"])[0]["vertices"])
-             for t in templates}
+    sizes = {t: len(store.read_record(catalog.store_path, "shapes", t, ["vertices"])[0]["vertices"]) for t in templates}
     for sid in store.read_manifest(catalog.store_path, "correspond")["ready"]:
         maps, attrs = store.read_record(catalog.store_path, "correspondence", sid)
         assert attrs["templates"] == templates

@@ -18,10 +18,12 @@ from tests.flows.catalogs import write_folder_catalog as write_chairs
 
 pytestmark = [pytest.mark.server, pytest.mark.slow]
 
+
 def run(catalog_file, name, address, **kwargs):
     runner = dask_task_runner(address=address)
     return preprocess_flow.with_options(task_runner=runner)(
-        catalog_name=name, catalog_file=str(catalog_file), chunk_size=2, show_progress=False, **kwargs)
+        catalog_name=name, catalog_file=str(catalog_file), chunk_size=2, show_progress=False, **kwargs
+    )
 
 
 def test_cached_incremental_and_failures_recorded(tmp_path, dask_cluster):
@@ -65,8 +67,19 @@ def test_cached_incremental_and_failures_recorded(tmp_path, dask_cluster):
 
 def test_procedural_catalog_resumes_after_a_kill(tmp_path, dask_cluster):
     catalog_file = tmp_path / "data_catalog.yaml"
-    catalog_file.write_text(yaml.safe_dump({"data_root": "data", "catalogs": {"tiny": {
-        "source": {"kind": "procedural", "family": "table", "count": 3, "seed": 1}, "preprocess": SMALL}}}))
+    catalog_file.write_text(
+        yaml.safe_dump(
+            {
+                "data_root": "data",
+                "catalogs": {
+                    "tiny": {
+                        "source": {"kind": "procedural", "family": "table", "count": 3, "seed": 1},
+                        "preprocess": SMALL,
+                    }
+                },
+            }
+        )
+    )
     first = run(catalog_file, "tiny", dask_cluster)
     assert first["processed"] == 3 and not first["failed"]
     # A killed run: one record missing, one half-written temporary left behind, no manifest update.

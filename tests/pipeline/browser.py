@@ -44,9 +44,7 @@ class DevTools:
             self.events.append(reply)
 
     def evaluate(self, session: str, expression: str):
-        r = self.call(
-            "Runtime.evaluate", session, expression=expression, returnByValue=True, awaitPromise=True
-        )
+        r = self.call("Runtime.evaluate", session, expression=expression, returnByValue=True, awaitPromise=True)
         if "exceptionDetails" in r:
             raise RuntimeError(f"page JS failed: {r['exceptionDetails']}")
         return r["result"].get("value")
@@ -132,9 +130,7 @@ def start_browser():
         ]  # fmt: skip
         with open(Path(tmp) / "chromium.log", "wb") as log:
             # start_new_session: the browser leads its own process group, which _stop_browser ends.
-            proc = subprocess.Popen(
-                args, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
-            )
+            proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
         client = None
         try:
             port_file = profile / "DevToolsActivePort"
@@ -177,9 +173,7 @@ def page_problems(browser: DevTools, session: str, start: int) -> tuple[list[str
             continue
         m, p = ev.get("method"), ev.get("params", {})
         if m == "Runtime.consoleAPICalled" and p.get("type") in ("error", "assert"):
-            errors.append(
-                "console: " + " ".join(str(a.get("value", a.get("description"))) for a in p["args"])
-            )
+            errors.append("console: " + " ".join(str(a.get("value", a.get("description"))) for a in p["args"]))
         elif m == "Runtime.exceptionThrown":
             errors.append("exception: " + json.dumps(p["exceptionDetails"])[:500])
         elif m == "Log.entryAdded" and p["entry"].get("level") == "error":
@@ -205,5 +199,3 @@ def canvas_screenshot(browser: DevTools, session: str, out: Path):
     )
     out.write_bytes(base64.b64decode(shot["data"]))
     return np.asarray(Image.open(out).convert("RGB"))
-
-

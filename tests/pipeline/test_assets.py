@@ -235,9 +235,7 @@ def test_triangle_pairs_match_an_edge_crossing_reference():
     ta, tb = rng.uniform(0, 1, (2000, 3, 3)), rng.uniform(0, 1, (2000, 3, 3))
     ref = np.array(
         [
-            any(
-                _segment_hits_triangle(x[i], x[(i + 1) % 3], y) for x, y in ((a, b), (b, a)) for i in range(3)
-            )
+            any(_segment_hits_triangle(x[i], x[(i + 1) % 3], y) for x, y in ((a, b), (b, a)) for i in range(3))
             for a, b in zip(ta, tb, strict=True)
         ]
     )

@@ -16,11 +16,18 @@ def write_catalog(tmp_path: Path, document: dict) -> Path:
 
 
 def directory_catalog(tmp_path: Path, **source) -> Path:
-    return write_catalog(tmp_path, {
-        "data_root": "data",
-        "catalogs": {"mine": {"source": {"kind": "directory", "path": "01_raw/mine", **source},
-                              "label_names": ["seat", "back"]}},
-    })
+    return write_catalog(
+        tmp_path,
+        {
+            "data_root": "data",
+            "catalogs": {
+                "mine": {
+                    "source": {"kind": "directory", "path": "01_raw/mine", **source},
+                    "label_names": ["seat", "back"],
+                }
+            },
+        },
+    )
 
 
 def test_directory_source_lists_meshes_with_labels(tmp_path):
@@ -52,26 +59,40 @@ def test_content_hash_follows_bytes_not_path(tmp_path):
 @pytest.mark.parametrize(
     ("document", "message"),
     [
-        ({"catalogs": {"x": {"source": {"kind": "procedural", "family": "chair", "count": 2}}}, "bogus": 1},
-         "unknown key"),
-        ({"catalogs": {"x": {"source": {"kind": "procedural", "family": "chair", "count": 2}, "colour": 1}}},
-         "catalog 'x': unknown key"),
+        (
+            {"catalogs": {"x": {"source": {"kind": "procedural", "family": "chair", "count": 2}}}, "bogus": 1},
+            "unknown key",
+        ),
+        (
+            {"catalogs": {"x": {"source": {"kind": "procedural", "family": "chair", "count": 2}, "colour": 1}}},
+            "catalog 'x': unknown key",
+        ),
         ({"catalogs": {"x": {"source": {"kind": "ftp"}}}}, "catalog 'x'.source.kind"),
-        ({"catalogs": {"x": {"source": {"kind": "procedural", "family": "chair", "count": -3}}}},
-         "source.count"),
-        ({"catalogs": {"x": {"source": {"kind": "procedural", "family": "sofa", "count": 3}}}},
-         "unknown procedural family 'sofa'"),
+        ({"catalogs": {"x": {"source": {"kind": "procedural", "family": "chair", "count": -3}}}}, "source.count"),
+        (
+            {"catalogs": {"x": {"source": {"kind": "procedural", "family": "sofa", "count": 3}}}},
+            "unknown procedural family 'sofa'",
+        ),
         ({"catalogs": {"x": {"source": {"kind": "directory", "path": "../../etc"}}}}, "escapes the data root"),
-        ({"catalogs": {"x": {"source": {"kind": "directory", "path": "p", "labels": "maybe"}}}},
-         "source.labels"),
+        ({"catalogs": {"x": {"source": {"kind": "directory", "path": "p", "labels": "maybe"}}}}, "source.labels"),
         ({"catalogs": {"x": {}}}, "a 'source' is required"),
         ({"catalogs": {}}, "no catalogs"),
         ({"catalogs": ["x"]}, "expected a mapping"),
-        ({"catalogs": {"x": {"source": {"kind": "procedural", "family": "chair", "count": 1},
-                             "label_names": ["a", "a"]}}}, "names repeat"),
-        ({"layout": {"store": "../../outside/{catalog}.zarr"},
-          "catalogs": {"x": {"source": {"kind": "procedural", "family": "chair", "count": 1}}}},
-         "escapes the data root"),
+        (
+            {
+                "catalogs": {
+                    "x": {"source": {"kind": "procedural", "family": "chair", "count": 1}, "label_names": ["a", "a"]}
+                }
+            },
+            "names repeat",
+        ),
+        (
+            {
+                "layout": {"store": "../../outside/{catalog}.zarr"},
+                "catalogs": {"x": {"source": {"kind": "procedural", "family": "chair", "count": 1}}},
+            },
+            "escapes the data root",
+        ),
     ],
 )
 def test_malformed_catalogs_are_refused_with_the_entry_named(tmp_path, document, message):

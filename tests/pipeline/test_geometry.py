@@ -209,19 +209,11 @@ def test_big_hole_made_watertight_by_winding_remesh_keeping_labels():
     centroids = v[f].mean(axis=1)
     labels = (centroids[:, 2] > 0).astype(np.int32)
     # Remove a patch of one side: the winding number fills it.
-    cut = (
-        (np.abs(centroids[:, 0] - 0.5) < 1e-9)
-        & (np.abs(centroids[:, 1]) < 0.6)
-        & (np.abs(centroids[:, 2]) < 0.9)
-    )
-    res = geo.make_watertight(
-        v, f[~cut], labels[~cut], "holed", remesh_resolution=48, methods=("winding_remesh",)
-    )
+    cut = (np.abs(centroids[:, 0] - 0.5) < 1e-9) & (np.abs(centroids[:, 1]) < 0.6) & (np.abs(centroids[:, 2]) < 0.9)
+    res = geo.make_watertight(v, f[~cut], labels[~cut], "holed", remesh_resolution=48, methods=("winding_remesh",))
     assert res.method == "winding_remesh"
     # Every face inverted: the same solid (the remesh uses |winding number|).
-    inv = geo.make_watertight(
-        v, f[~cut][:, ::-1], None, "inv", remesh_resolution=48, methods=("winding_remesh",)
-    )
+    inv = geo.make_watertight(v, f[~cut][:, ::-1], None, "inv", remesh_resolution=48, methods=("winding_remesh",))
     assert geo.mesh_volume(inv.vertices, inv.faces) == pytest.approx(6.0, rel=0.03)
     assert geo.mesh_topology(res.faces).closed_manifold
     assert geo.mesh_volume(res.vertices, res.faces) == pytest.approx(6.0, rel=0.03)

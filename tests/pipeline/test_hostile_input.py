@@ -70,8 +70,15 @@ def test_a_linked_file_out_of_the_data_root_is_refused_and_never_read(tmp_path):
 
 def test_ids_stay_distinct_whatever_the_names(tmp_path):
     """Case 9: `a.obj` + `a.ply` refused the whole catalog; `椅子1.obj` and `桌子1.obj` both became `_1`."""
-    files = {"a.obj": TETRA, "a.off": "OFF\n4 4 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 2 1\n3 0 1 3\n3 0 3 2\n3 1 2 3\n",
-             "椅子1.obj": TETRA, "桌子1.obj": TETRA, "x y.obj": TETRA, "x_y.obj": TETRA, "sub/c.obj": TETRA}
+    files = {
+        "a.obj": TETRA,
+        "a.off": "OFF\n4 4 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 2 1\n3 0 1 3\n3 0 3 2\n3 1 2 3\n",
+        "椅子1.obj": TETRA,
+        "桌子1.obj": TETRA,
+        "x y.obj": TETRA,
+        "x_y.obj": TETRA,
+        "sub/c.obj": TETRA,
+    }
     catalog_file, _ = folder_catalog(tmp_path, files)
     ids = [s.shape_id for s in load_catalog(catalog_file, "mine").list_shapes()]
     assert len(ids) == len(set(ids)) == 7
@@ -126,8 +133,10 @@ def test_faces_are_counted_before_a_parse(tmp_path, suffix, monkeypatch):
     if suffix == ".obj":
         write_faces(path, 300_000)
     elif suffix == ".ply":
-        path.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
-                         b"element face 300000\nproperty list uchar int vertex_indices\nend_header\n" + b"\0" * 64)
+        path.write_bytes(
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
+            b"element face 300000\nproperty list uchar int vertex_indices\nend_header\n" + b"\0" * 64
+        )
     elif suffix == ".off":
         path.write_text("OFF\n# a comment\n3 300000 0\n0 0 0\n")
     else:

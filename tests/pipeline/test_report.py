@@ -72,9 +72,7 @@ def _full_data(tmp: Path) -> ReportData:
     meshes["box"].export(glb)
     assets.append({"name": "box (glb)", "path": glb})
     cloud = np.random.default_rng(5).normal(size=(2000, 3)) * [1.0, 0.5, 0.3]
-    trimesh.PointCloud(cloud, colors=coords_to_rgb(cloud)).export(
-        tmp / "cloud.ply"
-    )
+    trimesh.PointCloud(cloud, colors=coords_to_rgb(cloud)).export(tmp / "cloud.ply")
     assets.append({"name": "cloud", "path": tmp / "cloud.ply"})
     t = _tetra()
     assets.append({"name": "arrays", "vertices": t.vertices * 2, "faces": t.faces, "colors": None})
@@ -92,9 +90,7 @@ def _full_data(tmp: Path) -> ReportData:
         latent_ids=[f"shape_{i:02d}" for i in range(20)],
         loss_curves={
             "train": [(int(s), float(np.exp(-s / 50) + 1e-3)) for s in steps],  # three decades: log scale
-            "validation": [
-                (int(s), float(np.exp(-s / 50) + 2e-3) if s != 250 else float("nan")) for s in steps[::10]
-            ],
+            "validation": [(int(s), float(np.exp(-s / 50) + 2e-3) if s != 250 else float("nan")) for s in steps[::10]],
         },
         volume_plot_png=_png(tmp / "volume.png", (30, 30, 200)),
         images=[
@@ -111,9 +107,7 @@ def _full_data(tmp: Path) -> ReportData:
                 [{"shape": "a", "chamfer_l1": 0.0123, "iou": 0.5}, {"shape": "b", "chamfer_l1": 0.02}],
             ),
         ],
-        failures=[
-            {"source": "raw/broken.obj", "reason": "not watertight after repair", "stage": "preprocess"}
-        ],
+        failures=[{"source": "raw/broken.obj", "reason": "not watertight after repair", "stage": "preprocess"}],
         assets=assets,
     )
 
@@ -221,13 +215,9 @@ def test_assets_round_trip_exactly_and_big_ones_are_capped(tmp_path):
     for name in ["tetra", "box", "box (glb)"]:
         src = trimesh.load(tmp_path / f"{name.split()[0]}.ply", process=False)
         a = embedded[name]
-        np.testing.assert_array_equal(
-            _decode(a["positions"], "<f4").reshape(-1, 3), src.vertices.astype(np.float32)
-        )
+        np.testing.assert_array_equal(_decode(a["positions"], "<f4").reshape(-1, 3), src.vertices.astype(np.float32))
         np.testing.assert_array_equal(_decode(a["faces"], "<u4").reshape(-1, 3), src.faces)
-        np.testing.assert_array_equal(
-            _decode(a["colors"], "u1").reshape(-1, 3), src.visual.vertex_colors[:, :3]
-        )
+        np.testing.assert_array_equal(_decode(a["colors"], "u1").reshape(-1, 3), src.visual.vertex_colors[:, :3])
 
     # The icosphere has 1280 faces: cap at 300 and at 2 assets.
     capped = _embedded_assets(render_report_html(data, ReportLimits(max_assets=3, max_faces=300)))

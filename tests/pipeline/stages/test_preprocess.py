@@ -151,10 +151,7 @@ def test_config_from_dict_fingerprint_and_presets():
     assert PreprocessConfig.from_dict(cfg.to_dict()) == cfg
     assert PreprocessConfig.preset("paper") == PreprocessConfig()
     # Whole numbers from YAML are the same config as floats; wrong types are catalog errors.
-    assert (
-        PreprocessConfig.from_dict({"padding": 0}).fingerprint()
-        == PreprocessConfig(padding=0.0).fingerprint()
-    )
+    assert PreprocessConfig.from_dict({"padding": 0}).fingerprint() == PreprocessConfig(padding=0.0).fingerprint()
     with pytest.raises(ConfigError, match="n_surface must be an integer"):
         PreprocessConfig.from_dict({"n_surface": "many"})
     with pytest.raises(ConfigError, match="union_overlaps"):
