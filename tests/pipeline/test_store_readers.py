@@ -1,5 +1,5 @@
 """The store as other tools read it: xarray opens a record and the whole store, zarr its consolidated
-metadata, and the README's one-liner loads every shape's canonical points as one lazy DataArray."""
+metadata, and the README's statement loads every shape's canonical points as one lazy DataArray."""
 
 from __future__ import annotations
 
@@ -60,13 +60,15 @@ def test_the_whole_store_opens_from_its_consolidated_metadata(tiny_space):
     assert not Path(root["attributes"]["train"]["checkpoint"]).is_absolute()
 
 
-def test_the_readme_one_liner_loads_every_canonical_point_as_one_dask_array(tiny_space):
+def test_the_readme_statement_loads_every_canonical_point_as_one_dask_array(tiny_space):
     from flows.registry import load_catalog
 
     catalog = load_catalog(tiny_space / "data_catalog.yaml", "tiny")
-    (line,) = [ln for ln in README.read_text().splitlines() if re.match(r"points = xr\.concat\(", ln)]
+    lines = README.read_text().splitlines()
+    (start,) = [k for k, ln in enumerate(lines) if re.match(r"points = xr\.concat\(", ln)]
+    end = lines.index(")", start)  # the statement as `ruff format` lays it out, over several lines
     scope = {"xr": xr, "STORE": str(catalog.store_path)}
-    exec(line, scope)  # noqa: S102 - the documented line, exactly as the README prints it
+    exec("\n".join(lines[start : end + 1]), scope)  # noqa: S102 - the documented statement, exactly as printed
     points = scope["points"]
     shapes = sorted(store.list_records(catalog.store_path, "canonical"))
     assert points.dims == ("shape", "point", "xyz") and list(points["shape"].values) == shapes
