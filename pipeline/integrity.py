@@ -82,6 +82,20 @@ def _metadata_problem(path: Path, written: str | None) -> str | None:
     return None
 
 
+def size_problem(path: Path, written: Any, what: str = "file") -> str | None:
+    """None when the file at `path` has the `written` size, else what is wrong (gone, unreadable, another
+    size), naming it as `what`."""
+    try:
+        size = os.stat(path).st_size
+    except FileNotFoundError:
+        return f"{path}: {what} missing"
+    except OSError as exc:
+        return f"{path}: cannot be read ({exc.strerror})"
+    if size != written:
+        return f"{path}: {size} bytes where {written} were written (truncated or overwritten)"
+    return None
+
+
 def _unlisted(record_dir: Path, array: str, chunks: dict[str, int]) -> Path | None:
     """The first file of an array's folder that is neither its metadata nor a chunk the ledger lists (a
     chunk of fill values is never written: one added there would be read)."""
@@ -127,14 +141,8 @@ def check_record(
         if relative.split("/", 1)[0] not in wanted:
             continue
         path = record_dir / relative
-        try:
-            actual = os.stat(path).st_size
-        except FileNotFoundError:
-            return f"{path}: chunk file missing"
-        except OSError as exc:
-            return f"{path}: cannot be read ({exc.strerror})"
-        if actual != size:
-            return f"{path}: {actual} bytes where {size} were written (truncated or overwritten)"
+        if problem := size_problem(path, size, "chunk file"):
+            return problem
         if deep and not _checksum_ok(path.read_bytes()):
             return f"{path}: checksum mismatch (the chunk's bytes changed)"
     return None

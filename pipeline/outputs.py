@@ -17,6 +17,8 @@ from typing import Any
 
 import google_crc32c
 
+from pipeline.integrity import size_problem
+
 FILES_ATTR = "_files"
 
 
@@ -40,14 +42,8 @@ def problem(base: str | os.PathLike, files: dict[str, Any] | None, deep: bool = 
     wrong, naming the file."""
     for relative, written in sorted((files or {}).items()):
         path = Path(os.path.abspath(Path(base) / relative))
-        try:
-            size = os.stat(path).st_size
-        except FileNotFoundError:
-            return f"{path}: file missing"
-        except OSError as exc:
-            return f"{path}: cannot be read ({exc.strerror})"
-        if size != written.get("bytes"):
-            return f"{path}: {size} bytes where {written.get('bytes')} were written (truncated or overwritten)"
+        if wrong := size_problem(path, written.get("bytes")):
+            return wrong
         if deep and crc32c(path) != written.get("crc32c"):
             return f"{path}: checksum mismatch (the file's bytes changed)"
     return None
