@@ -70,19 +70,20 @@ TAPE_BUDGET = 1 << 30  # bytes of kept tape per leg; a larger leg's backward sol
 
 @dataclass(frozen=True)
 class Target:
-    """One build of the engine: the instruction set it is compiled for and its register blocking."""
+    """One build of the engine: the instruction set it is compiled for and its register blocking (the
+    defaults: portable C at the compiler's default instruction set, blocks measured best for 4-8 floats)."""
 
     name: str
-    machines: tuple[str, ...]  # platform.machine() values it exists on ((): every machine)
-    arch: tuple[tuple[str, ...], ...]  # compiler flags selecting the instruction set, tried in turn
-    needs: tuple[str, ...]  # CPU feature flags (/proc/cpuinfo) the code uses
-    vl: int  # floats per vector
-    tile: int  # points integrated together
-    pb: int  # points per register block of the dense products
-    nb: int  # vectors of outputs per register block
-    rb: int  # rows of a weight gradient per register block
-    keep_tape: bool  # the forward keeps every evaluation for the backward (else the backward solves again)
     about: str
+    vl: int  # floats per vector
+    machines: tuple[str, ...] = ()  # platform.machine() values it exists on ((): every machine)
+    arch: tuple[tuple[str, ...], ...] = ((),)  # compiler flags selecting the instruction set, tried in turn
+    needs: tuple[str, ...] = ()  # CPU feature flags (/proc/cpuinfo) the code uses
+    tile: int = 16  # points integrated together
+    pb: int = 4  # points per register block of the dense products
+    nb: int = 2  # vectors of outputs per register block
+    rb: int = 4  # rows of a weight gradient per register block
+    keep_tape: bool = True  # the forward keeps every evaluation for the backward (else the backward solves again)
 
     def defines(self) -> list[str]:
         return [f"-DVL={self.vl}", f"-DTILE={self.tile}", f"-DPB={self.pb}", f"-DNB={self.nb}", f"-DRB={self.rb}"]
@@ -91,61 +92,31 @@ class Target:
 _X86 = ("x86_64", "AMD64", "amd64")
 _V3 = ("avx", "avx2", "fma", "bmi1", "bmi2", "f16c", "movbe", "abm")  # x86-64-v3 (abm: lzcnt)
 _V3_FLAGS = ("-mavx", "-mavx2", "-mfma", "-mbmi", "-mbmi2", "-mf16c", "-mmovbe", "-mlzcnt")
+_V4 = ("avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl")
 # Best first. Blocks: AVX-512's 4 points x 4 vectors of 16 floats use 16 of its 32 registers as
-# accumulators; AVX2 has 16 registers of 8 floats, so its blocks are smaller (bench/results/engine_tuning.md).
+# accumulators; AVX2 has 16 registers of 8 floats, so its blocks are smaller
+# (bench/results/engine_tuning_avx2.md). The second set of flags is for compilers older than the level names.
 TARGETS = (
     Target(
         name="avx512",
-        machines=_X86,
-        arch=(("-march=x86-64-v4",), _V3_FLAGS + ("-mavx512f", "-mavx512bw", "-mavx512cd", "-mavx512dq", "-mavx512vl")),
-        needs=_V3 + ("avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"),
-        vl=16,
-        tile=16,
-        pb=4,
-        nb=4,
-        rb=4,
-        keep_tape=False,
         about="AVX-512, 16-float vectors",
+        vl=16,
+        machines=_X86,
+        arch=(("-march=x86-64-v4",), _V3_FLAGS + tuple(f"-m{f}" for f in _V4)),
+        needs=_V3 + _V4,
+        nb=4,
+        keep_tape=False,
     ),
     Target(
         name="avx2",
-        machines=_X86,
-        arch=(("-march=x86-64-v3",), _V3_FLAGS),  # the second for compilers older than the level names
-        needs=_V3,
-        vl=8,
-        tile=16,
-        pb=4,
-        nb=2,
-        rb=4,
-        keep_tape=True,
         about="AVX2 + FMA, 8-float vectors",
+        vl=8,
+        machines=_X86,
+        arch=(("-march=x86-64-v3",), _V3_FLAGS),
+        needs=_V3,
     ),
-    Target(
-        name="neon",
-        machines=("aarch64", "arm64"),
-        arch=((),),
-        needs=(),
-        vl=4,
-        tile=16,
-        pb=4,
-        nb=2,
-        rb=4,
-        keep_tape=True,
-        about="NEON, 4-float vectors",
-    ),
-    Target(
-        name="baseline",
-        machines=(),
-        arch=((),),
-        needs=(),
-        vl=4,
-        tile=16,
-        pb=4,
-        nb=2,
-        rb=4,
-        keep_tape=True,
-        about="the compiler's default instruction set, 4-float vectors",
-    ),
+    Target(name="neon", about="NEON, 4-float vectors", vl=4, machines=("aarch64", "arm64")),
+    Target(name="baseline", about="the compiler's default instruction set, 4-float vectors", vl=4),
 )
 TARGET_NAMES = tuple(t.name for t in TARGETS)
 
