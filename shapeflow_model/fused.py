@@ -558,6 +558,7 @@ def describe() -> str:
         return f"fused CPU engine: {exc}"
     if lib is None:
         return f"fused CPU engine: unavailable ({_lib_errors.get(target.name)}): the torch path runs"
+    target = lib.target  # the active target, or the one below it that could be built
     lines = [
         f"fused CPU engine: {target.name} ({target.about}) on {cpu_model()}; this CPU runs {runs}; mode {how}",
         f"  built: {lib.path}",
