@@ -69,8 +69,15 @@ def prepared(vertices, faces, template: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 #: (template, rk4 steps at inference, float64)
-SETTINGS = [("as is", 4, False), ("as is", 16, False), ("as is", 32, False), ("subdivided 1", 16, False),
-            ("subdivided 2", 16, False), ("remeshed 2", 16, False), ("as is", 64, True)]  # fmt: skip
+SETTINGS = [
+    ("as is", 4, False),
+    ("as is", 16, False),
+    ("as is", 32, False),
+    ("subdivided 1", 16, False),
+    ("subdivided 2", 16, False),
+    ("remeshed 2", 16, False),
+    ("as is", 64, True),
+]
 
 
 def stretch_range(model, latents, points, src, dst, h=1e-4) -> tuple[float, float]:

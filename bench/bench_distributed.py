@@ -47,8 +47,9 @@ def shapes(count: int = 24, points: int = 4096, seed: int = 0) -> dict[str, np.n
 
 
 def config(preset: str, steps: int, pairs: int, device: str) -> tuple[TrainConfig, FlowConfig]:
-    cfg = TrainConfig.preset(preset, steps=steps, batch_pairs=pairs, val_every=0, val_fraction=0.0,
-                             checkpoint_every=10**9, device=device)  # fmt: skip
+    cfg = TrainConfig.preset(
+        preset, steps=steps, batch_pairs=pairs, val_every=0, val_fraction=0.0, checkpoint_every=10**9, device=device
+    )
     return cfg, FlowConfig.preset(preset)
 
 
@@ -85,8 +86,11 @@ def measure(data, preset: str, ranks: int, pairs: int, steps: int, warmup: int, 
 def machine() -> list[str]:
     cpu = platform.processor() or platform.machine()
     try:
-        names = [ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                 if ln.startswith("model name")]  # fmt: skip
+        names = [
+            ln.split(":", 1)[1].strip()
+            for ln in Path("/proc/cpuinfo").read_text().splitlines()
+            if ln.startswith("model name")
+        ]
         cpu = names[0] if names else cpu
     except OSError:
         pass
@@ -161,12 +165,15 @@ def main() -> None:
         n = torch.cuda.device_count()
         for ranks in sorted({1, n}):
             sps = measure(data, "paper", ranks, 16 * ranks, 12, 3, 1, device="cuda")
-            lines.append(f"- paper preset, 16 pairs per GPU, {ranks} GPU(s) (nccl): {sps:.3f} steps/s, "
-                         f"{1 / sps:.2f} s / step")  # fmt: skip
+            lines.append(
+                f"- paper preset, 16 pairs per GPU, {ranks} GPU(s) (nccl): {sps:.3f} steps/s, {1 / sps:.2f} s / step"
+            )
     else:
-        lines.append("- No GPU was visible to this run: no GPU figure. The nccl path (one rank per GPU, device "
-                     "cuda:LOCAL_RANK) has not been measured here; this benchmark measures it where CUDA is "
-                     "present (the paper preset, 16 pairs per GPU, on 1 GPU and on all of them).")  # fmt: skip
+        lines.append(
+            "- No GPU was visible to this run: no GPU figure. The nccl path (one rank per GPU, device "
+            "cuda:LOCAL_RANK) has not been measured here; this benchmark measures it where CUDA is "
+            "present (the paper preset, 16 pairs per GPU, on 1 GPU and on all of them)."
+        )
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -53,8 +53,13 @@ def alignment_check(store_path: Path, source: dict) -> dict:
         else:
             spurious += rotation_angle_deg(rotation) > 0.5
     median = float(np.median(list(errors.values()))) if errors else 0.0
-    return {"turned": len(errors), "found": int(found), "spurious": int(spurious),
-            "max_error": max(errors.values(), default=0.0), "median_error": median}  # fmt: skip
+    return {
+        "turned": len(errors),
+        "found": int(found),
+        "spurious": int(spurious),
+        "max_error": max(errors.values(), default=0.0),
+        "median_error": median,
+    }
 
 
 def plot_curves(record: dict, path: Path) -> None:
@@ -98,10 +103,21 @@ def main() -> None:
         entry["train"][part] = {**entry["train"].get(part, {}), **overrides}
     with tempfile.TemporaryDirectory() as tmp:
         catalog_file = Path(tmp) / "data_catalog.yaml"
-        catalog_file.write_text(yaml.safe_dump({"data_root": "data", "layout": document.get("layout", {}),
-                                                "catalogs": {"demo_figures": entry}}))  # fmt: skip
-        command = [str(Path(sys.executable).with_name("shapeflow")), "run", "demo_figures", "--catalog-file",
-                   str(catalog_file), "--no-progress", "--summary-json", str(Path(tmp) / "run.json")]  # fmt: skip
+        catalog_file.write_text(
+            yaml.safe_dump(
+                {"data_root": "data", "layout": document.get("layout", {}), "catalogs": {"demo_figures": entry}}
+            )
+        )
+        command = [
+            str(Path(sys.executable).with_name("shapeflow")),
+            "run",
+            "demo_figures",
+            "--catalog-file",
+            str(catalog_file),
+            "--no-progress",
+            "--summary-json",
+            str(Path(tmp) / "run.json"),
+        ]
         command += ["--steps", str(args.steps)] if args.steps else []
         started = time.perf_counter()
         subprocess.run(command, check=True)
@@ -141,8 +157,10 @@ def main() -> None:
         "| map | mean error | within 2% | within 5% | within 10% | SMS (200 pairs) |",
         "|---|---:|---:|---:|---:|---:|",
     ]
-    for name, e, score in (("nearest neighbour, original space", original, sms["baseline"]["mean"]),
-                           ("ShapeFlow, canonical space", canonical, sms["canonical"]["mean"])):  # fmt: skip
+    for name, e, score in (
+        ("nearest neighbour, original space", original, sms["baseline"]["mean"]),
+        ("ShapeFlow, canonical space", canonical, sms["canonical"]["mean"]),
+    ):
         within = " | ".join(f"{e['within'][t]:.3f}" for t in ("0.02", "0.05", "0.1"))
         lines.append(f"| {name} | {e['mean_error']:.4f} | {within} | {score:.3f} |")
     lines += [

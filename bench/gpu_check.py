@@ -98,8 +98,10 @@ def main(argv=None) -> None:
         # The paper network costs ~300x the light one per point: validated once, at the end, and its held-out
         # latents refitted with 20 steps instead of 100 (the "refitted" figure is then not the ablation's).
         light, paper = args.light_steps, args.paper_steps
-        runs = (("light", light, {"val_every": max(1, light // 3)}, 100),
-                ("paper", paper, {"batch_pairs": 16, "val_every": max(1, paper)}, 20))  # fmt: skip
+        runs = (
+            ("light", light, {"val_every": max(1, light // 3)}, 100),
+            ("paper", paper, {"batch_pairs": 16, "val_every": max(1, paper)}, 20),
+        )
         for preset, steps, over, fit_steps in runs:
             if steps <= 0:
                 continue

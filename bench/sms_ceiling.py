@@ -168,8 +168,14 @@ def main(argv=None) -> None:
     ]
 
     # 3. Ceiling: each pair trained alone.
-    want = ["legs differ, arms on 0", "legs differ, arms on 0", "legs differ, arms on 1", "legs same, arms on 1",
-            "legs same, arms on 1", "legs same, arms on 0"]  # fmt: skip
+    want = [
+        "legs differ, arms on 0",
+        "legs differ, arms on 0",
+        "legs differ, arms on 1",
+        "legs same, arms on 1",
+        "legs same, arms on 1",
+        "legs same, arms on 0",
+    ]
     rng, chosen = np.random.default_rng(7), []
     train_ids = list(info.train_ids)
     while want:
@@ -188,11 +194,17 @@ def main(argv=None) -> None:
         "|---|---|---:|---:|---:|---:|",
     ]
     for a, b, g in chosen:
-        cfg = TrainConfig.preset("light", steps=args.pair_steps, val_fraction=0.0, val_every=0,
-                                 checkpoint_every=10**6, batch_pairs=4)  # fmt: skip
+        cfg = TrainConfig.preset(
+            "light", steps=args.pair_steps, val_fraction=0.0, val_every=0, checkpoint_every=10**6, batch_pairs=4
+        )
         with tempfile.TemporaryDirectory() as tmp:
-            res = train_deformation_space({a: shapes[a]["points"], b: shapes[b]["points"]}, cfg,
-                                          FlowConfig.preset("light"), Path(tmp), resume=False)  # fmt: skip
+            res = train_deformation_space(
+                {a: shapes[a]["points"], b: shapes[b]["points"]},
+                cfg,
+                FlowConfig.preset("light"),
+                Path(tmp),
+                resume=False,
+            )
             m2, l2, _ = load_model(res.last_checkpoint, "cpu")
             pair_pts, pair_canon, pair_lab = canonical_points(m2, {s: l2[s].numpy() for s in (a, b)}, shapes, [a, b])
         # The pair's own subsets: the same 4,096 points in the three spaces.

@@ -37,12 +37,20 @@ def assets_flow(
     summary = assets.finish(catalog, run, time.perf_counter() - started)
     rows = [run.records[aid]["row"] for aid in run.ready]
     columns = ("asset_id", "template", "target", "chamfer_l1", "volume_ratio", "degenerate_faces", "self_intersects")
-    observe.table("asset-quality", catalog.name, [{k: r[k] for k in columns} for r in rows],
-                  f"{len(rows)} assets; mean Chamfer-L1 {summary['mean_chamfer_l1']}, "
-                  f"{summary['self_intersecting']} self-intersecting")  # fmt: skip
-    observe.materialize(catalog.layout.assets, f"assets {catalog.name}", "the deformed asset library (PLY/GLB + index)",
-                        [catalog.store_path / "canonical", Path(model.checkpoint).parent],
-                        {"assets": len(rows), "mean_chamfer_l1": summary["mean_chamfer_l1"]})  # fmt: skip
+    observe.table(
+        "asset-quality",
+        catalog.name,
+        [{k: r[k] for k in columns} for r in rows],
+        f"{len(rows)} assets; mean Chamfer-L1 {summary['mean_chamfer_l1']}, "
+        f"{summary['self_intersecting']} self-intersecting",
+    )
+    observe.materialize(
+        catalog.layout.assets,
+        f"assets {catalog.name}",
+        "the deformed asset library (PLY/GLB + index)",
+        [catalog.store_path / "canonical", Path(model.checkpoint).parent],
+        {"assets": len(rows), "mean_chamfer_l1": summary["mean_chamfer_l1"]},
+    )
     return observe.publish("assets", summary, describe)
 
 

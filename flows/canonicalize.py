@@ -37,9 +37,13 @@ def canonicalize_flow(
     items = canonicalize.plan(model)
     run = run_stage(canonicalize.SHAPES, catalog, items, context, retry_failed, shapes_per_task, show_progress)
     summary = canonicalize.finish(catalog.name, catalog.store_path, model, run, time.perf_counter() - started)
-    observe.materialize(catalog.store_path / "canonical", f"canonical {catalog.name}", "shapes at the hub (Zarr)",
-                        [catalog.store_path / "shapes", Path(model.checkpoint).parent],
-                        {"ready": len(run.ready), "round_trip_mean": summary["round_trip_mean"]})  # fmt: skip
+    observe.materialize(
+        catalog.store_path / "canonical",
+        f"canonical {catalog.name}",
+        "shapes at the hub (Zarr)",
+        [catalog.store_path / "shapes", Path(model.checkpoint).parent],
+        {"ready": len(run.ready), "round_trip_mean": summary["round_trip_mean"]},
+    )
     return observe.publish("canonicalize", summary, describe)
 
 

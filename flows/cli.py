@@ -198,11 +198,24 @@ def cmd_run(args: argparse.Namespace) -> int:
     home = _prefect_home(catalog)
     _quiet_console()
     for name in parse_stages(args.stages):
-        check(BY_NAME[name], catalog, {"preset": args.preset, "steps": args.steps, "world_size": args.world_size,
-                                       "gpus": args.gpus})  # fmt: skip
+        check(
+            BY_NAME[name],
+            catalog,
+            {"preset": args.preset, "steps": args.steps, "world_size": args.world_size, "gpus": args.gpus},
+        )
     with _writer(args, catalog), prefect_api(home):
-        options = ("stages", "preset", "steps", "retrain", "dask_address", "workers", "fail_on_error", "retry_failed",
-                   "world_size", "gpus")  # fmt: skip
+        options = (
+            "stages",
+            "preset",
+            "steps",
+            "retrain",
+            "dask_address",
+            "workers",
+            "fail_on_error",
+            "retry_failed",
+            "world_size",
+            "gpus",
+        )
         run = pipeline_flow(
             catalog_name=args.catalog,
             catalog_file=args.catalog_file,
@@ -286,8 +299,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help=f"the whole pipeline: {', '.join(PIPELINE)}")
     _add_common(p)
-    p.add_argument("--stages", default="all", type=stage_list,
-                   help=f"comma-separated subset of the stages {', '.join(PIPELINE)} (default: all)")  # fmt: skip
+    p.add_argument(
+        "--stages",
+        default="all",
+        type=stage_list,
+        help=f"comma-separated subset of the stages {', '.join(PIPELINE)} (default: all)",
+    )
     p.add_argument(*PRESET.flags, dest=PRESET.param, **PRESET.args)
     p.add_argument("--steps", type=int, default=None, help="training steps (overrides the catalog's)")
     p.add_argument("--retrain", action="store_true", help="train anew even if the model could be reused")
@@ -302,8 +319,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default data/05_reports/pose)")
     p.add_argument("--catalog", default=None, help="write into this catalog's reports/pose (its report shows it)")
     p.add_argument("--catalog-file", default="data_catalog.yaml", help="path of data_catalog.yaml")
-    p.add_argument("--variants", default=None, type=variant_list,
-                   help="comma-separated subset of the flow variants (default all)")  # fmt: skip
+    p.add_argument(
+        "--variants", default=None, type=variant_list, help="comma-separated subset of the flow variants (default all)"
+    )
     p.add_argument("--steps", type=int, default=None, help="training steps per variant (paper: 1000)")
     p.add_argument(
         "--vertices-per-step", type=int, default=None, help="vertices drawn per step (0: all; CPU default 128)"

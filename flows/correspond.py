@@ -48,11 +48,19 @@ def correspond_flow(
         sms, errors = scores_task(catalog.store_path, run.ready, cfg)
         files = correspond.write_scores(catalog, sms, errors)
     summary = correspond.finish(catalog, run, context.templates, sms, errors, time.perf_counter() - started, files)
-    observe.materialize(catalog.store_path / "correspondence", f"correspondence {catalog.name}",
-                        "dense maps to the reference templates (Zarr)", [catalog.store_path / "canonical"],
-                        {"templates": list(context.templates), "sms": summary["sms"]})  # fmt: skip
-    observe.markdown("sms", catalog.name, f"# Semantic Matching Score: {catalog.name}\n\n{summary['sms_markdown']}",
-                     "label transfer through canonical space vs the original-space baseline")  # fmt: skip
+    observe.materialize(
+        catalog.store_path / "correspondence",
+        f"correspondence {catalog.name}",
+        "dense maps to the reference templates (Zarr)",
+        [catalog.store_path / "canonical"],
+        {"templates": list(context.templates), "sms": summary["sms"]},
+    )
+    observe.markdown(
+        "sms",
+        catalog.name,
+        f"# Semantic Matching Score: {catalog.name}\n\n{summary['sms_markdown']}",
+        "label transfer through canonical space vs the original-space baseline",
+    )
     return observe.publish("correspond", summary, describe)
 
 
@@ -61,6 +69,8 @@ def describe(summary: dict[str, Any]) -> str:
     lines[0] += f"; templates {', '.join(summary['templates'])}"
     lines.append(summary["sms_markdown"])
     if summary.get("correspondence_error"):
-        lines += ["correspondence error against ground truth (share of the target's bounding-box diagonal):",
-                  correspond.error_markdown(summary["correspondence_error"])]  # fmt: skip
+        lines += [
+            "correspondence error against ground truth (share of the target's bounding-box diagonal):",
+            correspond.error_markdown(summary["correspondence_error"]),
+        ]
     return "\n".join(lines)

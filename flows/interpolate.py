@@ -24,8 +24,15 @@ from pipeline.stages.interpolate import DEFAULT_OUT
 
 
 @task(name="train-pose-variant", cache_policy=NO_CACHE)
-def variant_task(frames: np.ndarray, faces: np.ndarray, variant: str, overrides: dict[str, Any], n_eval: int,
-                 steps: int, show_progress: bool) -> dict[str, Any]:  # fmt: skip
+def variant_task(
+    frames: np.ndarray,
+    faces: np.ndarray,
+    variant: str,
+    overrides: dict[str, Any],
+    n_eval: int,
+    steps: int,
+    show_progress: bool,
+) -> dict[str, Any]:
     """Train one variant, interpolate, summarise: {summary, blended frames, losses, config}."""
     bar = tqdm(total=steps, desc=f"pose {variant}", unit="step", disable=not show_progress)
 
@@ -67,8 +74,12 @@ def interpolate_flow(
         raise ConfigError(f"interpolate: frames_per_segment must be >= 2, got {frames_per_segment}")
     frames, faces, described = interpolate.key_frames(meshes, n_faces)
     out = PoseFiles(Path(out_dir))
-    overrides = {"steps": steps, "vertices_per_step": vertices_per_step, "edges_per_step": edges_per_step,
-                 "max_seconds": max_seconds}  # fmt: skip
+    overrides = {
+        "steps": steps,
+        "vertices_per_step": vertices_per_step,
+        "edges_per_step": edges_per_step,
+        "max_seconds": max_seconds,
+    }
     overrides = interpolate.training_overrides(overrides, torch.cuda.is_available())
     rows, files = interpolate.linear_rows(out, frames, faces, frames_per_segment)
     history: dict[str, Any] = {}
@@ -94,6 +105,11 @@ def interpolate_flow(
 
 def describe(summary: dict[str, Any]) -> str:
     given = "".join(f", {k} {v}" for k, v in summary.get("training", {}).items())
-    return "\n".join([f"interpolate: {summary['key_frames']} ({summary['seconds']:.0f} s{given})",
-                      *(f"  {line}" for line in summary.get("headline", [])), summary["table"],
-                      f"  frames, plot and table: {summary['folder']}"])  # fmt: skip
+    return "\n".join(
+        [
+            f"interpolate: {summary['key_frames']} ({summary['seconds']:.0f} s{given})",
+            *(f"  {line}" for line in summary.get("headline", [])),
+            summary["table"],
+            f"  frames, plot and table: {summary['folder']}",
+        ]
+    )

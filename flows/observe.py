@@ -48,8 +48,14 @@ def publish(stage: str, summary: dict[str, Any], describe: Callable[[dict[str, A
     get_run_logger().info(describe(summary))
     failed = summary.get("failed") or []
     if failed:
-        rows = [{"item": f.get("shape_id", f.get("file", "")), "source": f.get("source", f.get("file", "")),
-                 "reason": str(f.get("reason", "")).splitlines()[0][:300]} for f in failed]  # fmt: skip
+        rows = [
+            {
+                "item": f.get("shape_id", f.get("file", "")),
+                "source": f.get("source", f.get("file", "")),
+                "reason": str(f.get("reason", "")).splitlines()[0][:300],
+            }
+            for f in failed
+        ]
         table(f"{stage}-failures", summary.get("catalog", ""), rows, f"{stage}: {len(rows)} item(s) failed")
     return summary
 
@@ -99,15 +105,21 @@ def _record_materialization(key: str, metadata: dict[str, Any]) -> None:
     add_asset_metadata(key, metadata)
 
 
-def materialize(path: Path, name: str, description: str, upstream: Sequence[Path] = (),
-                metadata: dict[str, Any] | None = None) -> None:  # fmt: skip
+def materialize(
+    path: Path, name: str, description: str, upstream: Sequence[Path] = (), metadata: dict[str, Any] | None = None
+) -> None:
     """Declare that this stage (re)wrote the asset at `path` from the `upstream` ones (a lineage edge in the
     UI), with `metadata` (small JSON) on the materialization event."""
     if not in_run():
         return
     asset = Asset(key=asset_key(path), properties=AssetProperties(name=name, description=description))
     task = MaterializingTask(
-        fn=_record_materialization, assets=[asset], asset_deps=[asset_key(p) for p in upstream],
-        name=f"materialize-{name.split()[0].lower()}", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=1,
-    )  # fmt: skip
+        fn=_record_materialization,
+        assets=[asset],
+        asset_deps=[asset_key(p) for p in upstream],
+        name=f"materialize-{name.split()[0].lower()}",
+        cache_policy=NO_CACHE,
+        retries=2,
+        retry_delay_seconds=1,
+    )
     task(asset.key, metadata or {})

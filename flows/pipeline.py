@@ -54,9 +54,16 @@ def pipeline_flow(
         raise ConfigError(f"workers must be >= 1, got {workers}")
     chosen = [BY_NAME[name] for name in parse_stages(stages)]
     catalog = load_catalog(catalog_file, catalog_name)
-    options = {"preset": preset, "steps": steps, "retrain": retrain, "fail_on_error": fail_on_error,
-               "retry_failed": retry_failed, "show_progress": show_progress, "world_size": world_size,
-               "gpus": gpus}  # fmt: skip
+    options = {
+        "preset": preset,
+        "steps": steps,
+        "retrain": retrain,
+        "fail_on_error": fail_on_error,
+        "retry_failed": retry_failed,
+        "show_progress": show_progress,
+        "world_size": world_size,
+        "gpus": gpus,
+    }
     for stage in chosen:
         check(stage, catalog, options)
     summaries: dict[str, Any] = {}

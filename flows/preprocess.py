@@ -47,8 +47,13 @@ def preprocess_flow(
 
     run, frames, gone = preprocess.preprocess_catalog(catalog, runner)
     summary = preprocess.finish(catalog, run, frames, gone, time.perf_counter() - started)
-    observe.materialize(catalog.store_path / "shapes", f"shapes {catalog.name}", "preprocessed shapes (Zarr)",
-                        [Path(catalog_file)], {"ready": len(run.ready), "failed": len(summary["failed"])})  # fmt: skip
+    observe.materialize(
+        catalog.store_path / "shapes",
+        f"shapes {catalog.name}",
+        "preprocessed shapes (Zarr)",
+        [Path(catalog_file)],
+        {"ready": len(run.ready), "failed": len(summary["failed"])},
+    )
     observe.publish("preprocess", summary, describe)
     if fail_on_error and summary["failed"]:
         lines = "\n".join(f"  {f['source']}: {f['reason']}" for f in summary["failed"])

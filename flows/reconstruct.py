@@ -29,8 +29,18 @@ from pipeline.stages import reconstruct
 from pipeline.stages.reconstruct import Inputs, ReconstructSettings
 
 
-def check(catalog: Catalog, input_dir=None, heldout=None, fine_tune=None, top_k=None, retrieval=None,
-          n_points=None, noise=None, out_dir=None, **_: Any) -> ReconstructSettings:  # fmt: skip
+def check(
+    catalog: Catalog,
+    input_dir=None,
+    heldout=None,
+    fine_tune=None,
+    top_k=None,
+    retrieval=None,
+    n_points=None,
+    noise=None,
+    out_dir=None,
+    **_: Any,
+) -> ReconstructSettings:
     """The settings: the catalog's `reconstruct:` section with the command's overrides."""
     if input_dir and heldout:
         raise CatalogError("reconstruct: give either a folder of point clouds or a held-out catalog, not both")
@@ -51,15 +61,18 @@ def _inputs(catalog: Catalog, catalog_file: str, model: ModelManifest, input_dir
     shapes = preprocessed(source.store_path, source.name)
     ids = list(shapes.ready) if heldout else model.ids("validation")
     if not ids:
-        raise StoreError(f"catalog {catalog.name!r}: the model holds no shape out of training; "
-                         "pass a folder of point clouds or a held-out catalog")  # fmt: skip
+        raise StoreError(
+            f"catalog {catalog.name!r}: the model holds no shape out of training; "
+            "pass a folder of point clouds or a held-out catalog"
+        )
     kind = f"held-out catalog {heldout!r}" if heldout else f"the model's {len(ids)} held-out shapes of {catalog.name!r}"
     return reconstruct.inputs_from_store(source.store_path, source.name, ids, shapes.keys, settings.observation, kind)
 
 
 @task(name="reconstruct-observations", cache_policy=NO_CACHE)
-def reconstruct_task(catalog: Catalog, model: ModelManifest, inputs: Inputs, rec_cfg, exclude: set[str],
-                     show_progress: bool):  # fmt: skip
+def reconstruct_task(
+    catalog: Catalog, model: ModelManifest, inputs: Inputs, rec_cfg, exclude: set[str], show_progress: bool
+):
     bar = tqdm(total=len(inputs.observations), desc="fine-tune", unit="shape", disable=not show_progress)
     try:
         return reconstruct.reconstruct_all(
@@ -117,15 +130,22 @@ def reconstruct_flow(
         items = reconstruct.scoring_items(inputs, result, key)
         run = run_stage(reconstruct.SCORING, catalog, items, inputs.gt_store, True, show_progress=show_progress)
         per_method = reconstruct.add_scores(per_obs, inputs, result, run.outcomes)
-    summary = {"catalog": catalog.name, "input": inputs.kind, "observations": len(inputs.observations),
-               "folder": str(files.folder), "methods": reconstruct.method_means(per_method),
-               "seconds_per_shape": reconstruct.write_tables(tmp, inputs, result, per_method, settings),
-               "embed_seconds": result["embed_seconds"], "failed": inputs.failures}  # fmt: skip
+    summary = {
+        "catalog": catalog.name,
+        "input": inputs.kind,
+        "observations": len(inputs.observations),
+        "folder": str(files.folder),
+        "methods": reconstruct.method_means(per_method),
+        "seconds_per_shape": reconstruct.write_tables(tmp, inputs, result, per_method, settings),
+        "embed_seconds": result["embed_seconds"],
+        "failed": inputs.failures,
+    }
     summary["earlier_kept"] = str(kept) if (kept := reconstruct.keep_earlier(files)) else None
     reconstruct.write_record(tmp, key, model, settings, normalize if input_dir else None, per_obs, inputs, summary)
     replace_dir(tmp.folder, files.folder)
-    return observe.publish("reconstruct", summary | {"did_work": True, "seconds": time.perf_counter() - started},
-                           describe)  # fmt: skip
+    return observe.publish(
+        "reconstruct", summary | {"did_work": True, "seconds": time.perf_counter() - started}, describe
+    )
 
 
 def describe(summary: dict[str, Any]) -> str:
@@ -133,8 +153,10 @@ def describe(summary: dict[str, Any]) -> str:
     if summary.get("note"):
         lines = [f"reconstruct {name}: {summary['note']}"]
     else:
-        lines = [f"reconstruct {name}: {summary['observations']} observation(s) from {summary['input']}, "
-                 f"{len(summary['failed'])} failed ({summary['seconds']:.0f} s)"]  # fmt: skip
+        lines = [
+            f"reconstruct {name}: {summary['observations']} observation(s) from {summary['input']}, "
+            f"{len(summary['failed'])} failed ({summary['seconds']:.0f} s)"
+        ]
         lines += [f"  {m}: {secs:.1f} s per shape" for m, secs in summary.get("seconds_per_shape", {}).items()]
         for m, r in summary.get("methods", {}).items():
             nc = r["normal_consistency"]

@@ -57,8 +57,9 @@ class Stage:
 
 RETRY = Option(("--retry-failed",), "retry_failed", {"action": "store_true", "help": "retry items that failed"})
 PRESETS = tuple(TrainConfig.PRESETS)
-PRESET = Option(("--preset",), "preset", {"default": None, "choices": PRESETS,
-                                          "help": "model preset: light (CPU default) or paper"})  # fmt: skip
+PRESET = Option(
+    ("--preset",), "preset", {"default": None, "choices": PRESETS, "help": "model preset: light (CPU default) or paper"}
+)
 STEPS = Option(("--steps",), "steps", {"type": int, "default": None, "help": "training steps (overrides the catalog)"})
 RETRAIN = Option(("--retrain",), "retrain", {"action": "store_true", "help": "train anew even if reusable"})
 WORLD = Option(
@@ -83,44 +84,94 @@ FAIL = Option(("--fail-on-error",), "fail_on_error", {"action": "store_true", "h
 
 STAGES: tuple[Stage, ...] = (
     Stage(
-        "preprocess", "flows.preprocess:preprocess_flow",
-        "repair, normalise, simplify and sample every shape into Zarr", PreprocessConfig,
-        options=(Option(("--chunk-size",), "chunk_size", {"type": int, "default": 4, "help": "shapes per Dask task"}),
-                 FAIL, RETRY),
+        "preprocess",
+        "flows.preprocess:preprocess_flow",
+        "repair, normalise, simplify and sample every shape into Zarr",
+        PreprocessConfig,
+        options=(
+            Option(("--chunk-size",), "chunk_size", {"type": int, "default": 4, "help": "shapes per Dask task"}),
+            FAIL,
+            RETRY,
+        ),
     ),
     Stage(
-        "train", "flows.train:train_flow", "train the hub-and-spoke deformation space (or embed new shapes)",
-        TrainSettings, options=(PRESET, STEPS, RETRAIN, WORLD, GPUS),
+        "train",
+        "flows.train:train_flow",
+        "train the hub-and-spoke deformation space (or embed new shapes)",
+        TrainSettings,
+        options=(PRESET, STEPS, RETRAIN, WORLD, GPUS),
     ),
-    Stage("canonicalize", "flows.canonicalize:canonicalize_flow",
-          "deform every shape to the hub (canonical coordinates)", options=(RETRY,)),
-    Stage("correspond", "flows.correspond:correspond_flow",
-          "dense correspondence maps, label transfer and the SMS table", CorrespondConfig, options=(RETRY,)),
-    Stage("assets", "flows.assets:assets_flow",
-          "deform templates into every target: the annotated asset library", AssetsConfig, options=(RETRY,)),
+    Stage(
+        "canonicalize",
+        "flows.canonicalize:canonicalize_flow",
+        "deform every shape to the hub (canonical coordinates)",
+        options=(RETRY,),
+    ),
+    Stage(
+        "correspond",
+        "flows.correspond:correspond_flow",
+        "dense correspondence maps, label transfer and the SMS table",
+        CorrespondConfig,
+        options=(RETRY,),
+    ),
+    Stage(
+        "assets",
+        "flows.assets:assets_flow",
+        "deform templates into every target: the annotated asset library",
+        AssetsConfig,
+        options=(RETRY,),
+    ),
     Stage("report", "flows.report:report_flow", "write the HTML report of a catalog's outputs", dask=False),
     Stage(
-        "reconstruct", "flows.reconstruct:reconstruct_flow",
-        "complete meshes from point clouds by retrieval + deformation", ReconstructSettings, pipeline=False,
+        "reconstruct",
+        "flows.reconstruct:reconstruct_flow",
+        "complete meshes from point clouds by retrieval + deformation",
+        ReconstructSettings,
+        pipeline=False,
         options=(
             Option(("--input",), "input_dir", {"default": None, "help": "folder of point clouds (PLY, XYZ, NPY)"}),
             Option(("--heldout",), "heldout", {"default": None, "help": "a preprocessed catalog giving noisy inputs"}),
-            Option(("--no-finetune",), "fine_tune", {"action": "store_const", "const": False, "default": None,
-                                                     "help": "deform with the trained network as it is"}),
+            Option(
+                ("--no-finetune",),
+                "fine_tune",
+                {
+                    "action": "store_const",
+                    "const": False,
+                    "default": None,
+                    "help": "deform with the trained network as it is",
+                },
+            ),
             Option(("--top-k",), "top_k", {"type": int, "default": None, "help": "templates per observation (5)"}),
-            Option(("--retrieval",), "retrieval", {"choices": ("latent", "fit"), "default": None,
-                                                   "help": "latent: nearest in latent space (the paper, default); "
-                                                           "fit: every template deformed, best fits kept"}),
+            Option(
+                ("--retrieval",),
+                "retrieval",
+                {
+                    "choices": ("latent", "fit"),
+                    "default": None,
+                    "help": "latent: nearest in latent space (the paper, default); "
+                    "fit: every template deformed, best fits kept",
+                },
+            ),
             Option(("--points",), "n_points", {"type": int, "default": None, "help": "input points per shape (300)"}),
             Option(("--noise",), "noise", {"type": float, "default": None, "help": "noise std on inputs (0.005)"}),
-            Option(("--no-normalize",), "normalize", {"action": "store_false",
-                                                      "help": "input points are already in the unit cube"}),
+            Option(
+                ("--no-normalize",),
+                "normalize",
+                {"action": "store_false", "help": "input points are already in the unit cube"},
+            ),
             Option(("--force",), "force", {"action": "store_true", "help": "recompute even if up to date"}),
-            Option(("--out",), "out_dir", {"default": None, "help": "output folder (default: the catalog's "
-                                           "reports/reconstruction); an earlier run there is kept beside it"}),
+            Option(
+                ("--out",),
+                "out_dir",
+                {
+                    "default": None,
+                    "help": "output folder (default: the catalog's "
+                    "reports/reconstruction); an earlier run there is kept beside it",
+                },
+            ),
         ),
     ),
-)  # fmt: skip
+)
 
 BY_NAME = {stage.name: stage for stage in STAGES}
 PIPELINE = tuple(stage.name for stage in STAGES if stage.pipeline)

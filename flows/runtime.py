@@ -89,8 +89,11 @@ def _own_server(home: Path) -> Iterator[str]:
     from flows.server import start_prefect_server, stop_process
     from pipeline import diskspace
 
-    print("PREFECT_API_URL is not set: starting a Prefect server on 127.0.0.1 for this run ...", file=sys.stderr,
-          flush=True)  # fmt: skip
+    print(
+        "PREFECT_API_URL is not set: starting a Prefect server on 127.0.0.1 for this run ...",
+        file=sys.stderr,
+        flush=True,
+    )
     diskspace.require("the Prefect server", home, diskspace.PREFECT_SERVER_BYTES)  # its database lives there
     process, api_url = start_prefect_server(home=home)
     # Dask workers are separate processes: they learn the URL (and the home) from the environment they inherit.

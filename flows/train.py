@@ -34,8 +34,9 @@ def check(catalog: Catalog, preset: str | None = None, steps: int | None = None,
 
 
 @task(name="train-deformation-space", cache_policy=NO_CACHE)
-def train_task(catalog: Catalog, train_cfg, flow_cfg, shape_ids: list[str], key: str, resume: bool, show: bool,
-               world_size: int = 1):  # fmt: skip
+def train_task(
+    catalog: Catalog, train_cfg, flow_cfg, shape_ids: list[str], key: str, resume: bool, show: bool, world_size: int = 1
+):
     bar = tqdm(total=train_cfg.steps, desc=f"train {catalog.name}", unit="step", disable=not show)
     last_val: list[float | None] = [None]
     logger, last_log = get_run_logger(), [time.monotonic()]
@@ -96,11 +97,21 @@ def train_flow(
     ready, pkeys = list(shapes.ready), shapes.keys
     state = train.model_state(previous, key, train_cfg.steps)
     plan = train.plan_training(ready, pkeys, previous, state, retrain, settings.retrain_share)
-    summary: dict[str, Any] = {"catalog": catalog.name, "shapes": len(ready), "changed": plan.changed,
-                               "removed": plan.removed, "trained": False, "embedded": []}  # fmt: skip
+    summary: dict[str, Any] = {
+        "catalog": catalog.name,
+        "shapes": len(ready),
+        "changed": plan.changed,
+        "removed": plan.removed,
+        "trained": False,
+        "embedded": [],
+    }
     if plan.action == "none":
-        summary |= {"checkpoint": previous.checkpoint, "note": plan.reason, "did_work": False,
-                    "seconds": time.perf_counter() - started}  # fmt: skip
+        summary |= {
+            "checkpoint": previous.checkpoint,
+            "note": plan.reason,
+            "did_work": False,
+            "seconds": time.perf_counter() - started,
+        }
         return observe.publish("train", summary, describe)
     if plan.action == "train":
         data_key = content_key(key, sorted((sid, pkeys[sid]) for sid in ready))
@@ -111,9 +122,17 @@ def train_flow(
         latents = dict(result.latents)
         origins = {sid: "train" if sid in result.train_ids else "validation" for sid in latents}
         history = train.trained_history(result, train_cfg.steps)
-        summary.update(trained=True, best=result.best, train_seconds=result.seconds, steps=result.steps_done,
-                       reason=plan.reason, trained_on=len(result.train_ids), held_out=len(result.val_ids),
-                       world_size=result.extra.get("world_size", 1), gpus=gpus)  # fmt: skip
+        summary.update(
+            trained=True,
+            best=result.best,
+            train_seconds=result.seconds,
+            steps=result.steps_done,
+            reason=plan.reason,
+            trained_on=len(result.train_ids),
+            held_out=len(result.val_ids),
+            world_size=result.extra.get("world_size", 1),
+            gpus=gpus,
+        )
     else:
         checkpoint, history = previous.checkpoint, previous.history
         latents = {sid: v for sid, v in previous.latents().items() if sid in ready and sid not in plan.changed}
@@ -133,8 +152,12 @@ def train_flow(
         [catalog.store_path / "shapes"],
         {"shapes": len(latents), "best": history.get("best")},
     )
-    summary |= {"checkpoint": model.checkpoint, "latent_table": model.latent_table, "did_work": True,
-                "seconds": time.perf_counter() - started}  # fmt: skip
+    summary |= {
+        "checkpoint": model.checkpoint,
+        "latent_table": model.latent_table,
+        "did_work": True,
+        "seconds": time.perf_counter() - started,
+    }
     return observe.publish("train", summary, describe)
 
 
@@ -148,13 +171,19 @@ def describe(summary: dict[str, Any]) -> str:
             f"validation ({summary['reason']}), {summary['steps']} steps in {summary['train_seconds']:.0f} s"
         ]
         if summary["held_out"]:
-            lines.append(f"  the {summary['held_out']} held-out shapes are embedded (their latents fitted at the best "
-                         "checkpoint): canonicalised, mapped and retrievable like the others")  # fmt: skip
+            lines.append(
+                f"  the {summary['held_out']} held-out shapes are embedded (their latents fitted at the best "
+                "checkpoint): canonicalised, mapped and retrievable like the others"
+            )
         best = summary.get("best") or {}
         if best:
-            lines.append(f"  best held-out Chamfer {best.get('chamfer'):.5f} = {best.get('ratio'):.3f} x the "
-                         f"identity map's, at step {best.get('step')}")  # fmt: skip
+            lines.append(
+                f"  best held-out Chamfer {best.get('chamfer'):.5f} = {best.get('ratio'):.3f} x the "
+                f"identity map's, at step {best.get('step')}"
+            )
     else:
-        lines = [f"train {name}: model reused; {len(summary['embedded'])} new or changed shape(s) embedded, "
-                 f"{len(summary['removed'])} removed"]  # fmt: skip
+        lines = [
+            f"train {name}: model reused; {len(summary['embedded'])} new or changed shape(s) embedded, "
+            f"{len(summary['removed'])} removed"
+        ]
     return "\n".join([*lines, f"  checkpoint: {summary['checkpoint']}"])

@@ -155,8 +155,11 @@ def _best_turn(p: np.ndarray, q: np.ndarray, up: int) -> np.ndarray:
     turn = np.eye(3)
     for _ in range(3):
         pk, qk = p[keep], q[keep]
-        angle = np.degrees(np.arctan2((pk[:, a] * qk[:, b] - pk[:, b] * qk[:, a]).sum(),
-                                      (pk[:, a] * qk[:, a] + pk[:, b] * qk[:, b]).sum()))  # fmt: skip
+        angle = np.degrees(
+            np.arctan2(
+                (pk[:, a] * qk[:, b] - pk[:, b] * qk[:, a]).sum(), (pk[:, a] * qk[:, a] + pk[:, b] * qk[:, b]).sum()
+            )
+        )
         turn = min((about_axis(up, angle), about_axis(up, -angle)), key=lambda t: _trimmed_distance(pk @ t.T, qk))
         residual = np.linalg.norm(p @ turn.T - q, axis=1)
         keep = np.argsort(residual)[: max(3, int(TRIM * len(p)))]

@@ -143,9 +143,10 @@ class Catalog:
         if not folder.is_dir():
             raise CatalogError(f"catalog {self.name!r}: source folder {folder} does not exist")
         meshes = [
-            path for path in sorted(folder.glob(self.source["glob"]))
+            path
+            for path in sorted(folder.glob(self.source["glob"]))
             if path.suffix.lower() in MESH_SUFFIXES and not path.is_dir() and (path.is_file() or path.is_symlink())
-        ]  # fmt: skip
+        ]
         if not meshes and not self.source.get("allow_empty"):
             raise CatalogError(
                 f"catalog {self.name!r}: no mesh file ({', '.join(MESH_SUFFIXES)}) in {folder} matches glob "
@@ -246,8 +247,10 @@ def _layout_path(pattern: str, catalog: str, where: str) -> str:
     try:
         return pattern.format(catalog=catalog)
     except (KeyError, IndexError, ValueError) as exc:
-        raise CatalogError(f"{where}: {pattern!r} is not a valid pattern ({type(exc).__name__}: {exc}); "
-                           "the one placeholder is {catalog}") from None  # fmt: skip
+        raise CatalogError(
+            f"{where}: {pattern!r} is not a valid pattern ({type(exc).__name__}: {exc}); "
+            "the one placeholder is {catalog}"
+        ) from None
 
 
 def load_catalog_file(catalog_file: str | Path, sections: Mapping[str, type] = NO_SECTIONS) -> dict[str, Catalog]:
@@ -310,10 +313,13 @@ def _parse(shown: str, absolute: str, raw: bytes, sections: tuple[tuple[str, typ
             for section, cls in section_classes.items()
         }
         folders = {
-            key: _inside(data_root / _layout_path(pattern, name, f"{catalog_file}: layout {key}"), data_root,
-                         f"{where} (layout {key})")
+            key: _inside(
+                data_root / _layout_path(pattern, name, f"{catalog_file}: layout {key}"),
+                data_root,
+                f"{where} (layout {key})",
+            )
             for key, pattern in layout.items()
-        }  # fmt: skip
+        }
         catalogs[name] = Catalog(
             name=name,
             source=source,

@@ -77,8 +77,14 @@ class StoreLock:
     wait: queue behind the holder instead of refusing; on_wait(message) is called once when it waits.
     """
 
-    def __init__(self, store_path: Path, owner: str = "pipeline run", wait: bool = False,
-                 on_wait: Callable[[str], None] | None = None, poll_s: float = 0.5):  # fmt: skip
+    def __init__(
+        self,
+        store_path: Path,
+        owner: str = "pipeline run",
+        wait: bool = False,
+        on_wait: Callable[[str], None] | None = None,
+        poll_s: float = 0.5,
+    ):
         self.store_path = Path(store_path)
         self.path = lock_path(self.store_path).resolve()
         self.owner, self.wait, self.on_wait, self.poll_s = owner, wait, on_wait, poll_s
@@ -107,8 +113,12 @@ class StoreLock:
             if self._same_file(fd):
                 break
             os.close(fd)  # the holder removed the file as we opened it: take the new one
-        info = {"pid": os.getpid(), "host": socket.gethostname(), "owner": self.owner,
-                "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}  # fmt: skip
+        info = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "owner": self.owner,
+            "since": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
         _HELD[self.path] = _Held(fd, 1, info)
         _write_info(fd, info)
         return self

@@ -132,8 +132,11 @@ def read_face_labels(
             taken = (vertex_labels[arr] != -1) & (vertex_labels[arr] != lid)
             if taken.any() and overlap == "error":
                 other = label_names[int(vertex_labels[arr[taken][0]])]
-                raise InvalidMeshError(src, f"vertex {int(arr[taken][0])} is listed under {other!r} and {name!r} "
-                                            "(label_overlap: error; first or last resolve overlaps)")  # fmt: skip
+                raise InvalidMeshError(
+                    src,
+                    f"vertex {int(arr[taken][0])} is listed under {other!r} and {name!r} "
+                    "(label_overlap: error; first or last resolve overlaps)",
+                )
             overlapping[arr[taken]] = True
             vertex_labels[arr[~taken] if overlap == "first" else arr] = lid
         return _majority_face_labels(vertex_labels[faces], len(label_names)), int(overlapping.sum())

@@ -83,8 +83,14 @@ def survey_mesh(vertices: np.ndarray, faces: np.ndarray, n_points: int = SURVEY_
     area = float(areas.sum())
     centroid = (v[f].mean(axis=1) * areas[:, None]).sum(axis=0) / area if area > 0 else used.mean(axis=0)
     points = sample_surface(v, f, n_points, np.random.default_rng(0), source=source).points
-    return Survey(points.astype(np.float64), extreme_points(used), area, np.asarray(centroid, np.float64),
-                  v[vertex_sample(len(v))], connectivity_key(len(v), f))  # fmt: skip
+    return Survey(
+        points.astype(np.float64),
+        extreme_points(used),
+        area,
+        np.asarray(centroid, np.float64),
+        v[vertex_sample(len(v))],
+        connectivity_key(len(v), f),
+    )
 
 
 def extreme_points(points: np.ndarray) -> np.ndarray:
@@ -117,13 +123,17 @@ class Frame:
         return m.tolist()
 
     def to_dict(self) -> dict:
-        return {"rotation": np.round(self.rotation, 12).tolist(), "center": np.round(self.center, 12).tolist(),
-                "scale": float(f"{self.scale:.12g}")}  # fmt: skip
+        return {
+            "rotation": np.round(self.rotation, 12).tolist(),
+            "center": np.round(self.center, 12).tolist(),
+            "scale": float(f"{self.scale:.12g}"),
+        }
 
     @classmethod
     def from_dict(cls, data: Mapping) -> Frame:
-        return cls(np.asarray(data["rotation"], np.float64), np.asarray(data["center"], np.float64),
-                   float(data["scale"]))  # fmt: skip
+        return cls(
+            np.asarray(data["rotation"], np.float64), np.asarray(data["center"], np.float64), float(data["scale"])
+        )
 
     def key(self) -> str:
         """Stable text of the frame (part of the shape's cache key)."""
@@ -152,8 +162,12 @@ class CatalogFrames:
     turned: dict[str, str] = field(default_factory=dict)  # id -> its turn ("90 deg about x"), applied or not
 
     def summary(self) -> dict:
-        return {"aligned": self.aligned, "normalise": self.scale_mode, "reference": self.reference,
-                "turned": dict(sorted(self.turned.items()))}  # fmt: skip
+        return {
+            "aligned": self.aligned,
+            "normalise": self.scale_mode,
+            "reference": self.reference,
+            "turned": dict(sorted(self.turned.items())),
+        }
 
     def to_dict(self) -> dict:
         return {**self.summary(), "frames": {sid: f.to_dict() for sid, f in sorted(self.frames.items())}}
@@ -169,8 +183,10 @@ class CatalogFrames:
             return ""
         named = ", ".join(f"{sid} ({turn})" for sid, turn in sorted(self.turned.items())[:12])
         more = f" and {len(self.turned) - 12} more" if len(self.turned) > 12 else ""
-        return (f"{len(self.turned)} shape(s) look inconsistently oriented against {self.reference}: {named}{more}; "
-                "`preprocess: {align: true}` turns them")  # fmt: skip
+        return (
+            f"{len(self.turned)} shape(s) look inconsistently oriented against {self.reference}: {named}{more}; "
+            "`preprocess: {align: true}` turns them"
+        )
 
 
 def _align_points(survey: Survey, corresponding: bool) -> np.ndarray:
@@ -200,11 +216,15 @@ def catalog_frames(
     if len(ids) >= 2:
         shared = len({surveys[sid].connectivity for sid in ids}) == 1
         points = {sid: _align_points(surveys[sid], shared) for sid in ids}
-        alignment = align_catalog(points, up_axis, reference=reference if reference in points else None,
-                                  corresponding=shared, n_points=SURVEY_VERTICES)  # fmt: skip
+        alignment = align_catalog(
+            points,
+            up_axis,
+            reference=reference if reference in points else None,
+            corresponding=shared,
+            n_points=SURVEY_VERTICES,
+        )
     turned = {sid: describe_rotation(r.rotation) for sid, r in alignment.shapes.items() if r.turned}
-    rotations = {sid: alignment.shapes[sid].rotation if align and sid in alignment.shapes else np.eye(3)
-                 for sid in ids}  # fmt: skip
+    rotations = {sid: alignment.shapes[sid].rotation if align and sid in alignment.shapes else np.eye(3) for sid in ids}
     frames = {sid: bbox_frame(surveys[sid].hull, rotations[sid]) for sid in ids}
     if scale != "bbox" and ids:
         if scale == "area":

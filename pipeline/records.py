@@ -165,8 +165,10 @@ class ModelManifest(Manifest):
 
     def damage(self) -> str | None:
         """None when the checkpoint and the latent table are the files recorded (sha256), else what is wrong."""
-        for what, path, sha in (("checkpoint", self.checkpoint, self.checkpoint_sha),
-                                ("latent table", self.latent_table, self.latent_table_sha)):  # fmt: skip
+        for what, path, sha in (
+            ("checkpoint", self.checkpoint, self.checkpoint_sha),
+            ("latent table", self.latent_table, self.latent_table_sha),
+        ):
             if not path:
                 continue
             if not Path(path).is_file():

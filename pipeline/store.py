@@ -158,8 +158,9 @@ def create_array(record: zarr.Group, group: str, name: str, value: np.ndarray) -
     """One array of a record: chunked whole, with its checksum, its dimension names and units/frame attrs."""
     value = np.ascontiguousarray(value)
     chunks = value.shape if value.size else "auto"
-    array = record.create_array(name, data=value, chunks=chunks, dimension_names=dimension_names(name, value.ndim),
-                                **integrity.ARRAY_CODECS)  # fmt: skip
+    array = record.create_array(
+        name, data=value, chunks=chunks, dimension_names=dimension_names(name, value.ndim), **integrity.ARRAY_CODECS
+    )
     if attrs := array_attrs(group, name):
         array.attrs.update(attrs)
 

@@ -127,10 +127,13 @@ def repair_catalog(catalog: Catalog, found: Verification) -> list[str]:
         if group not in OWNER:  # a failure record: its item is retried anyway
             done.append(f"{record}: removed")
             continue
-        reason = (f"record {record} was damaged ({problem}) and removed by `shapeflow verify --repair`; "
-                  f"the next run of {OWNER[group]} recomputes it")  # fmt: skip
-        store.write_failure(store_path, store.FailureRecord(OWNER[group], name, problem.split(":", 1)[0], reason, "",
-                                                            retry=True))  # fmt: skip
+        reason = (
+            f"record {record} was damaged ({problem}) and removed by `shapeflow verify --repair`; "
+            f"the next run of {OWNER[group]} recomputes it"
+        )
+        store.write_failure(
+            store_path, store.FailureRecord(OWNER[group], name, problem.split(":", 1)[0], reason, "", retry=True)
+        )
         done.append(f"{record}: removed; the next `shapeflow {OWNER[group]} {catalog.name}` recomputes it")
     found.repaired = done
     return done
@@ -141,8 +144,10 @@ def describe(found: Verification) -> str:
     checked = ", ".join(f"{group} {n}" for group, n in found.checked.items())
     model = "model DAMAGED" if found.model else "model ok" if found.trained else "no model (not trained yet)"
     model = "model not checked (the root is damaged)" if ROOT in found.damaged else model
-    lines = [f"verify {found.catalog}: {sum(found.checked.values())} records checked ({checked}); "
-             f"{len(found.damaged)} damaged; {model}"]  # fmt: skip
+    lines = [
+        f"verify {found.catalog}: {sum(found.checked.values())} records checked ({checked}); "
+        f"{len(found.damaged)} damaged; {model}"
+    ]
     lines += [f"  DAMAGED {record}: {problem}" for record, problem in sorted(found.damaged.items())]
     if found.model:
         lines.append(f"  DAMAGED model: {found.model}; `shapeflow train {found.catalog}` trains it anew")

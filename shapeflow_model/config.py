@@ -307,8 +307,14 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ConfigError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
-        non_negative = ("val_every", "val_fit_steps", "edge_loss_weight", "warmup_steps", "latent_reg",
-                        "hub_displacement_weight")  # fmt: skip
+        non_negative = (
+            "val_every",
+            "val_fit_steps",
+            "edge_loss_weight",
+            "warmup_steps",
+            "latent_reg",
+            "hub_displacement_weight",
+        )
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")

@@ -333,8 +333,12 @@ def main(argv: list[str] | None = None) -> int:
             pids = [None] * shard.world_size
             dist.all_gather_object(pids, os.getpid())
         shard.barrier()  # every rank ends after rank 0's last write
-        result.extra.update(world_size=shard.world_size, pids=pids, device=str(shard.train_device(train_cfg.device)),
-                            backend=dist.get_backend() if shard.active else None)  # fmt: skip
+        result.extra.update(
+            world_size=shard.world_size,
+            pids=pids,
+            device=str(shard.train_device(train_cfg.device)),
+            backend=dist.get_backend() if shard.active else None,
+        )
         if shard.is_writer:
             if args.result:
                 save_checkpoint(args.result, _result_record(result))
@@ -380,20 +384,45 @@ def launch(
         job = Path(job)
         result_path = job / "result.pt"
         command = [
-            sys.executable, "-m", "shapeflow_model.lifeline", str(os.getpid()),  # dies with this process
-            sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1",
-            "--nproc-per-node", str(world_size), "-m", "shapeflow_model.distributed",
-            "--points", str(save_points(job / "points.npz", points)), "--out-dir", str(out_dir),
-            "--train", json.dumps(cfg.to_dict()), "--flow", json.dumps(flow_cfg.to_dict()),
-            "--result", str(result_path), "--progress", *([] if resume else ["--no-resume"]),
-        ]  # fmt: skip
+            sys.executable,
+            "-m",
+            "shapeflow_model.lifeline",
+            str(os.getpid()),  # dies with this process
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nnodes",
+            "1",
+            "--nproc-per-node",
+            str(world_size),
+            "-m",
+            "shapeflow_model.distributed",
+            "--points",
+            str(save_points(job / "points.npz", points)),
+            "--out-dir",
+            str(out_dir),
+            "--train",
+            json.dumps(cfg.to_dict()),
+            "--flow",
+            json.dumps(flow_cfg.to_dict()),
+            "--result",
+            str(result_path),
+            "--progress",
+            *([] if resume else ["--no-resume"]),
+        ]
         # The ranks' own lines (tracebacks: "[rank1]: ...") and torchrun's, kept apart for the error message.
         ranks: collections.deque[str] = collections.deque(maxlen=30)
         tail: collections.deque[str] = collections.deque(maxlen=12)
         proc = subprocess.Popen(
-            command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            text=True, env=env, start_new_session=True,
-        )  # fmt: skip
+            command,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            env=env,
+            start_new_session=True,
+        )
         try:
             for line in proc.stdout:
                 if line.startswith(PROGRESS):

@@ -57,11 +57,19 @@ def torch_one_thread():
 
 TINY_SECTIONS = {
     "preprocess": {"n_surface": 1024, "n_occupancy": 2048},
-    "train": {"train": {"steps": 4, "batch_pairs": 2, "points_per_shape": 128, "val_every": 0, "val_fraction": 0.0,
-                        "checkpoint_every": 4}},
+    "train": {
+        "train": {
+            "steps": 4,
+            "batch_pairs": 2,
+            "points_per_shape": 128,
+            "val_every": 0,
+            "val_fraction": 0.0,
+            "checkpoint_every": 4,
+        }
+    },
     "correspond": {"n_templates": 2, "sms_pairs": 4, "sms_points": 256},
     "assets": {"top_k": 2, "formats": ["ply"], "quality_samples": 500},
-}  # fmt: skip
+}
 
 
 def write_tiny_catalog(folder, count: int = 4, **sections):
@@ -98,8 +106,16 @@ def tiny_space(tmp_path_factory):
     result = train.train_space(points, train_cfg, flow_cfg, catalog.layout.model_run("tiny" * 4), resume=False)
     keys = run.keys
     history = train.trained_history(result, train_cfg.steps)
-    train.record_model(catalog.layout, str(result.best_checkpoint), result.latents, {sid: "train" for sid in ids},
-                       keys, train.config_key(train_cfg, flow_cfg), "light", history)  # fmt: skip
+    train.record_model(
+        catalog.layout,
+        str(result.best_checkpoint),
+        result.latents,
+        {sid: "train" for sid in ids},
+        keys,
+        train.config_key(train_cfg, flow_cfg),
+        "light",
+        history,
+    )
     model = ModelManifest.current(catalog.store_path, "tiny")
     context = canonicalize.Context(catalog.store_path, model.checkpoint, model.latent_table, 4096)
     run = run_items(canonicalize.SHAPES, catalog.store_path, canonicalize.plan(model), context)

@@ -78,9 +78,13 @@ def svg_scatter(z: np.ndarray, ids: Sequence[str], width: int = 640, height: int
 
 
 def svg_lines(
-    series: list[tuple[str, np.ndarray]], xlabel: str, ylabel: str, width: int = 720, height: int = 380,
+    series: list[tuple[str, np.ndarray]],
+    xlabel: str,
+    ylabel: str,
+    width: int = 720,
+    height: int = 380,
     chart_id: str = "loss-chart",
-) -> str:  # fmt: skip
+) -> str:
     """Line chart of several (K, 2) series; log y when all values are positive and span > 1.5 decades.
     The legend sits under the plot, one line per series, so that long names are never cut."""
     legend_h = 18 * len(series) + 6

@@ -142,10 +142,12 @@ def _section_correspondence_error(data: ReportData) -> str:
     if not record:
         return ""
     thresholds = sorted({t for v in record.values() for t in v.get("within", {})}, key=float)
-    rows = [[method, v.get("mean_error"), *(v.get("within", {}).get(t) for t in thresholds)]
-            for method, v in record.items()]  # fmt: skip
-    table = html_table(["map", "mean error (share of the diagonal)", *(f"within {float(t):.0%}" for t in thresholds)],
-                       rows)  # fmt: skip
+    rows = [
+        [method, v.get("mean_error"), *(v.get("within", {}).get(t) for t in thresholds)] for method, v in record.items()
+    ]
+    table = html_table(
+        ["map", "mean error (share of the diagonal)", *(f"within {float(t):.0%}" for t in thresholds)], rows
+    )
     curves = [(m, np.c_[v["curve"]["threshold"], v["curve"]["share"]]) for m, v in record.items() if v.get("curve")]
     chart = ""
     if curves:

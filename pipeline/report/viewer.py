@@ -50,10 +50,15 @@ def section_viewer(data: ReportData, limits: ReportLimits) -> tuple[str, str, bo
         views.append({"name": name, "kind": "file", "layers": [{"mesh": len(meshes) - 1}], "note": mesh.pop("note")})
     skipped = [str(a.get("name") or a.get("path")) for a in entries[limits.max_assets :]]
     if skipped:
-        notes.append(f"Only the first {limits.max_assets} of {len(entries)} files are embedded; not shown: "
-                     + ", ".join(skipped) + ".")  # fmt: skip
-    notes.append(f"Meshes over {limits.max_faces} faces are simplified and point clouds over {limits.max_points} "
-                 "points subsampled for the page; the asset files are full size.")  # fmt: skip
+        notes.append(
+            f"Only the first {limits.max_assets} of {len(entries)} files are embedded; not shown: "
+            + ", ".join(skipped)
+            + "."
+        )
+    notes.append(
+        f"Meshes over {limits.max_faces} faces are simplified and point clouds over {limits.max_points} "
+        "points subsampled for the page; the asset files are full size."
+    )
     note_html = "".join(f'<p class="note">{html.escape(n)}</p>' for n in notes)
     problem_html = ""
     if problems:
@@ -72,8 +77,11 @@ def section_viewer(data: ReportData, limits: ReportLimits) -> tuple[str, str, bo
 
 
 def _controls(views: list[dict[str, Any]]) -> str:
-    groups = {"asset": "Assets (template deformed into target)", "shape": "Shapes beside a template (correspondence)",
-              "file": "Files"}  # fmt: skip
+    groups = {
+        "asset": "Assets (template deformed into target)",
+        "shape": "Shapes beside a template (correspondence)",
+        "file": "Files",
+    }
     options = []
     for kind, title in groups.items():
         members = [(k, v) for k, v in enumerate(views) if v["kind"] == kind]
@@ -112,17 +120,24 @@ def _library(library: Mapping[str, Any], limits: ReportLimits, meshes: list, vie
         pick = (lambda a: np.asarray(a)) if keep is None else (lambda a, k=keep: np.asarray(a)[k])
         if view["kind"] == "asset":
             shared = index[template]
-            mesh = {"positions": b64(pick(view["vertices"]).astype("<f4")), "faces_of": shared, "colors_of": shared,
-                    "labels": b64(pick(view["labels"]).astype("<i2")), "n_vertices": meshes[shared]["n_vertices"],
-                    "n_faces": meshes[shared]["n_faces"]}  # fmt: skip
+            mesh = {
+                "positions": b64(pick(view["vertices"]).astype("<f4")),
+                "faces_of": shared,
+                "colors_of": shared,
+                "labels": b64(pick(view["labels"]).astype("<i2")),
+                "n_vertices": meshes[shared]["n_vertices"],
+                "n_faces": meshes[shared]["n_faces"],
+            }
             meshes.append(mesh)
             layers = [{"mesh": len(meshes) - 1}, {"mesh": index[view["target"]], "role": "overlay"}]
             info = f"{template} deformed into {view['target']}"
         else:
             shape, ref = library["shapes"][view["name"]], library["shapes"][template]
             dx = float(np.max(shape["vertices"][:, 0]) - np.min(ref["vertices"][:, 0])) + SIDE_GAP
-            layers = [{"mesh": index[view["name"]], "labels": b64(pick(view["labels"]).astype("<i2"))},
-                      {"mesh": index[template], "offset": [dx, 0.0, 0.0]}]  # fmt: skip
+            layers = [
+                {"mesh": index[view["name"]], "labels": b64(pick(view["labels"]).astype("<i2"))},
+                {"mesh": index[template], "offset": [dx, 0.0, 0.0]},
+            ]
             info = f"{view['name']} (left) beside the template {template} (right); same colour, corresponding point"
         views.append({"name": view["name"], "kind": view["kind"], "layers": layers, "info": info, "note": ""})
 

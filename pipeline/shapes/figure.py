@@ -41,9 +41,21 @@ _BONES = (
 JOINTS = tuple(j for _, j, _ in _BONES)
 # Body parts (per-vertex labels): the bones, with the hands and feet apart from the forearms and shins.
 PART_NAMES = (
-    "torso", "head", "upper_arm_l", "forearm_l", "hand_l", "upper_arm_r", "forearm_r", "hand_r",
-    "thigh_l", "shin_l", "foot_l", "thigh_r", "shin_r", "foot_r",
-)  # fmt: skip
+    "torso",
+    "head",
+    "upper_arm_l",
+    "forearm_l",
+    "hand_l",
+    "upper_arm_r",
+    "forearm_r",
+    "hand_r",
+    "thigh_l",
+    "shin_l",
+    "foot_l",
+    "thigh_r",
+    "shin_r",
+    "foot_r",
+)
 
 # Rest pose: arms 25 degrees below horizontal and legs 5 degrees apart, so that no limb is near another
 # and Euclidean-nearest labels never leak across the body.
@@ -89,10 +101,23 @@ class _Capsule:
 
 def _proportions(seed: int) -> dict[str, float]:
     p = {
-        "torso_r": 0.08, "torso_top": 0.22, "head_r": 0.08, "shoulder_x": 0.15, "shoulder_y": 0.24,
-        "upper_arm": 0.16, "forearm": 0.15, "arm_r": 0.038, "forearm_r": 0.032, "hand_r": 0.04,
-        "hip_x": 0.07, "hip_y": -0.02, "thigh": 0.22, "shin": 0.22, "thigh_r": 0.055, "shin_r": 0.042,
-    }  # fmt: skip
+        "torso_r": 0.08,
+        "torso_top": 0.22,
+        "head_r": 0.08,
+        "shoulder_x": 0.15,
+        "shoulder_y": 0.24,
+        "upper_arm": 0.16,
+        "forearm": 0.15,
+        "arm_r": 0.038,
+        "forearm_r": 0.032,
+        "hand_r": 0.04,
+        "hip_x": 0.07,
+        "hip_y": -0.02,
+        "thigh": 0.22,
+        "shin": 0.22,
+        "thigh_r": 0.055,
+        "shin_r": 0.042,
+    }
     if seed:
         # Other seeds vary every proportion by up to +-10% (seed 0 is the canonical figure).
         rng = np.random.default_rng(seed)

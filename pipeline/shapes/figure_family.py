@@ -112,8 +112,9 @@ def figure_member(index: int, seed: int = 0) -> FigureMember:
             lengths[kind] = float(rng.uniform(*_LENGTH_RANGE))
             girths[kind] = float(rng.uniform(*_GIRTH_RANGE))
     per_bone = {b: b.rsplit("_", 1)[0] if b.rsplit("_", 1)[0] in sides else b for b in rest.skeleton.bones}
-    shaped = reshape_figure(rest, {b: lengths[k] for b, k in per_bone.items()},
-                            {b: girths[k] for b, k in per_bone.items()})  # fmt: skip
+    shaped = reshape_figure(
+        rest, {b: lengths[k] for b, k in per_bone.items()}, {b: girths[k] for b, k in per_bone.items()}
+    )
     pose = random_pose(rng)
     size = float(rng.uniform(*_SIZE_RANGE))
     turn = float(rng.uniform(-180.0, 180.0)) if rng.uniform() < TURNED_SHARE else 0.0

@@ -314,8 +314,13 @@ def generate_shape(family: str, index: int, seed: int = 0) -> RawShape:
         raise CatalogError(f"unknown procedural family {family!r}; valid families: {sorted(LABEL_NAMES)}")
     if int(index) < 0 or int(seed) < 0:
         raise CatalogError(f"procedural {family}: index and seed must be >= 0 (got {index}, {seed})")
-    metadata = {"family": family, "index": int(index), "seed": int(seed),
-                "generator_version": generator_version(family), "label_names": list(LABEL_NAMES[family])}  # fmt: skip
+    metadata = {
+        "family": family,
+        "index": int(index),
+        "seed": int(seed),
+        "generator_version": generator_version(family),
+        "label_names": list(LABEL_NAMES[family]),
+    }
     if family == "figure":
         from pipeline.shapes.figure_family import figure_member
 

@@ -114,8 +114,14 @@ def build_asset(
     return Asset(mesh, quality, float((labels == template.vertex_labels).mean()))
 
 
-def build_full_asset(model: Any, latents: dict[str, np.ndarray], template_id: str, template: CanonicalShape,
-                     target_id: str, target: CanonicalShape) -> AnnotatedMesh | None:  # fmt: skip
+def build_full_asset(
+    model: Any,
+    latents: dict[str, np.ndarray],
+    template_id: str,
+    template: CanonicalShape,
+    target_id: str,
+    target: CanonicalShape,
+) -> AnnotatedMesh | None:
     """The template's input mesh moved into the target, annotated against the target's input mesh (its
     canonical coordinates, the target's label and input vertex it corresponds to); None when either shape's
     input mesh was not kept."""
@@ -147,8 +153,14 @@ def index_row(aid: str, template: str, target: str, asset: Asset, files: dict[st
     }
 
 
-def file_metadata(template: str, target: str, target_attrs: dict[str, Any], frame: str, checkpoint_sha: str,
-                  label_names: tuple[str, ...]) -> tuple[dict[str, Any], np.ndarray | None]:  # fmt: skip
+def file_metadata(
+    template: str,
+    target: str,
+    target_attrs: dict[str, Any],
+    frame: str,
+    checkpoint_sha: str,
+    label_names: tuple[str, ...],
+) -> tuple[dict[str, Any], np.ndarray | None]:
     """What every asset file says about itself, and the 4x4 matrix that takes the stored (normalised)
     vertices into the file's frame (None: the file is in the normalised frame)."""
     to_original = np.asarray(target_attrs["frame"]["to_original"])  # its rotation included
@@ -210,16 +222,21 @@ def plan(catalog: Catalog, model: ModelManifest) -> tuple[list[Item], Context]:
         raise StoreError(f"catalog {catalog.name!r}: assets need at least 2 canonical shapes")
     latents = model.latents()
     active = {sid: latents[sid] for sid in shape_ids}
-    files_key = {"formats": list(cfg.formats), "quality_samples": cfg.quality_samples, "frame": cfg.frame,
-                 "full_resolution": cfg.full_resolution}  # fmt: skip
+    files_key = {
+        "formats": list(cfg.formats),
+        "quality_samples": cfg.quality_samples,
+        "frame": cfg.frame,
+        "full_resolution": cfg.full_resolution,
+    }
     items = []
     for target in shape_ids:
         for template in nearest_in_latent(active, target, cfg.top_k):
             key = content_key(STAGE, canonical_keys[template], canonical_keys[target], model.checkpoint_sha, files_key)
             aid = asset_id(template, target)
             items.append(Item(aid, key, aid, (template, target)))
-    context = Context(catalog.layout, model.checkpoint, model.latent_table, cfg, model.checkpoint_sha,
-                      tuple(catalog.label_names))  # fmt: skip
+    context = Context(
+        catalog.layout, model.checkpoint, model.latent_table, cfg, model.checkpoint_sha, tuple(catalog.label_names)
+    )
     return items, context
 
 
@@ -227,8 +244,13 @@ def _prepare(ctx: Context) -> dict[str, Any]:
     from shapeflow_model import load_model
 
     model, _, _ = load_model(ctx.checkpoint)
-    return {"ctx": ctx, "model": model, "latents": load_latent_table(Path(ctx.latent_table)), "shapes": {},
-            "frames": {}}  # fmt: skip
+    return {
+        "ctx": ctx,
+        "model": model,
+        "latents": load_latent_table(Path(ctx.latent_table)),
+        "shapes": {},
+        "frames": {},
+    }
 
 
 def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
@@ -239,17 +261,24 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
         if sid not in shapes:
             shapes[sid] = load_canonical_shape(ctx.layout.store, sid)
     asset = build_asset(
-        state["model"], state["latents"], template_id, shapes[template_id], target_id, shapes[target_id],
+        state["model"],
+        state["latents"],
+        template_id,
+        shapes[template_id],
+        target_id,
+        shapes[target_id],
         ctx.cfg.quality_samples,
-    )  # fmt: skip
+    )
     if target_id not in state["frames"]:
         state["frames"][target_id] = store.read_record(ctx.layout.store, "shapes", target_id, [])[1]
-    meta, to_file = file_metadata(template_id, target_id, state["frames"][target_id], ctx.cfg.frame,
-                                  ctx.checkpoint_sha, ctx.label_names)  # fmt: skip
+    meta, to_file = file_metadata(
+        template_id, target_id, state["frames"][target_id], ctx.cfg.frame, ctx.checkpoint_sha, ctx.label_names
+    )
     full = None
     if ctx.cfg.full_resolution:
-        full = build_full_asset(state["model"], state["latents"], template_id, shapes[template_id], target_id,
-                                shapes[target_id])  # fmt: skip
+        full = build_full_asset(
+            state["model"], state["latents"], template_id, shapes[template_id], target_id, shapes[target_id]
+        )
     simplified = {**meta, "resolution": "simplified"}
     files = _write_files(ctx, item.id, target_id, transformed(asset.mesh, to_file), simplified)
     if full is not None:
@@ -267,9 +296,13 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
         "target_distance": m.target_distance,
     }
     if full is not None:
-        arrays.update(original_vertices=full.vertices, original_canonical=full.canonical,
-                      original_labels=full.labels, original_target_vertex=full.target_vertex,
-                      original_target_distance=full.target_distance)  # fmt: skip
+        arrays.update(
+            original_vertices=full.vertices,
+            original_canonical=full.canonical,
+            original_labels=full.labels,
+            original_target_vertex=full.target_vertex,
+            original_target_distance=full.target_distance,
+        )
     frame = {"name": store.TARGET, "to_original": state["frames"][target_id]["frame"]["to_original"]}
     attrs = {"key": item.key, "row": row, "frame": frame, "label_names": list(ctx.label_names)}
     attrs[outputs.FILES_ATTR] = written

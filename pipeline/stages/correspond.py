@@ -114,8 +114,10 @@ def correspond_shape(
     arrays: dict[str, np.ndarray] = {}
     agreement: dict[str, float | None] = {}
     for template, ref in templates.items():
-        parts = [("vertex", shape.vertices_canonical, ref.vertices_canonical, ref.vertex_labels),
-                 ("sample", shape.surface_canonical, ref.surface_canonical, ref.surface_labels)]  # fmt: skip
+        parts = [
+            ("vertex", shape.vertices_canonical, ref.vertices_canonical, ref.vertex_labels),
+            ("sample", shape.surface_canonical, ref.surface_canonical, ref.surface_labels),
+        ]
         if shape.original_canonical is not None and ref.original_canonical is not None:
             parts.append(("original", shape.original_canonical, ref.original_canonical, ref.original_labels))
         for part, canon, ref_canon, ref_labels in parts:
@@ -160,8 +162,9 @@ def correspondence_errors(pairs: list[tuple[str, str]], load: Callable[[str], Ca
     for a, b in pairs:
         sa, sb = load(a), load(b)
         for src, dst in ((sa, sb), (sb, sa)):
-            c, o = pair_errors(src.original_vertices, dst.original_vertices, src.original_canonical,
-                               dst.original_canonical)  # fmt: skip
+            c, o = pair_errors(
+                src.original_vertices, dst.original_vertices, src.original_canonical, dst.original_canonical
+            )
             canonical.append(c)
             original.append(o)
     return error_record(canonical, original, len(pairs))
@@ -260,8 +263,10 @@ def error_markdown(errors: dict[str, Any]) -> str:
     """A Markdown table of the correspondence error (mean and shares within, per map)."""
     thresholds = list(next(iter(errors.values()))["within"])
     names = {"canonical": "ShapeFlow, canonical space", "original": "Nearest neighbour, original space"}
-    lines = ["| map | mean error | " + " | ".join(f"within {float(t):.0%}" for t in thresholds) + " | pairs |",
-             "|---|---:|" + "---:|" * (len(thresholds) + 1)]  # fmt: skip
+    lines = [
+        "| map | mean error | " + " | ".join(f"within {float(t):.0%}" for t in thresholds) + " | pairs |",
+        "|---|---:|" + "---:|" * (len(thresholds) + 1),
+    ]
     for key in ("original", "canonical"):
         e = errors[key]
         cells = [f"{e['within'][t]:.3f}" for t in thresholds]
@@ -269,8 +274,15 @@ def error_markdown(errors: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def finish(catalog: Catalog, run: StageRun, templates: tuple[str, ...], sms: dict, errors: dict | None,
-           seconds: float, files: dict[str, dict[str, int]] | None = None) -> dict:  # fmt: skip
+def finish(
+    catalog: Catalog,
+    run: StageRun,
+    templates: tuple[str, ...],
+    sms: dict,
+    errors: dict | None,
+    seconds: float,
+    files: dict[str, dict[str, int]] | None = None,
+) -> dict:
     """Write the stage's manifest; returns its summary."""
     summary = {
         "catalog": catalog.name,

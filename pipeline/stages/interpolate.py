@@ -58,8 +58,10 @@ def headline(rows: dict[str, dict[str, Any]]) -> list[str]:
             lines.append(f"{label}: volume ratio {span(r.get('min'), r.get('max'))} (one frame per parameter)")
         else:
             one_sided = span(r.get("one_sided_min"), r.get("one_sided_max"))
-            lines.append(f"{label}: volume ratio per map (one-sided) {one_sided}; "
-                         f"averaged frames {span(r.get('min'), r.get('max'))}")  # fmt: skip
+            lines.append(
+                f"{label}: volume ratio per map (one-sided) {one_sided}; "
+                f"averaged frames {span(r.get('min'), r.get('max'))}"
+            )
     return lines
 
 

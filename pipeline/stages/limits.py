@@ -153,8 +153,10 @@ def run_bounded(fn: Callable[[], T], limits: ItemLimits, scale: int = 1) -> T:
         raise ItemFailed(f"passed the time bound of {seconds:.0f} s per item (stopped)")
     if os.WIFSIGNALED(status):
         name = signal.Signals(os.WTERMSIG(status)).name
-        raise ItemFailed(f"its process died with {name} (a crash in native code, or the memory bound of "
-                         f"{memory / GB:.1f} GB per item)")  # fmt: skip
+        raise ItemFailed(
+            f"its process died with {name} (a crash in native code, or the memory bound of "
+            f"{memory / GB:.1f} GB per item)"
+        )
     try:
         payload = pickle.loads(data)
     except Exception:  # noqa: BLE001 - a child that died before it could answer

@@ -268,9 +268,11 @@ def preprocess_shape(raw: RawShape, cfg: PreprocessConfig, frame: Frame | None =
     original = {}
     if cfg.keep_original:
         labels = raw.face_labels if raw.face_labels is not None else np.full(len(raw.faces), -1)
-        original = {"original_vertices": frame.apply(raw.vertices).astype(np.float32),
-                    "original_faces": np.asarray(raw.faces, np.int32),
-                    "original_face_labels": np.asarray(labels, np.int32)}  # fmt: skip
+        original = {
+            "original_vertices": frame.apply(raw.vertices).astype(np.float32),
+            "original_faces": np.asarray(raw.faces, np.int32),
+            "original_face_labels": np.asarray(labels, np.int32),
+        }
     return ProcessedShape(
         vertices=simp.vertices.astype(np.float32),
         faces=simp.faces.astype(np.int32),
@@ -315,14 +317,20 @@ def shape_key(entry: ShapeEntry, cfg: PreprocessConfig, label_names: tuple[str, 
     return entry.content_hash(f"{salt}/{frame.key()}")
 
 
-def load_raw_shape(entry: ShapeEntry, label_names: tuple[str, ...], cfg: PreprocessConfig,
-                   labels: bool = True) -> RawShape:  # fmt: skip
+def load_raw_shape(
+    entry: ShapeEntry, label_names: tuple[str, ...], cfg: PreprocessConfig, labels: bool = True
+) -> RawShape:
     if entry.procedural is not None:
         return generate_shape(*entry.procedural)
     if entry.refused:
         raise InvalidMeshError(entry.source, entry.refused)
-    return load_mesh_file(entry.mesh_path, entry.label_path if labels else None, list(label_names) or None,
-                          max_faces=cfg.max_input_faces, label_overlap=cfg.label_overlap)  # fmt: skip
+    return load_mesh_file(
+        entry.mesh_path,
+        entry.label_path if labels else None,
+        list(label_names) or None,
+        max_faces=cfg.max_input_faces,
+        label_overlap=cfg.label_overlap,
+    )
 
 
 def to_record(processed: ProcessedShape) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -394,8 +402,14 @@ def read_surveys(store_path: Path, ids: list[str]) -> dict[str, Survey]:
     surveys = {}
     for sid in ids:
         arrays, attrs = store.read_record(store_path, "survey", sid)
-        surveys[sid] = Survey(arrays["points"], arrays["hull"], float(attrs["area"]), arrays["centroid"],
-                              arrays["vertices"], attrs["connectivity"])  # fmt: skip
+        surveys[sid] = Survey(
+            arrays["points"],
+            arrays["hull"],
+            float(attrs["area"]),
+            arrays["centroid"],
+            arrays["vertices"],
+            attrs["connectivity"],
+        )
     return surveys
 
 
@@ -433,10 +447,15 @@ def plan(catalog: Catalog, frames: CatalogFrames) -> tuple[list[Item], list[str]
     cfg: PreprocessConfig = catalog.config(STAGE)
     entries = catalog.list_shapes()
     items = [
-        Item(e.shape_id, shape_key(e, cfg, catalog.label_names, frames.frames[e.shape_id]), e.source,
-             (e, frames.frames[e.shape_id]))
-        for e in entries if e.shape_id in frames.frames
-    ]  # fmt: skip
+        Item(
+            e.shape_id,
+            shape_key(e, cfg, catalog.label_names, frames.frames[e.shape_id]),
+            e.source,
+            (e, frames.frames[e.shape_id]),
+        )
+        for e in entries
+        if e.shape_id in frames.frames
+    ]
     listed = {e.shape_id for e in entries}
     gone = sorted(set(store.list_records(catalog.store_path, "shapes")) - listed)
     return items, gone
@@ -459,11 +478,12 @@ def preprocess_catalog(catalog: Catalog, run: Callable[[ItemStage, list[Item], C
         items=sorted([*shaped.items, *(i for i in surveyed.items if i.id in unsurveyed)], key=lambda i: i.id),
         todo=[*shaped.todo, *(i for i in surveyed.todo if i.id in unsurveyed)],
         outcomes=[*shaped.outcomes, *failed_survey],
-        failures=sorted([*shaped.failures, *(f for f in surveyed.failures if f.shape_id in unsurveyed)],
-                        key=lambda f: f.shape_id),
+        failures=sorted(
+            [*shaped.failures, *(f for f in surveyed.failures if f.shape_id in unsurveyed)], key=lambda f: f.shape_id
+        ),
         damaged={**surveyed.damaged, **shaped.damaged},
         broken=shaped.broken | surveyed.broken,
-    )  # fmt: skip
+    )
     return merged, frames, gone
 
 
@@ -487,7 +507,7 @@ def finish(catalog: Catalog, run: StageRun, frames: CatalogFrames, gone: list[st
                 frames.warning(),
             )
             if w
-        ),  # fmt: skip
+        ),
     }
     PreprocessManifest(
         ready=tuple(run.ready),
@@ -500,7 +520,7 @@ def finish(catalog: Catalog, run: StageRun, frames: CatalogFrames, gone: list[st
             **frames.to_dict(),
             "key": frames_key(cfg, keys),
             "reference_survey": keys.get(frames.reference, ""),
-        },  # fmt: skip
+        },
         last_run=now(),
         processed=summary["processed"],
         seconds=seconds,

@@ -346,10 +346,14 @@ def write_meshes(tmp: ReconstructionFiles, inputs: Inputs, result: dict) -> dict
         ranking = []
         for rank, cand in enumerate(rec.candidates, 1):
             _write_ply(tmp.candidate_mesh(oid, rank, cand.template_id), cand.vertices / scale + center, cand.faces)
-            ranking.append({
-                "template": cand.template_id, "fit_chamfer_l1": cand.fit, "latent_distance": cand.latent_distance,
-                "file": str(tmp.candidate_mesh(oid, rank, cand.template_id).relative_to(tmp.folder)),
-            })  # fmt: skip
+            ranking.append(
+                {
+                    "template": cand.template_id,
+                    "fit_chamfer_l1": cand.fit,
+                    "latent_distance": cand.latent_distance,
+                    "file": str(tmp.candidate_mesh(oid, rank, cand.template_id).relative_to(tmp.folder)),
+                }
+            )
         _write_ply(tmp.best_mesh(oid), rec.best.vertices / scale + center, rec.best.faces)
         per_obs[oid] = {
             "source": inputs.sources.get(oid, oid),
@@ -409,19 +413,30 @@ def write_tables(
     return seconds
 
 
-def write_record(tmp: ReconstructionFiles, key: str, model: ModelManifest, settings: ReconstructSettings,
-                 normalize: bool | None, per_obs: dict, inputs: Inputs, summary: dict) -> None:  # fmt: skip
-    write_json(tmp.record, {
-        "key": key,
-        "last_run": now(),
-        "checkpoint": model.checkpoint,
-        "config": settings.model.to_dict(),
-        "observation": asdict(settings.observation) if inputs.gt_store is not None else None,
-        "normalize": normalize,
-        "observations": per_obs,
-        "failures": inputs.failures,
-        "summary": summary,
-    })  # fmt: skip
+def write_record(
+    tmp: ReconstructionFiles,
+    key: str,
+    model: ModelManifest,
+    settings: ReconstructSettings,
+    normalize: bool | None,
+    per_obs: dict,
+    inputs: Inputs,
+    summary: dict,
+) -> None:
+    write_json(
+        tmp.record,
+        {
+            "key": key,
+            "last_run": now(),
+            "checkpoint": model.checkpoint,
+            "config": settings.model.to_dict(),
+            "observation": asdict(settings.observation) if inputs.gt_store is not None else None,
+            "normalize": normalize,
+            "observations": per_obs,
+            "failures": inputs.failures,
+            "summary": summary,
+        },
+    )
 
 
 def method_means(per_method: dict[str, list[dict]]) -> dict[str, dict[str, float]]:

@@ -41,8 +41,17 @@ from pipeline.stages.correspond import vertex_labels_from_faces
 
 STAGE = "report"
 RENDERED_SHAPES = 4
-ASSET_COLUMNS = ("asset_id", "template", "target", "chamfer_l1", "volume_ratio", "degenerate_faces",
-                 "self_intersects", "n_vertices", "label_agreement_with_template")  # fmt: skip
+ASSET_COLUMNS = (
+    "asset_id",
+    "template",
+    "target",
+    "chamfer_l1",
+    "volume_ratio",
+    "degenerate_faces",
+    "self_intersects",
+    "n_vertices",
+    "label_agreement_with_template",
+)
 
 
 def embedded_tables(catalog: Catalog) -> list[tuple[str, Path]]:
@@ -156,11 +165,15 @@ def _href(catalog: Catalog, path: Path) -> str:
 def _links(catalog: Catalog, model: Manifest | None) -> list[tuple[str, str]]:
     """(label, href) of the outputs that exist, for the page's file list."""
     layout = catalog.layout
-    files = [("Zarr store", layout.store), ("asset index (CSV)", layout.library_index),
-             ("asset index (Parquet)", layout.library_index.with_suffix(".parquet")),
-             ("SMS table (Markdown)", layout.sms_table), ("SMS (JSON)", layout.sms_json),
-             ("correspondence error (JSON)", layout.correspondence_error),
-             ("pipeline run records", layout.runs)]  # fmt: skip
+    files = [
+        ("Zarr store", layout.store),
+        ("asset index (CSV)", layout.library_index),
+        ("asset index (Parquet)", layout.library_index.with_suffix(".parquet")),
+        ("SMS table (Markdown)", layout.sms_table),
+        ("SMS (JSON)", layout.sms_json),
+        ("correspondence error (JSON)", layout.correspondence_error),
+        ("pipeline run records", layout.runs),
+    ]
     if isinstance(model, ModelManifest):
         files += [("best checkpoint", Path(model.checkpoint)), ("latent table", Path(model.latent_table))]
     return [(label, _href(catalog, path)) for label, path in files if path.exists()]
@@ -208,15 +221,28 @@ def _library_section(catalog: Catalog, data: ReportData, assets: Manifest | None
     for r in rows:
         with contextlib.suppress(StoreError):
             arrays, _ = store.read_record(store_path, "assets", r["asset_id"], ["vertices", "labels"])
-            add({"kind": "asset", "name": r["asset_id"], "template": r["template"], "target": r["target"],
-                 "vertices": arrays["vertices"], "labels": arrays["labels"]}, r["template"], r["target"])  # fmt: skip
+            add(
+                {
+                    "kind": "asset",
+                    "name": r["asset_id"],
+                    "template": r["template"],
+                    "target": r["target"],
+                    "vertices": arrays["vertices"],
+                    "labels": arrays["labels"],
+                },
+                r["template"],
+                r["target"],
+            )
     if isinstance(correspond, CorrespondManifest):
         for sid in correspond.ready:
             template = next((t for t in correspond.templates if t != sid), None)
             with contextlib.suppress(StoreError):
                 maps, _ = store.read_record(store_path, "correspondence", sid, [f"{template}__vertex_labels"])
-                add({"kind": "shape", "name": sid, "template": template,
-                     "labels": maps[f"{template}__vertex_labels"]}, sid, template)  # fmt: skip
+                add(
+                    {"kind": "shape", "name": sid, "template": template, "labels": maps[f"{template}__vertex_labels"]},
+                    sid,
+                    template,
+                )
     if views:
         data.library = {"shapes": shapes, "views": views, "label_names": list(catalog.label_names)}
 

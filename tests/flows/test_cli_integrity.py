@@ -75,10 +75,20 @@ def test_readers_are_never_blocked(held, capsys):
 def test_wait_queues_behind_the_holder_and_runs_when_it_dies(held, tmp_path, prefect_server):
     """Case 3: two `preprocess` on one catalog both wrote the store; now the second queues (--wait)."""
     catalog_file, store_path, holder = held
-    command = [str(BIN / "shapeflow"), "preprocess", "tiny", "--catalog-file", str(catalog_file), "--workers", "1",
-               "--no-progress", "--wait"]  # fmt: skip
-    waiter = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                              stdin=subprocess.DEVNULL)  # fmt: skip
+    command = [
+        str(BIN / "shapeflow"),
+        "preprocess",
+        "tiny",
+        "--catalog-file",
+        str(catalog_file),
+        "--workers",
+        "1",
+        "--no-progress",
+        "--wait",
+    ]
+    waiter = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL
+    )
     try:
         told = waiter.stderr.readline()  # its first words: who it waits for
         time.sleep(1)
@@ -101,8 +111,12 @@ def test_bad_input_is_one_line_naming_the_file(tmp_path, capsys, monkeypatch):
     store_path.parent.mkdir(parents=True)
     store_path.write_text("a file where the store should be")
     code, _, err = main(["preprocess", "tiny", "--catalog-file", str(catalog_file)], capsys)
-    assert code == 2 and err == f"shapeflow preprocess: error: {store_path} is a file, not a Zarr store folder: " \
-                                 "move it away or change the layout\n"  # fmt: skip
+    assert (
+        code == 2
+        and err
+        == f"shapeflow preprocess: error: {store_path} is a file, not a Zarr store folder: "
+        "move it away or change the layout\n"
+    )
     store_path.unlink()
 
     def read_only(path, *args, **kwargs):

@@ -175,14 +175,33 @@ def test_deploy_worker_and_run_on_a_tiny_catalog(tmp_path, prefect_server):
     catalog_file = write_tiny_catalog(tmp_path)
     env = {k: v for k, v in os.environ.items() if k not in QUIET_ENV} | {"PREFECT_WORKER_QUERY_SECONDS": "1"}
     worker = start_background(
-        [str(BIN / "prefect"), "worker", "start", "--pool", pool, "--type", "process",
-         "--name", "shapeflow-test-worker", "--limit", "2"],
+        [
+            str(BIN / "prefect"),
+            "worker",
+            "start",
+            "--pool",
+            pool,
+            "--type",
+            "process",
+            "--name",
+            "shapeflow-test-worker",
+            "--limit",
+            "2",
+        ],
         tmp_path / "worker.log",
         env,
-    )  # fmt: skip
+    )
     params = ["--param", "catalog_name=tiny", "--param", f"catalog_file={catalog_file}", "--param", "workers=1"]
-    command = [str(BIN / "prefect"), "deployment", "run", f"{FLOW}/on-demand", *params, "--watch",
-               "--watch-timeout", "400"]  # fmt: skip
+    command = [
+        str(BIN / "prefect"),
+        "deployment",
+        "run",
+        f"{FLOW}/on-demand",
+        *params,
+        "--watch",
+        "--watch-timeout",
+        "400",
+    ]
     runs: list[subprocess.Popen] = []
     try:
         started = time.perf_counter()
@@ -204,9 +223,14 @@ def test_deploy_worker_and_run_on_a_tiny_catalog(tmp_path, prefect_server):
             deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[on_demand.id]))
         )
         assert len(flow_runs) == 2 and all(r.state.is_completed() for r in flow_runs), [r.state for r in flow_runs]
-        waited = [r for r in flow_runs if any(
-            "holds its slot" in log.message or "slot taken after waiting" in log.message
-            for log in client.read_logs(LogFilter(flow_run_id=LogFilterFlowRunId(any_=[r.id]))))]  # fmt: skip
+        waited = [
+            r
+            for r in flow_runs
+            if any(
+                "holds its slot" in log.message or "slot taken after waiting" in log.message
+                for log in client.read_logs(LogFilter(flow_run_id=LogFilterFlowRunId(any_=[r.id])))
+            )
+        ]
     assert len(waited) == 1  # one of them queued behind the other
     for flow_run in flow_runs:
         # the flow-run process the worker started (in a session of its own, with its LocalCluster) is gone too
@@ -222,8 +246,9 @@ def test_deploy_worker_and_run_on_a_tiny_catalog(tmp_path, prefect_server):
     assert set(store.read_manifest(catalog.store_path, "canonicalize")["ready"]) == shapes
     assert set(store.list_records(catalog.store_path, "canonical")) == shapes
     assert (catalog.layout.report_page).is_file()
-    first, second = sorted((json.loads(p.read_text()) for p in catalog.layout.runs.glob("*.json")),
-                           key=lambda r: r["window"][0])  # fmt: skip
+    first, second = sorted(
+        (json.loads(p.read_text()) for p in catalog.layout.runs.glob("*.json")), key=lambda r: r["window"][0]
+    )
     assert first["stages"] == ["preprocess", "train", "canonicalize", "correspond", "assets", "report"]
     assert all(first["did_work"].values()) and not any(second["did_work"].values())
     assert second["window"][0] >= first["window"][1]  # the second held the catalog only after the first

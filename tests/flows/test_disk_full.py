@@ -57,9 +57,12 @@ def one_error_line(result: subprocess.CompletedProcess) -> str:
 
 def test_a_full_disk_names_the_stage_and_a_rerun_after_freeing_space_completes(small_disk, prefect_server):
     catalog_file, _ = write_folder_catalog(
-        small_disk, 3, train=TRAIN, correspond={"n_templates": 1, "sms_pairs": 4, "sms_points": 256},
+        small_disk,
+        3,
+        train=TRAIN,
+        correspond={"n_templates": 1, "sms_pairs": 4, "sms_points": 256},
         assets={"top_k": 1, "formats": ["ply"], "quality_samples": 500},
-    )  # fmt: skip
+    )
     catalog = load_catalog(catalog_file, "chairs")
     run = ["run", "chairs", "--catalog-file", str(catalog_file), "--workers", "1", "--no-progress"]
     own_server = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_HOME")}

@@ -34,8 +34,16 @@ SEED = 12
 # The longest a kill waits after its stage starts (s): about the stage's length on this tiny catalog.
 # The report stage is short (a second or two here): its kill comes early in it.
 KILL_WITHIN = {"preprocess": 4.0, "train": 6.0, "canonicalize": 3.0, "correspond": 3.0, "assets": 4.0, "report": 0.8}
-TRAIN = {"train": {"steps": 60, "val_every": 0, "val_fraction": 0.0, "checkpoint_every": 10, "batch_pairs": 2,
-                   "points_per_shape": 128}}  # fmt: skip
+TRAIN = {
+    "train": {
+        "steps": 60,
+        "val_every": 0,
+        "val_fraction": 0.0,
+        "checkpoint_every": 10,
+        "batch_pairs": 2,
+        "points_per_shape": 128,
+    }
+}
 GROUPS = ("shapes", "canonical", "correspondence", "assets")
 
 
@@ -76,8 +84,11 @@ def still_alive(processes: set[tuple[int, str]], within_s: float = 20.0) -> set[
 
 def finished_records(store_path: Path) -> dict[str, int]:
     """{group/record: inode} of every complete record (a recomputed record gets a new folder)."""
-    return {f"{g}/{name}": (store_path / g / name).stat().st_ino for g in GROUPS
-            for name in store.list_records(store_path, g)}  # fmt: skip
+    return {
+        f"{g}/{name}": (store_path / g / name).stat().st_ino
+        for g in GROUPS
+        for name in store.list_records(store_path, g)
+    }
 
 
 def unloadable(*folders: Path) -> list[str]:
@@ -89,12 +100,18 @@ def unloadable(*folders: Path) -> list[str]:
     import torch
     import trimesh
 
-    readers = {".ply": lambda p: trimesh.load(p, force="mesh", process=False),
-               ".glb": lambda p: trimesh.load(p, force="mesh", process=False),
-               ".json": lambda p: json.loads(p.read_text()), ".png": matplotlib.image.imread,
-               ".parquet": pandas.read_parquet, ".csv": pandas.read_csv, ".npz": lambda p: dict(np.load(p)),
-               ".pt": lambda p: torch.load(p, map_location="cpu", weights_only=False), ".md": Path.read_text,
-               ".html": lambda p: p.read_text().rstrip().endswith("</html>") or 1 / 0}  # fmt: skip
+    readers = {
+        ".ply": lambda p: trimesh.load(p, force="mesh", process=False),
+        ".glb": lambda p: trimesh.load(p, force="mesh", process=False),
+        ".json": lambda p: json.loads(p.read_text()),
+        ".png": matplotlib.image.imread,
+        ".parquet": pandas.read_parquet,
+        ".csv": pandas.read_csv,
+        ".npz": lambda p: dict(np.load(p)),
+        ".pt": lambda p: torch.load(p, map_location="cpu", weights_only=False),
+        ".md": Path.read_text,
+        ".html": lambda p: p.read_text().rstrip().endswith("</html>") or 1 / 0,
+    }
     bad = []
     for path in sorted(p for folder in folders if folder.is_dir() for p in folder.rglob("*") if p.is_file()):
         if path.name.startswith(TMP_PREFIX):
@@ -133,15 +150,28 @@ def run_until(command, env, log: Path, store_path: Path, stage: str | None, dela
 
 def test_kill_9_at_random_points_in_each_stage_then_rerun(tmp_path):
     catalog_file, folder = write_folder_catalog(
-        tmp_path, 3, train=TRAIN, correspond={"n_templates": 1, "sms_pairs": 4, "sms_points": 256},
+        tmp_path,
+        3,
+        train=TRAIN,
+        correspond={"n_templates": 1, "sms_pairs": 4, "sms_points": 256},
         assets={"top_k": 1, "formats": ["ply"], "quality_samples": 500},
-    )  # fmt: skip
+    )
     (folder / "corrupt.obj").write_bytes(b"\x00\xff not a mesh \x13" * 40)
     catalog = load_catalog(catalog_file, "chairs")
     home = tmp_path / "home"
     env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_HOME")} | {"HOME": str(home)}
-    command = [str(BIN / "shapeflow"), "run", "chairs", "--catalog-file", str(catalog_file), "--workers", "1",
-               "--no-progress", "--summary-json", str(tmp_path / "summary.json")]  # fmt: skip
+    command = [
+        str(BIN / "shapeflow"),
+        "run",
+        "chairs",
+        "--catalog-file",
+        str(catalog_file),
+        "--workers",
+        "1",
+        "--no-progress",
+        "--summary-json",
+        str(tmp_path / "summary.json"),
+    ]
     rng = random.Random(SEED)
     log = tmp_path / "runs.log"
     figures, most = [], 0
@@ -159,8 +189,10 @@ def test_kill_9_at_random_points_in_each_stage_then_rerun(tmp_path):
         assert not unloadable(layout.models, layout.assets, layout.reports), f"after the kill in {killed_in}"
         after = finished_records(catalog.store_path)
         assert {r: after.get(r) for r in before} == before, "a record finished before the run was redone"
-        figures.append(f"{stage}: killed in {killed_in} after {time.monotonic() - started:.0f} s, "
-                       f"{len(after)} records, {len(seen)} processes gone")  # fmt: skip
+        figures.append(
+            f"{stage}: killed in {killed_in} after {time.monotonic() - started:.0f} s, "
+            f"{len(after)} records, {len(seen)} processes gone"
+        )
         most = max(most, len(seen))
 
     assert most >= 3  # some kill hit a run with its server, its Dask workers and their items' processes

@@ -53,8 +53,19 @@ def gpu_cluster(tmp_path, prefect_server):
     processes = [start_background(scheduler, tmp_path / "scheduler.log", env)]
     try:
         for name, extra in (("gpu", ["--resources", "GPU=2"]), ("cpu", [])):
-            worker = [dask, "worker", address, "--nthreads", "1", "--name", name, "--host", "127.0.0.1",
-                      "--no-dashboard", *extra]  # fmt: skip
+            worker = [
+                dask,
+                "worker",
+                address,
+                "--nthreads",
+                "1",
+                "--name",
+                name,
+                "--host",
+                "127.0.0.1",
+                "--no-dashboard",
+                *extra,
+            ]
             processes.append(start_background(worker, tmp_path / f"worker-{name}.log", env))
         with Client(address, timeout="60s") as client:
             client.wait_for_workers(2, timeout=120)
@@ -74,8 +85,13 @@ def test_the_train_task_lands_on_the_gpu_worker_and_trains_there_on_two_ranks(tm
         info = client.scheduler_info()["workers"]
         workers = {w["name"]: a for a, w in info.items()}
         assert {w["name"]: w["resources"] for w in info.values()} == {"gpu": {"GPU": 2}, "cpu": {}}
-        run = pipeline_flow(catalog_name="tiny", catalog_file=str(catalog_file), stages="preprocess,train",
-                            dask_address=gpu_cluster, show_progress=False)  # fmt: skip
+        run = pipeline_flow(
+            catalog_name="tiny",
+            catalog_file=str(catalog_file),
+            stages="preprocess,train",
+            dask_address=gpu_cluster,
+            show_progress=False,
+        )
         records = client.get_task_stream()
 
     trained = [r for r in records if key_split(r["key"]) == "train_task"]

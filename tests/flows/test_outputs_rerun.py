@@ -21,14 +21,18 @@ pytestmark = [pytest.mark.server, pytest.mark.slow]
 
 def test_deleted_altered_and_outdated_output_files(tmp_path, dask_cluster):
     catalog_file, folder = write_folder_catalog(
-        tmp_path, 4, train=TRAIN, correspond={"n_templates": 1, "sms_pairs": 4, "sms_points": 256},
+        tmp_path,
+        4,
+        train=TRAIN,
+        correspond={"n_templates": 1, "sms_pairs": 4, "sms_points": 256},
         assets={"top_k": 2, "formats": ["ply"], "quality_samples": 500, "full_resolution": False},
-    )  # fmt: skip
+    )
     catalog = load_catalog(catalog_file, "chairs")
 
     def run():
-        return pipeline_flow(catalog_name="chairs", catalog_file=str(catalog_file), dask_address=dask_cluster,
-                             show_progress=False)["summaries"]  # fmt: skip
+        return pipeline_flow(
+            catalog_name="chairs", catalog_file=str(catalog_file), dask_address=dask_cluster, show_progress=False
+        )["summaries"]
 
     run()
     row = read_library_index(catalog.layout.library_index, resolve=True)[0]

@@ -148,13 +148,30 @@ def test_the_prefect_server_holds_logs_artifacts_and_asset_lineage(first_run):
         assert any("round trip" in log.message for log in logs)  # the stage's summary, in its run log
         store, library = catalog.store_path, catalog.layout.assets
         model = Path(ModelManifest.read(store).checkpoint).parent
-        expected = {asset_key(p) for p in (store / "shapes", model, store / "canonical", store / "correspondence",
-                                           library, catalog.layout.report_page)}  # fmt: skip
+        expected = {
+            asset_key(p)
+            for p in (
+                store / "shapes",
+                model,
+                store / "canonical",
+                store / "correspondence",
+                library,
+                catalog.layout.report_page,
+            )
+        }
         mine = EventResourceFilter(id_prefix=[asset_key(catalog.store_path.parents[1])])  # this test's data root
         done = EventNameFilter(name=["prefect.asset.materialization.succeeded"])
         deadline = time.monotonic() + 30  # the server persists events in batches, a few seconds later
-        while not expected <= set(materialized := {e.resource.id: e for e in client.read_events(
-                EventFilter(event=done, resource=mine), limit=50).events}) and time.monotonic() < deadline:  # fmt: skip
+        while (
+            not expected
+            <= set(
+                materialized := {
+                    e.resource.id: e
+                    for e in client.read_events(EventFilter(event=done, resource=mine), limit=50).events
+                }
+            )
+            and time.monotonic() < deadline
+        ):
             time.sleep(1)
     assert expected <= set(materialized)
     upstream = {r.id for r in materialized[asset_key(library)].related if r.role == "asset"}

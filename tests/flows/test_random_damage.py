@@ -32,8 +32,10 @@ from tests.conftest import write_tiny_catalog
 pytestmark = [pytest.mark.server, pytest.mark.slow]
 SEED = 20
 DRAWS = 20
-SECTIONS = {"correspond": {"n_templates": 2, "sms_pairs": 4, "sms_points": 256},
-            "assets": {"top_k": 1, "formats": ["ply"], "quality_samples": 500, "full_resolution": False}}  # fmt: skip
+SECTIONS = {
+    "correspond": {"n_templates": 2, "sms_pairs": 4, "sms_points": 256},
+    "assets": {"top_k": 1, "formats": ["ply"], "quality_samples": 500, "full_resolution": False},
+}
 # Not drawn, and not compared:
 # - DATA_ROOT/.prefect: Prefect's own database and logs (the server's, not the pipeline's);
 # - the store's lock file (02_store/tiny.zarr.lock): it holds no data, only who writes the store now;

@@ -89,8 +89,15 @@ def test_a_typo_in_a_late_stage_is_found_before_the_first(tmp_path):
 def test_status_names_the_turned_shapes():
     from flows.status import format_status
 
-    entry = {"catalog": "c", "store": "s", "exists": True, "locked_by": None, "stages": [], "failures": [],
-             "alignment": {"aligned": True, "reference": "fig_3", "turned": {"fig_1": "180 deg about y"}}}  # fmt: skip
+    entry = {
+        "catalog": "c",
+        "store": "s",
+        "exists": True,
+        "locked_by": None,
+        "stages": [],
+        "failures": [],
+        "alignment": {"aligned": True, "reference": "fig_3", "turned": {"fig_1": "180 deg about y"}},
+    }
     assert "alignment: 1 shape(s) turned onto fig_3: fig_1 (180 deg about y)" in format_status([entry])
     entry["alignment"]["aligned"] = False
     assert "1 shape(s) look inconsistently oriented (align off) against fig_3" in format_status([entry])

@@ -114,8 +114,13 @@ def test_ply_opens_in_a_standard_reader(tmp_path, sphere):
     np.testing.assert_array_equal(m.visual.vertex_colors, A.canonical_colors(canonical))
 
 
-META = {"template": "t", "target": "u", "frame": "target normalised", "to_original": np.eye(4).tolist(),
-        "label_names": ["back", "seat rest", "leg", "arm", "base"]}  # fmt: skip
+META = {
+    "template": "t",
+    "target": "u",
+    "frame": "target normalised",
+    "to_original": np.eye(4).tolist(),
+    "label_names": ["back", "seat rest", "leg", "arm", "base"],
+}
 
 
 def test_ply_carries_label_names_and_transform_that_pymeshlab_and_trimesh_read(tmp_path, sphere):

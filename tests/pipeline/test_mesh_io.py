@@ -73,8 +73,9 @@ def test_glb_scene_is_concatenated_with_transforms(tmp_path):
     scene.add_geometry(a, node_name="a", transform=trimesh.transformations.translation_matrix([5, 0, 0]))
     scene.add_geometry(b, node_name="b", transform=trimesh.transformations.translation_matrix([0, -3, 0]))
     # The same geometry instanced twice appears twice.
-    scene.add_geometry(a, node_name="a2", geom_name="geometry_0",
-                       transform=trimesh.transformations.translation_matrix([0, 0, 7]))  # fmt: skip
+    scene.add_geometry(
+        a, node_name="a2", geom_name="geometry_0", transform=trimesh.transformations.translation_matrix([0, 0, 7])
+    )
     path = tmp_path / "scene.glb"
     scene.export(path)
     raw = load_mesh_file(path)

@@ -41,14 +41,19 @@ def test_scale_modes():
     assert len({f.scale for f in catalog.values()}) == 1  # one scale: relative sizes kept
     area = catalog_frames(surveys, "area").frames
     for sid, (v, f) in shapes.items():  # every shape the same surface area
-        assert survey_mesh(area[sid].apply(v), f).area == pytest.approx(survey_mesh(area["small"].apply(
-            shapes["small"][0]), shapes["small"][1]).area, rel=1e-9)  # fmt: skip
+        assert survey_mesh(area[sid].apply(v), f).area == pytest.approx(
+            survey_mesh(area["small"].apply(shapes["small"][0]), shapes["small"][1]).area, rel=1e-9
+        )
 
 
 def test_area_scale_is_pose_robust_where_the_bounding_box_is_not():
     fig = make_figure(2000)
-    crouch = {"hip_l": (-1.2, 0.0, 0.0), "hip_r": (-1.2, 0.0, 0.0),
-              "knee_l": (1.6, 0.0, 0.0), "knee_r": (1.6, 0.0, 0.0)}  # fmt: skip
+    crouch = {
+        "hip_l": (-1.2, 0.0, 0.0),
+        "hip_r": (-1.2, 0.0, 0.0),
+        "knee_l": (1.6, 0.0, 0.0),
+        "knee_r": (1.6, 0.0, 0.0),
+    }
     poses = {"down": pose_figure(fig, POSE_A), "raised": pose_figure(fig, {**POSE_B, **crouch})}
     surveys = {sid: survey_mesh(v, fig.faces) for sid, v in poses.items()}
     bbox = catalog_frames(surveys, "bbox").frames

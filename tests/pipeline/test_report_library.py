@@ -23,8 +23,12 @@ def _shape(offset: float, radius: float = 0.4) -> dict:
     m = trimesh.creation.icosphere(subdivisions=2, radius=radius)
     v = np.asarray(m.vertices) + [offset, 0.0, 0.0]
     labels = np.digitize(v[:, 1], [-0.1, 0.15]).astype(np.int32)  # three bands: 0, 1, 2
-    return {"vertices": v, "faces": np.asarray(m.faces), "colors": canonical_colors(v - [offset, 0, 0]),
-            "labels": labels}  # fmt: skip
+    return {
+        "vertices": v,
+        "faces": np.asarray(m.faces),
+        "colors": canonical_colors(v - [offset, 0, 0]),
+        "labels": labels,
+    }
 
 
 def library_data(tmp_path) -> ReportData:
@@ -34,25 +38,54 @@ def library_data(tmp_path) -> ReportData:
     for k, (template, target) in enumerate(pairs):
         name = f"{template}__to__{target}"
         deformed = shapes[template]["vertices"] * 1.15
-        views.append({"kind": "asset", "name": name, "template": template, "target": target,
-                      "vertices": deformed, "labels": (shapes[template]["labels"] + k) % 3})  # fmt: skip
+        views.append(
+            {
+                "kind": "asset",
+                "name": name,
+                "template": template,
+                "target": target,
+                "vertices": deformed,
+                "labels": (shapes[template]["labels"] + k) % 3,
+            }
+        )
         (tmp_path / f"{name}.ply").write_text("ply")
-        table.append({"asset_id": name, "template": template, "target": target, "chamfer_l1": 0.01 * (5 - k),
-                      "self_intersects": k == 2, "files": {"ply": f"{name}.ply"}})  # fmt: skip
+        table.append(
+            {
+                "asset_id": name,
+                "template": template,
+                "target": target,
+                "chamfer_l1": 0.01 * (5 - k),
+                "self_intersects": k == 2,
+                "files": {"ply": f"{name}.ply"},
+            }
+        )
     for sid in ("s1", "s2"):
         views.append({"kind": "shape", "name": sid, "template": "s0", "labels": shapes[sid]["labels"]})
     curve = np.linspace(0, 0.25, 11).tolist()
-    errors = {"canonical": {"mean_error": 0.04, "within": {"0.02": 0.3, "0.05": 0.7, "0.1": 0.95},
-                            "curve": {"threshold": curve, "share": np.sqrt(np.linspace(0, 1, 11)).tolist()}},
-              "original": {"mean_error": 0.09, "within": {"0.02": 0.1, "0.05": 0.4, "0.1": 0.7},
-                           "curve": {"threshold": curve, "share": np.linspace(0, 1, 11).tolist()}}}  # fmt: skip
+    errors = {
+        "canonical": {
+            "mean_error": 0.04,
+            "within": {"0.02": 0.3, "0.05": 0.7, "0.1": 0.95},
+            "curve": {"threshold": curve, "share": np.sqrt(np.linspace(0, 1, 11)).tolist()},
+        },
+        "original": {
+            "mean_error": 0.09,
+            "within": {"0.02": 0.1, "0.05": 0.4, "0.1": 0.7},
+            "curve": {"threshold": curve, "share": np.linspace(0, 1, 11).tolist()},
+        },
+    }
     return ReportData(
-        title="library", catalog="demo",
-        loss_curves={"training loss (Chamfer through the hub)": [(1, 1.0), (2, 0.5)],
-                     "validation Chamfer (held-out pairs)": [(1, 1.1), (2, 0.6)]},  # fmt: skip
+        title="library",
+        catalog="demo",
+        loss_curves={
+            "training loss (Chamfer through the hub)": [(1, 1.0), (2, 0.5)],
+            "validation Chamfer (held-out pairs)": [(1, 1.1), (2, 0.6)],
+        },
         library={"shapes": shapes, "views": views, "label_names": LABEL_NAMES},
-        asset_table=table, links=[("asset index (CSV)", "library.csv")], correspondence_error=errors,
-    )  # fmt: skip
+        asset_table=table,
+        links=[("asset index (CSV)", "library.csv")],
+        correspondence_error=errors,
+    )
 
 
 def test_the_page_lists_every_asset_and_view_with_links(tmp_path):
@@ -109,8 +142,10 @@ def test_viewer_table_and_correspondence_view_in_headless_chromium(browser, tmp_
     assert _distinct(shot) > 50
 
     # the table: filter, sort, and a row's button shows its asset in the viewer
-    ev("(() => { const b = document.querySelector('input.table-filter'); b.value = 's0__to';"
-       " b.dispatchEvent(new Event('input')); })()")  # fmt: skip
+    ev(
+        "(() => { const b = document.querySelector('input.table-filter'); b.value = 's0__to';"
+        " b.dispatchEvent(new Event('input')); })()"
+    )
     assert ev("[...document.querySelectorAll('#asset-table tbody tr')].filter(r => !r.hidden).length") == 2
     assert ev("document.querySelector('.table-count').textContent") == "2 of 5 rows"
     ev("document.querySelector('#asset-table th[data-column=\"3\"]').click()")  # chamfer_l1, ascending

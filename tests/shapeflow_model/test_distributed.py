@@ -35,8 +35,19 @@ RECIPE = dict(hub_displacement_weight=0.1, latent_reg=0.01, lr_schedule="cosine"
 
 
 def config(**kw) -> TrainConfig:
-    base = dict(steps=4, batch_pairs=4, points_per_shape=32, checkpoint_every=2, val_every=2, val_fraction=0.25,
-                val_pairs=2, val_fit_steps=3, val_points=32, val_fit_points=32, device="cpu")  # fmt: skip
+    base = dict(
+        steps=4,
+        batch_pairs=4,
+        points_per_shape=32,
+        checkpoint_every=2,
+        val_every=2,
+        val_fraction=0.25,
+        val_pairs=2,
+        val_fit_steps=3,
+        val_points=32,
+        val_fit_points=32,
+        device="cpu",
+    )
     return TrainConfig(**{**base, **kw})
 
 
@@ -173,8 +184,14 @@ def test_killing_the_launching_process_stops_torchrun_and_its_ranks(tmp_path, sh
         f"{str(tmp_path / 'run')!r}, 2, progress=lambda *a: print('step', a[0], flush=True))\n"
     )
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env,
-                              stdin=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    parent = subprocess.Popen(
+        [sys.executable, "-c", code],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     try:
         assert parent.stdout.readline().startswith("step")  # the ranks train
         (agent,) = children(parent.pid)

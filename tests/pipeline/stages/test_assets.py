@@ -91,8 +91,9 @@ def test_files_name_their_frame_and_labels_and_the_library_moves_whole(copy_spac
     assert meta["label_names"] == list(catalog.label_names) and attrs["label_names"] == meta["label_names"]
     # the file is in the target's original frame; its to_normalised matrix takes it back to the store's frame
     to_original = np.asarray(attrs["frame"]["to_original"])
-    np.testing.assert_allclose(ply["vertices"], stored["vertices"] @ to_original[:3, :3].T + to_original[:3, 3],
-                               atol=1e-5)  # fmt: skip
+    np.testing.assert_allclose(
+        ply["vertices"], stored["vertices"] @ to_original[:3, :3].T + to_original[:3, 3], atol=1e-5
+    )
     back = np.asarray(meta["to_normalised"])
     np.testing.assert_allclose(ply["vertices"] @ back[:3, :3].T + back[:3, 3], stored["vertices"], atol=1e-5)
     np.testing.assert_array_equal(ply["label"], stored["labels"])
@@ -104,8 +105,10 @@ def test_full_resolution_assets_move_the_template_input_mesh(copy_space):
     items, context = assets.plan(catalog, model)
     run = run_items(assets.PAIRS, catalog.store_path, items[:1], context)
     row = run.records[run.ready[0]]["row"]
-    template, target = (store.read_record(catalog.store_path, "shapes", sid, ["original_vertices", "original_faces"])[0]
-                        for sid in (row["template"], row["target"]))  # fmt: skip
+    template, target = (
+        store.read_record(catalog.store_path, "shapes", sid, ["original_vertices", "original_faces"])[0]
+        for sid in (row["template"], row["target"])
+    )
     ply = read_asset_ply(catalog.layout.assets / row["file_full_ply"])
     assert ply["vertices"].shape == template["original_vertices"].shape  # one entry per input vertex
     np.testing.assert_array_equal(ply["faces"], template["original_faces"])

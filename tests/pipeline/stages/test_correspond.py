@@ -19,10 +19,15 @@ pytestmark = pytest.mark.usefixtures("torch_one_thread")
 def _shape(points: np.ndarray, labels: np.ndarray, shift: float = 0.0) -> correspond.CanonicalShape:
     faces = np.array([[0, 1, 2]] * 0, dtype=np.int64).reshape(0, 3)
     return correspond.CanonicalShape(
-        vertices=points, faces=faces, vertex_labels=labels, vertices_canonical=points + shift,
-        surface_points=points, surface_normals=np.zeros_like(points), surface_labels=labels,
+        vertices=points,
+        faces=faces,
+        vertex_labels=labels,
+        vertices_canonical=points + shift,
+        surface_points=points,
+        surface_normals=np.zeros_like(points),
+        surface_labels=labels,
         surface_canonical=points + shift,
-    )  # fmt: skip
+    )
 
 
 def test_a_shape_maps_onto_itself_and_labels_travel_along_the_map():
@@ -74,8 +79,9 @@ def test_full_resolution_maps_have_one_entry_per_input_vertex(copy_space):
         assert canonical["original_canonical"].shape == (n, 3)
         for template in context.templates:
             assert maps[f"{template}__original_index"].shape == (n,)
-            n_template = len(store.read_record(catalog.store_path, "shapes", template, ["original_vertices"])[0]
-                             ["original_vertices"])  # fmt: skip
+            n_template = len(
+                store.read_record(catalog.store_path, "shapes", template, ["original_vertices"])[0]["original_vertices"]
+            )
             assert maps[f"{template}__original_index"].max() < n_template
 
 
@@ -109,9 +115,12 @@ def test_one_mesh_under_rigid_motions_and_a_warp_has_zero_error_for_the_true_map
         if name == "d":
             v = v + 0.03 * np.sin(4.0 * v[:, [1, 2, 0]])  # a smooth warp
         _write_mesh(folder / f"{name}.ply", v, body.faces, body.face_labels)
-    entry = {"source": {"kind": "directory", "path": "01_raw/one"}, "label_names": LABEL_NAMES["figure"],
-             "preprocess": {"n_surface": 512, "n_occupancy": 512, "normalise": "area"},
-             "correspond": {"error_pairs": 6, "sms_pairs": 6, "sms_points": 256}}  # fmt: skip
+    entry = {
+        "source": {"kind": "directory", "path": "01_raw/one"},
+        "label_names": LABEL_NAMES["figure"],
+        "preprocess": {"n_surface": 512, "n_occupancy": 512, "normalise": "area"},
+        "correspond": {"error_pairs": 6, "sms_pairs": 6, "sms_points": 256},
+    }
     (tmp_path / "c.yaml").write_text(yaml.safe_dump({"data_root": "data", "catalogs": {"one": entry}}))
     catalog = load_catalog(tmp_path / "c.yaml", "one")
     run, summary = preprocess.run_in_memory(catalog)
@@ -125,8 +134,11 @@ def test_one_mesh_under_rigid_motions_and_a_warp_has_zero_error_for_the_true_map
 
     def canonical(placed: dict[str, np.ndarray]) -> dict:
         for sid, arrays in shapes.items():
-            record = {"surface_canonical": arrays["surface_points"], "vertices_canonical": arrays["vertices"],
-                      "original_canonical": placed.get(sid, rest).astype(np.float32)}  # fmt: skip
+            record = {
+                "surface_canonical": arrays["surface_points"],
+                "vertices_canonical": arrays["vertices"],
+                "original_canonical": placed.get(sid, rest).astype(np.float32),
+            }
             store.write_record(catalog.store_path, "canonical", sid, record, {"key": "known"})
         return correspond.score(catalog.store_path, run.ready, catalog.config("correspond"))[1]
 

@@ -18,8 +18,13 @@ def test_linear_interpolation_writes_frames_table_plot_and_record(tmp_path):
     assert out.notes.read_text().startswith("Volume ratio min..max")
     assert out.plot.read_bytes().startswith(b"\x89PNG")
     assert json.loads(out.record.read_text())["frames_per_segment"] == 5
-    assert sorted(p.name for p in out.folder.iterdir()) == ["linear", "notes.md", "volume.json", "volume.md",
-                                                           "volume_ratio.png"]  # fmt: skip
+    assert sorted(p.name for p in out.folder.iterdir()) == [
+        "linear",
+        "notes.md",
+        "volume.json",
+        "volume.md",
+        "volume_ratio.png",
+    ]
 
 
 def test_cpu_defaults_fill_what_the_command_left_unset():

@@ -84,8 +84,10 @@ def test_an_earlier_run_is_kept_beside_the_new_one(tmp_path):
         write_json(files.record, {"key": "k", "last_run": ran})
         kept = keep_earlier(files)
         assert not files.folder.exists() and (kept / "metrics.json").is_file()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["reconstruction-20261213T101500",
-                                                          "reconstruction-20261213T101500-2"]  # fmt: skip
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "reconstruction-20261213T101500",
+        "reconstruction-20261213T101500-2",
+    ]
 
 
 def test_out_must_be_new_empty_or_an_earlier_run(tmp_path):

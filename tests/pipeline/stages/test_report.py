@@ -49,8 +49,10 @@ def test_correspondence_error_is_shown_when_the_file_exists(tiny_space, tmp_path
     assert report.correspondence_error_markdown(catalog) is None
     key = report.report_key(catalog, manifests)
     curve = {"threshold": [0.0, 0.1, 0.2], "share": [0.0, 0.8, 1.0]}
-    record = {"canonical": {"mean_error": 0.031, "within": {"0.02": 0.4, "0.05": 0.8, "0.1": 0.97}, "curve": curve},
-              "original": {"mean_error": 0.072, "within": {"0.02": 0.2, "0.05": 0.5, "0.1": 0.8}}}  # fmt: skip
+    record = {
+        "canonical": {"mean_error": 0.031, "within": {"0.02": 0.4, "0.05": 0.8, "0.1": 0.97}, "curve": curve},
+        "original": {"mean_error": 0.072, "within": {"0.02": 0.2, "0.05": 0.5, "0.1": 0.8}},
+    }
     catalog.layout.correspondence_error.parent.mkdir(parents=True, exist_ok=True)
     catalog.layout.correspondence_error.write_text(json.dumps(record))
     try:

@@ -89,8 +89,9 @@ def test_edge_loss_trains_along_the_stored_meshes(tmp_path, tiny_space):
         assert vertices.ndim == 2 and vertices.shape[1] == 3 and faces.shape[1] == 3
         assert faces.min() >= 0 and faces.max() < len(vertices)
         np.testing.assert_array_equal(points[sid], train.load_surface_points(catalog.store_path, [sid])[sid])
-    cfg = TrainConfig(steps=2, batch_pairs=1, points_per_shape=16, edge_loss_weight=0.5, edges_per_shape=8,
-                      val_fraction=0.0)  # fmt: skip
+    cfg = TrainConfig(
+        steps=2, batch_pairs=1, points_per_shape=16, edge_loss_weight=0.5, edges_per_shape=8, val_fraction=0.0
+    )
     flow = FlowConfig(latent_size=2, widths=(4,), steps=1)
     with pytest.raises(TrainingError, match="needs meshes"):
         train.train_space(points, cfg, flow, tmp_path / "without")
@@ -149,8 +150,15 @@ def test_the_latent_table_is_named_by_the_checkpoint_bytes_not_its_path(tiny_spa
         layout = CatalogLayout(*(folder / f for f in ("raw", "store.zarr", "models", "assets", "reports")))
         store.init_store(layout.store)
         ids = sorted(model.shapes)
-        recorded = train.record_model(layout, str(checkpoint), model.latents(), dict.fromkeys(ids, "train"),
-                                      {sid: model.shapes[sid].preprocess_key for sid in ids}, model.config_key,
-                                      model.preset, model.history)  # fmt: skip
+        recorded = train.record_model(
+            layout,
+            str(checkpoint),
+            model.latents(),
+            dict.fromkeys(ids, "train"),
+            {sid: model.shapes[sid].preprocess_key for sid in ids},
+            model.config_key,
+            model.preset,
+            model.history,
+        )
         names.append(Path(recorded.latent_table).name)
     assert names[0] == names[1]
