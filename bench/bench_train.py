@@ -44,14 +44,8 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from shapeflow_model import (  # noqa: E402  # noqa: E402
-    Deformer,
-    FlowConfig,
-    TrainConfig,
-    chamfer,  # noqa: E402
-    default_device,
-    train_deformation_space,  # noqa: E402
-)
+from shapeflow_model import Deformer, FlowConfig, TrainConfig, chamfer, train_deformation_space  # noqa: E402
+from shapeflow_model.deformer import default_device  # noqa: E402  # an internal: where the model trains
 
 SOLVERS = {
     "dopri5": {"solver": "dopri5", "rtol": 1e-4, "atol": 1e-4},

@@ -59,12 +59,12 @@ def stage_list(text: str) -> str:
 
 def variant_list(text: str) -> list[str]:
     """argparse type: a comma-separated subset of the pose-interpolation variants."""
-    from shapeflow_model.pose import VARIANTS
+    from shapeflow_model import POSE_VARIANTS
 
     names = [v for v in text.split(",") if v]
-    unknown = sorted(set(names) - set(VARIANTS))
+    unknown = sorted(set(names) - set(POSE_VARIANTS))
     if unknown or not names:
-        raise argparse.ArgumentTypeError(f"unknown variant(s) {unknown}; valid are {list(VARIANTS)}")
+        raise argparse.ArgumentTypeError(f"unknown variant(s) {unknown}; valid are {list(POSE_VARIANTS)}")
     return names
 
 

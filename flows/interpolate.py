@@ -63,13 +63,13 @@ def interpolate_flow(
     """Train the pose flows, write frames, the volume plot and table. Returns a summary."""
     import torch
 
-    from shapeflow_model.pose import VARIANTS, PoseConfig
+    from shapeflow_model import POSE_VARIANTS, PoseConfig
 
     started = time.perf_counter()
-    variants = list(variants) if variants else list(VARIANTS)
-    unknown = sorted(set(variants) - set(VARIANTS))
+    variants = list(variants) if variants else list(POSE_VARIANTS)
+    unknown = sorted(set(variants) - set(POSE_VARIANTS))
     if unknown:
-        raise ConfigError(f"interpolate: unknown variant(s) {unknown}; valid are {list(VARIANTS)}")
+        raise ConfigError(f"interpolate: unknown variant(s) {unknown}; valid are {list(POSE_VARIANTS)}")
     if frames_per_segment < 2:
         raise ConfigError(f"interpolate: frames_per_segment must be >= 2, got {frames_per_segment}")
     frames, faces, described = interpolate.key_frames(meshes, n_faces)

@@ -1,87 +1,68 @@
 """ShapeFlow's learning code, a standalone torch library: the flow deformer, hub-and-spoke training,
 embedding, reconstruction and pose interpolation (torch + torchdiffeq; nothing from pipeline/ or flows/).
 
-The public surface is the names below, imported on first use (PEP 562) so that importing the error
-classes or the numpy helpers does not load torch:
-
-    FlowConfig, TrainConfig, ConfigError          configs with presets "light" / "paper"
-    Deformer, deform_points, deform_many          the deformer and chunked / batched inference
-    train_deformation_space, TrainResult          training (checkpoints, resume, held-out validation)
-    load_model, read_checkpoint, ModelInfo        a trained model + latent table from a checkpoint
-    embed_shapes, EmbedResult                     encoder-free embedding of new point clouds
-    chamfer, edge_length_loss, mesh_edges         losses
-    choose_templates, nearest_in_latent,          latent-table queries
-    nearest_to_latent
-    enclosed_volume                               mesh volume (numpy)
-    ShapeFlowError, CheckpointError, TrainingError
-    reconstruction, pose                          submodules: reconstruction and pose interpolation
-    distributed                                   data-parallel training (torchrun entry, `launch`)
+The public surface is `PUBLIC` below, listed once: every name in it is `shapeflow_model.<name>`, imported
+from its module on first use (PEP 562), so that importing the error classes or the numpy helpers does not
+load torch (about 4 s). Everything else is internal and may change. Two modules are also public as
+modules: `python -m shapeflow_model.distributed` is the torchrun entry of data-parallel training, and
+`shapeflow_model.fused` is the CPU engine's control (`prepare`, `forced`, `active_target`).
 """
 
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-_EXPORTS: dict[str, str] = {
-    "CheckpointError": "errors",
-    "ConfigError": "errors",
-    "ShapeFlowError": "errors",
-    "TrainingError": "errors",
-    "FlowConfig": "config",
-    "TrainConfig": "config",
-    "Deformer": "deformer",
-    "deform_points": "deformer",
-    "default_device": "deformer",
-    "deform_many": "inference",
-    "train_deformation_space": "training",
-    "TrainResult": "training",
-    "split_shapes": "training",
-    "load_model": "checkpoint",
-    "read_checkpoint": "checkpoint",
-    "ModelInfo": "checkpoint",
-    "embed_shapes": "embedding",
-    "EmbedResult": "embedding",
-    "chamfer": "losses",
-    "edge_length_loss": "losses",
-    "mesh_edges": "losses",
-    "choose_templates": "latents",
-    "nearest_in_latent": "latents",
-    "nearest_to_latent": "latents",
-    "enclosed_volume": "geometry",
+#: {module: its public names}, the one list of the library's surface.
+PUBLIC: dict[str, tuple[str, ...]] = {
+    "errors": ("ShapeFlowError", "ConfigError", "CheckpointError", "TrainingError"),
+    # configs with presets "light" / "paper"
+    "config": ("FlowConfig", "TrainConfig", "check_world_size"),
+    # the deformer and chunked / batched inference
+    "deformer": ("Deformer", "deform_points"),
+    "inference": ("deform_many",),
+    # training (checkpoints, resume, held-out validation); a trained model + latent table from a checkpoint
+    "training": ("train_deformation_space", "TrainResult"),
+    "checkpoint": ("load_model", "read_checkpoint", "ModelInfo"),
+    # encoder-free embedding of new point clouds
+    "embedding": ("embed_shapes", "EmbedResult"),
+    "losses": ("chamfer", "edge_length_loss", "mesh_edges"),
+    # latent-table queries
+    "latents": ("choose_templates", "nearest_in_latent", "nearest_to_latent"),
+    "geometry": ("enclosed_volume",),
+    # reconstruction by retrieval and deformation
+    "reconstruction": (
+        "ReconstructConfig",
+        "Template",
+        "Reconstruction",
+        "reconstruct",
+        "embed_observations",
+        "nearest_by_chamfer",
+        "noisy_observation",
+    ),
+    # pose interpolation between key frames
+    "pose": (
+        "PoseConfig",
+        "PoseResult",
+        "PoseSequence",
+        "POSE_VARIANTS",
+        "PAPER_VOLUME_RATIO",
+        "train_pose_flow",
+        "interpolate",
+        "linear_interpolation",
+        "summarise_sequence",
+        "volume_table",
+    ),
+    # data-parallel training: the points file of its torchrun entry
+    "distributed": ("save_points", "load_points"),
 }
 
-__all__ = [
-    "CheckpointError",
-    "ConfigError",
-    "Deformer",
-    "EmbedResult",
-    "FlowConfig",
-    "ModelInfo",
-    "ShapeFlowError",
-    "TrainConfig",
-    "TrainResult",
-    "TrainingError",
-    "chamfer",
-    "choose_templates",
-    "default_device",
-    "deform_many",
-    "deform_points",
-    "edge_length_loss",
-    "embed_shapes",
-    "enclosed_volume",
-    "load_model",
-    "mesh_edges",
-    "nearest_in_latent",
-    "nearest_to_latent",
-    "read_checkpoint",
-    "split_shapes",
-    "train_deformation_space",
-]
+_MODULE_OF = {name: module for module, names in PUBLIC.items() for name in names}
+__all__ = sorted(_MODULE_OF)
 
 
 def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
+    module = _MODULE_OF.get(name)
     if module is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     value = getattr(importlib.import_module(f".{module}", __name__), name)
@@ -91,16 +72,3 @@ def __getattr__(name: str) -> Any:
 
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
-
-
-if TYPE_CHECKING:  # static analysers and IDEs see ordinary imports
-    from .checkpoint import ModelInfo, load_model, read_checkpoint
-    from .config import FlowConfig, TrainConfig
-    from .deformer import Deformer, default_device, deform_points
-    from .embedding import EmbedResult, embed_shapes
-    from .errors import CheckpointError, ConfigError, ShapeFlowError, TrainingError
-    from .geometry import enclosed_volume
-    from .inference import deform_many
-    from .latents import choose_templates, nearest_in_latent, nearest_to_latent
-    from .losses import chamfer, edge_length_loss, mesh_edges
-    from .training import TrainResult, split_shapes, train_deformation_space

@@ -38,7 +38,7 @@ from .losses import mesh_edges
 ProgressFn = Callable[[int, float], None]
 
 #: The paper's three flow variants (its fourth curve, linear interpolation, needs no training).
-VARIANTS: dict[str, dict[str, Any]] = {
+POSE_VARIANTS: dict[str, dict[str, Any]] = {
     "unconstrained": {"divergence_free": False, "edge_loss_weight": 0.0},
     "divergence_free": {"divergence_free": True, "edge_loss_weight": 0.0},
     "divergence_free_edge": {"divergence_free": True, "edge_loss_weight": 2.0},
@@ -55,7 +55,7 @@ PAPER_VOLUME_RATIO: dict[str, tuple[float, float]] = {
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """A pose-interpolation flow and its training (presets: the names in VARIANTS, paper settings)."""
+    """A pose-interpolation flow and its training (presets: the names in POSE_VARIANTS, paper settings)."""
 
     # Training steps (paper: 1000) and the Adam learning rate (paper: 2e-3).
     steps: int = 1000
@@ -89,7 +89,7 @@ class PoseConfig:
     # "auto" (CUDA when present), "cpu", "cuda", ...
     device: str = "auto"
 
-    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {name: dict(v) for name, v in VARIANTS.items()}
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {name: dict(v) for name, v in POSE_VARIANTS.items()}
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "sign_widths", tuple(int(w) for w in self.sign_widths))

@@ -97,7 +97,7 @@ def plot_volume_curves(curves: dict[str, dict[str, Any]], path: Path, title: str
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from shapeflow_model.pose import PAPER_VOLUME_RATIO
+    from shapeflow_model import PAPER_VOLUME_RATIO
 
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
     for method, c in curves.items():
@@ -128,7 +128,7 @@ def train_variant(
     progress: Callable[[int, float], None] | None = None,
 ) -> dict[str, Any]:
     """Train one variant, interpolate, summarise: {summary, blended frames, losses, config}."""
-    from shapeflow_model.pose import PoseConfig, interpolate, summarise_sequence, train_pose_flow
+    from shapeflow_model import PoseConfig, interpolate, summarise_sequence, train_pose_flow
 
     cfg = PoseConfig.preset(variant, **overrides)
     result = train_pose_flow(frames, faces, cfg, progress)
@@ -147,7 +147,7 @@ def train_variant(
 
 def linear_rows(out: PoseFiles, frames: np.ndarray, faces: np.ndarray, per_segment: int) -> tuple[dict, dict]:
     """Linear interpolation (the baseline): its summary row and frame files."""
-    from shapeflow_model.pose import linear_interpolation, summarise_sequence
+    from shapeflow_model import linear_interpolation, summarise_sequence
 
     params, vertices = linear_interpolation(frames, per_segment)
     row = summarise_sequence(None, frames, faces, (params, vertices))
@@ -158,7 +158,7 @@ def write_outputs(
     out: PoseFiles, described: str, per_segment: int, rows: dict, files: dict, history: dict, variants: list[str]
 ) -> str:
     """The bare table (the report embeds it), notes, plot and JSON record; returns the table."""
-    from shapeflow_model.pose import volume_table
+    from shapeflow_model import volume_table
 
     table = volume_table(rows)
     steps_note = ", ".join(f"{v}: {rows[v]['steps']} steps in {rows[v]['seconds']:.0f} s" for v in variants)

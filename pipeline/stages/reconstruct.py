@@ -74,7 +74,7 @@ class ReconstructSettings:
 
     @classmethod
     def from_section(cls, data: Mapping[str, Any], where: str = STAGE) -> ReconstructSettings:
-        from shapeflow_model.reconstruction import ReconstructConfig
+        from shapeflow_model import ReconstructConfig
 
         obs_keys = {f.name for f in fields(ObservationConfig)}
         rec_keys = {f.name for f in fields(ReconstructConfig)}
@@ -135,7 +135,7 @@ def inputs_from_store(
     store_path: Path, catalog_name: str, shape_ids: list[str], keys: dict[str, str], obs: ObservationConfig, kind: str
 ) -> Inputs:
     """The paper's noisy sparse observations of preprocessed shapes, their meshes the ground truth."""
-    from shapeflow_model.reconstruction import noisy_observation
+    from shapeflow_model import noisy_observation
 
     inputs = Inputs(kind=kind, gt_store=store_path)
     for k, sid in enumerate(sorted(shape_ids)):
@@ -234,7 +234,7 @@ def member_shapes(store_path: Path, model: ModelManifest, latents: dict[str, np.
     """(latents, surface points, Templates) of the shapes retrieved: every shape of the space, those trained
     on, those held out for validation and those embedded later (each has its fitted latent), but those in
     `exclude` (the observed shapes themselves, when they are members: the model's held-out shapes)."""
-    from shapeflow_model.reconstruction import Template
+    from shapeflow_model import Template
 
     train_ids = sorted(set(model.shapes) - set(exclude))
     if not train_ids:
@@ -259,8 +259,7 @@ def reconstruct_all(
     """Embed all observations once, then reconstruct without and (when enabled) with fine-tuning; the shapes
     in `exclude` are not retrieved (member_shapes).
     Returns {"runs": {method: {id: Reconstruction}}, "nearest", "latent_nearest", "templates", "embed_seconds"}."""
-    from shapeflow_model import load_model, nearest_to_latent
-    from shapeflow_model.reconstruction import embed_observations, nearest_by_chamfer, reconstruct
+    from shapeflow_model import embed_observations, load_model, nearest_by_chamfer, nearest_to_latent, reconstruct
 
     net, _, _ = load_model(model.checkpoint)
     train_lat, train_points, templates = member_shapes(store_path, model, model.latents(), exclude)

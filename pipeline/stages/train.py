@@ -26,8 +26,7 @@ from pipeline.files import content_key, file_sha256
 from pipeline.layout import CatalogLayout
 from pipeline.records import ModelManifest, ShapeInfo, latent_key, save_latent_table
 from pipeline.stages.base import now
-from shapeflow_model import FlowConfig, TrainConfig
-from shapeflow_model.config import check_world_size
+from shapeflow_model import FlowConfig, TrainConfig, check_world_size
 
 if TYPE_CHECKING:
     from shapeflow_model import TrainResult
