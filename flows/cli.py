@@ -22,27 +22,12 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-from flows.runtime import apply_quiet_env
+from flows.environment import apply_quiet_env
 
 # The command prints its own summaries and clean errors; Prefect's console tracebacks would bury them
 # (the Prefect API still stores every log). Set before Prefect is imported anywhere below.
 os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "CRITICAL")
 apply_quiet_env()
-
-
-def at_least(minimum: int):
-    """argparse type: an integer >= `minimum` (a LocalCluster of 0 workers would wait forever for one)."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
-        return value
-
-    return parse
 
 
 def stage_list(text: str) -> str:
@@ -55,17 +40,6 @@ def stage_list(text: str) -> str:
     except CatalogError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return text
-
-
-def variant_list(text: str) -> list[str]:
-    """argparse type: a comma-separated subset of the pose-interpolation variants."""
-    from shapeflow_model import POSE_VARIANTS
-
-    names = [v for v in text.split(",") if v]
-    unknown = sorted(set(names) - set(POSE_VARIANTS))
-    if unknown or not names:
-        raise argparse.ArgumentTypeError(f"unknown variant(s) {unknown}; valid are {list(POSE_VARIANTS)}")
-    return names
 
 
 def version() -> str:
@@ -92,6 +66,8 @@ class _VersionAction(argparse.Action):
 
 
 def _add_common(parser: argparse.ArgumentParser, dask: bool = True) -> None:
+    from pipeline.stages.registry import at_least
+
     parser.add_argument("catalog", help="catalog name in the catalog file (the built-in one is `demo`)")
     parser.add_argument("--catalog-file", default="data_catalog.yaml", help="path of data_catalog.yaml")
     if dask:
@@ -165,95 +141,66 @@ def _quiet_console() -> None:
 
 
 def cmd_stage(args: argparse.Namespace) -> int:
-    """One stage of the registry on one catalog."""
+    """One declared stage on one catalog (or, for a stage that needs none, on the one --catalog names)."""
     from flows.cluster import dask_cluster, dask_task_runner
-    from flows.registry import BY_NAME, check, load_catalog
+    from flows.registry import by_name, check, describe, flow_parameters, load_catalog, load_flow, prepare
     from flows.runtime import prefect_api
 
-    stage = BY_NAME[args.command]
+    stage = by_name()[args.command]
     options = {option.param: getattr(args, option.param) for option in stage.options}
+    if not stage.catalog:  # no store written: no lock, no Dask; the user's Prefect API or a server of its own
+        catalog = load_catalog(args.catalog_file, args.catalog) if args.catalog else None
+        params = prepare(stage, catalog, options)
+        with prefect_api():
+            summary = load_flow(stage)(**flow_parameters(stage, None, args.catalog_file, not args.no_progress, params))
+        print(describe(stage, summary))
+        _write_summary(args, summary)
+        return 0
     catalog = load_catalog(args.catalog_file, args.catalog)
     home = _prefect_home(catalog)
     _quiet_console()
     check(stage, catalog, options)  # before any server starts
-    run_flow = stage.load_flow()
+    params = prepare(stage, catalog, options)  # the options resolved once: the flow gets the result
+    run_flow = load_flow(stage)
     dask = (getattr(args, "dask_address", None), getattr(args, "workers", 1))
     with _writer(args, catalog), prefect_api(home), dask_cluster(*dask) as cluster:
         if stage.dask:
             run_flow = run_flow.with_options(task_runner=dask_task_runner(cluster))
-        summary = run_flow(
-            catalog_name=args.catalog, catalog_file=args.catalog_file, show_progress=not args.no_progress, **options
-        )
-    print(stage.module().describe(summary))
+        summary = run_flow(**flow_parameters(stage, args.catalog, args.catalog_file, not args.no_progress, params))
+    print(describe(stage, summary))
     _write_summary(args, summary)
     return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from flows.pipeline import pipeline_flow
-    from flows.registry import BY_NAME, check, load_catalog, parse_stages
+    from flows.registry import RUN_OPTIONS, by_name, check, describe, load_catalog, parse_stages
     from flows.runtime import prefect_api
 
     catalog = load_catalog(args.catalog_file, args.catalog)
     home = _prefect_home(catalog)
     _quiet_console()
+    given = {option.param: getattr(args, option.param) for option in RUN_OPTIONS}
+    declared = by_name()
     for name in parse_stages(args.stages):
-        check(
-            BY_NAME[name],
-            catalog,
-            {"preset": args.preset, "steps": args.steps, "world_size": args.world_size, "gpus": args.gpus},
-        )
+        check(declared[name], catalog, given)
     with _writer(args, catalog), prefect_api(home):
-        options = (
-            "stages",
-            "preset",
-            "steps",
-            "retrain",
-            "dask_address",
-            "workers",
-            "fail_on_error",
-            "retry_failed",
-            "world_size",
-            "gpus",
-        )
         run = pipeline_flow(
             catalog_name=args.catalog,
             catalog_file=args.catalog_file,
             show_progress=not args.no_progress,
             queue=False,  # a busy catalog is refused at its store's lock, naming the run that holds it
-            **{name: getattr(args, name) for name in options},
+            stages=args.stages,
+            dask_address=args.dask_address,
+            workers=args.workers,
+            **given,
         )
     print()
     for name, summary in run["summaries"].items():
-        print(BY_NAME[name].module().describe(summary))
+        print(describe(declared[name], summary))
     worked = [s for s, w in run["did_work"].items() if w] or "none"
     print(f"\npipeline {args.catalog}: {len(run['stages'])} stage(s) in {run['seconds']:.0f} s; did work: {worked}")
     _write_summary(args, run)
-    return 0
-
-
-def cmd_interpolate(args: argparse.Namespace) -> int:
-    from flows.interpolate import DEFAULT_OUT, describe, interpolate_flow
-    from flows.registry import load_catalog
-    from flows.runtime import prefect_api
-
-    out = args.out
-    if out is None and args.catalog:
-        out = str(load_catalog(args.catalog_file, args.catalog).layout.pose.folder)
-    with prefect_api():
-        summary = interpolate_flow(
-            meshes=args.meshes or None,
-            out_dir=out or DEFAULT_OUT,
-            variants=args.variants,
-            steps=args.steps,
-            vertices_per_step=args.vertices_per_step,
-            edges_per_step=args.edges_per_step,
-            max_seconds=args.max_seconds,
-            frames_per_segment=args.frames,
-            show_progress=not args.no_progress,
-        )
-    print(describe(summary))
-    _write_summary(args, summary)
     return 0
 
 
@@ -281,8 +228,16 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_option(parser: argparse.ArgumentParser, option) -> None:
+    """A declared option: a flag sets its flow parameter; a positional argument is named by it."""
+    if option.flags[0].startswith("-"):
+        parser.add_argument(*option.flags, dest=option.param, **option.args)
+    else:
+        parser.add_argument(option.param, **option.args)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    from flows.registry import GPUS, PIPELINE, PRESET, RETRY, STAGES, WORLD
+    from flows.registry import RUN_OPTIONS, pipeline_stages, stages
 
     parser = argparse.ArgumentParser(
         prog="shapeflow",
@@ -290,47 +245,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action=_VersionAction, help="the version, and the CPU engine of this machine")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for stage in STAGES:
+    for stage in stages():
         p = sub.add_parser(stage.name, help=stage.help)
-        _add_common(p, dask=stage.dask)
+        if stage.catalog:
+            _add_common(p, dask=stage.dask)
+        else:
+            p.add_argument("--catalog", default=None, help="write into this catalog's reports (its report shows them)")
+            p.add_argument("--catalog-file", default="data_catalog.yaml", help="path of data_catalog.yaml")
+            p.add_argument("--no-progress", action="store_true", help="no progress bar")
         for option in stage.options:
-            p.add_argument(*option.flags, dest=option.param, **option.args)
+            _add_option(p, option)
         p.set_defaults(func=cmd_stage)
 
-    p = sub.add_parser("run", help=f"the whole pipeline: {', '.join(PIPELINE)}")
+    names = pipeline_stages()
+    p = sub.add_parser("run", help=f"the whole pipeline: {', '.join(names)}")
     _add_common(p)
     p.add_argument(
         "--stages",
         default="all",
         type=stage_list,
-        help=f"comma-separated subset of the stages {', '.join(PIPELINE)} (default: all)",
+        help=f"comma-separated subset of the stages {', '.join(names)} (default: all)",
     )
-    p.add_argument(*PRESET.flags, dest=PRESET.param, **PRESET.args)
-    p.add_argument("--steps", type=int, default=None, help="training steps (overrides the catalog's)")
-    p.add_argument("--retrain", action="store_true", help="train anew even if the model could be reused")
-    p.add_argument("--fail-on-error", action="store_true", help="exit non-zero when any item failed")
-    p.add_argument(*RETRY.flags, dest=RETRY.param, **RETRY.args)
-    for option in (WORLD, GPUS):
-        p.add_argument(*option.flags, dest=option.param, **option.args)
+    for option in RUN_OPTIONS:
+        _add_option(p, option)
     p.set_defaults(func=cmd_run)
-
-    p = sub.add_parser("interpolate", help="pose interpolation between meshes of one connectivity")
-    p.add_argument("meshes", nargs="*", help="two or more key-frame meshes (default: the built-in figure)")
-    p.add_argument("--out", default=None, help="output folder (default data/05_reports/pose)")
-    p.add_argument("--catalog", default=None, help="write into this catalog's reports/pose (its report shows it)")
-    p.add_argument("--catalog-file", default="data_catalog.yaml", help="path of data_catalog.yaml")
-    p.add_argument(
-        "--variants", default=None, type=variant_list, help="comma-separated subset of the flow variants (default all)"
-    )
-    p.add_argument("--steps", type=int, default=None, help="training steps per variant (paper: 1000)")
-    p.add_argument(
-        "--vertices-per-step", type=int, default=None, help="vertices drawn per step (0: all; CPU default 128)"
-    )
-    p.add_argument("--edges-per-step", type=int, default=None, help="edges drawn per step (0: all; CPU default 32)")
-    p.add_argument("--max-seconds", type=float, default=None, help="wall-clock budget per variant (CPU default 160)")
-    p.add_argument("--frames", type=at_least(2), default=21, help="frames per segment in the outputs (>= 2)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_interpolate)
 
     p = sub.add_parser("verify", help="check every record of a catalog's store and its model against their checksums")
     p.add_argument("catalog", help="catalog name in the catalog file")

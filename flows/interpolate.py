@@ -17,10 +17,18 @@ from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from tqdm import tqdm
 
+from pipeline.catalog import Catalog
 from pipeline.errors import ConfigError
 from pipeline.layout import PoseFiles
 from pipeline.stages import interpolate
 from pipeline.stages.interpolate import DEFAULT_OUT
+
+
+def prepare(catalog: Catalog | None, options: dict[str, Any]) -> dict[str, Any]:
+    """The flow's parameters: the output folder is the catalog's reports/pose when a catalog is named (its
+    report shows it), else --out or the default; no mesh named: the built-in figure."""
+    out = options.get("out_dir") or (str(catalog.layout.pose.folder) if catalog is not None else DEFAULT_OUT)
+    return {**options, "meshes": options.get("meshes") or None, "out_dir": out}
 
 
 @task(name="train-pose-variant", cache_policy=NO_CACHE)

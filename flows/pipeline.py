@@ -12,7 +12,6 @@ holds it. On the loopback server a command started for itself there is no slot: 
 from __future__ import annotations
 
 import contextlib
-import inspect
 import os
 import time
 from typing import Any
@@ -20,8 +19,9 @@ from typing import Any
 from prefect import flow, get_run_logger
 
 from flows.cluster import dask_cluster, dask_task_runner
-from flows.registry import BY_NAME, check, load_catalog, parse_stages
-from flows.runtime import QUIET_ENV, catalog_slot, private_server
+from flows.environment import QUIET_ENV
+from flows.registry import by_name, check, flow_parameters, load_catalog, load_flow, parse_stages, run_options
+from flows.runtime import catalog_slot, private_server
 from pipeline.errors import ConfigError, ShapeFlowError
 from pipeline.files import write_json
 from pipeline.lock import StoreLock
@@ -52,7 +52,8 @@ def pipeline_flow(
     started = time.perf_counter()
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
-    chosen = [BY_NAME[name] for name in parse_stages(stages)]
+    declared = by_name()
+    chosen = [declared[name] for name in parse_stages(stages)]
     catalog = load_catalog(catalog_file, catalog_name)
     options = {
         "preset": preset,
@@ -60,7 +61,6 @@ def pipeline_flow(
         "retrain": retrain,
         "fail_on_error": fail_on_error,
         "retry_failed": retry_failed,
-        "show_progress": show_progress,
         "world_size": world_size,
         "gpus": gpus,
     }
@@ -80,13 +80,13 @@ def pipeline_flow(
         for stage in chosen:
             lock.note(stage=stage.name)  # `shapeflow status` shows where the run is
             t0 = time.perf_counter()
-            run_flow = stage.load_flow()
+            run_flow = load_flow(stage)
             if stage.dask:
                 run_flow = run_flow.with_options(task_runner=dask_task_runner(cluster))
-            accepted = inspect.signature(run_flow.fn).parameters
-            params = {k: v for k, v in {**options, "run": summaries}.items() if k in accepted}
+            # each stage gets the run-wide options it declares (and the summaries so far, if it reads them)
+            params = run_options(stage, options) | ({"run": summaries} if stage.run_summary else {})
             RUNNING["stage"] = stage.name  # what a failure the command reports happened in (flows.cli)
-            result = run_flow(catalog_name=catalog_name, catalog_file=catalog_file, **params)
+            result = run_flow(**flow_parameters(stage, catalog_name, catalog_file, show_progress, params))
             result["stage_seconds"] = time.perf_counter() - t0
             summaries[stage.name] = result
             if fail_on_error and result.get("failed"):

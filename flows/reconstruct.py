@@ -41,17 +41,29 @@ def check(
     out_dir=None,
     **_: Any,
 ) -> ReconstructSettings:
-    """The settings: the catalog's `reconstruct:` section with the command's overrides."""
+    """The settings: the catalog's `reconstruct:` section with the command's overrides (applied once)."""
     if input_dir and heldout:
         raise CatalogError("reconstruct: give either a folder of point clouds or a held-out catalog, not both")
     if out_dir:
         reconstruct.check_out_folder(Path(out_dir))
-    overrides = {"top_k": top_k, "retrieval": retrieval, "n_points": n_points, "noise": noise}
-    overrides = {k: v for k, v in overrides.items() if v is not None}
-    if fine_tune is False:
-        overrides["finetune_iterations"] = 0
-    section = {**catalog.config("reconstruct").to_section(), **overrides}
-    return ReconstructSettings.from_section(section, f"catalog {catalog.name!r}.reconstruct")
+    finetune = 0 if fine_tune is False else None
+    return catalog.config("reconstruct").with_overrides(
+        f"catalog {catalog.name!r}.reconstruct",
+        top_k=top_k,
+        retrieval=retrieval,
+        n_points=n_points,
+        noise=noise,
+        finetune_iterations=finetune,
+    )
+
+
+OVERRIDES = ("fine_tune", "top_k", "retrieval", "n_points", "noise")
+
+
+def prepare(catalog: Catalog, options: dict[str, Any]) -> dict[str, Any]:
+    """The flow's parameters: the resolved settings in place of the overrides."""
+    settings = check(catalog, **options)
+    return {k: v for k, v in options.items() if k not in OVERRIDES} | {"settings": settings}
 
 
 def _inputs(catalog: Catalog, catalog_file: str, model: ModelManifest, input_dir, heldout, settings, normalize):
@@ -92,24 +104,21 @@ def reconstruct_task(
 def reconstruct_flow(
     catalog_name: str,
     catalog_file: str = "data_catalog.yaml",
+    settings: ReconstructSettings | None = None,
     input_dir: str | None = None,
     heldout: str | None = None,
-    fine_tune: bool | None = None,
-    top_k: int | None = None,
-    retrieval: str | None = None,
-    n_points: int | None = None,
-    noise: float | None = None,
     normalize: bool = True,
     force: bool = False,
     out_dir: str | None = None,
     show_progress: bool = True,
 ) -> dict[str, Any]:
     """Reconstruct point clouds (a folder, a held-out catalog, or the model's held-out shapes) with the
-    catalog's trained space; write meshes and the metrics table into `out_dir` (default: the catalog's
-    reports/reconstruction), an earlier run there kept beside it. Returns a summary."""
+    catalog's trained space and `settings` (resolved by `prepare`; None: the catalog's section); write
+    meshes and the metrics table into `out_dir` (default: the catalog's reports/reconstruction), an
+    earlier run there kept beside it. Returns a summary."""
     started = time.perf_counter()
     catalog = load_catalog(catalog_file, catalog_name)
-    settings = check(catalog, input_dir, heldout, fine_tune, top_k, retrieval, n_points, noise, out_dir)
+    settings = settings or check(catalog, input_dir, heldout, out_dir=out_dir)
     model = ModelManifest.current(catalog.store_path, catalog.name)
     files = ReconstructionFiles(Path(out_dir).absolute()) if out_dir else catalog.layout.reconstruction
     inputs = _inputs(catalog, catalog_file, model, input_dir, heldout, settings, normalize)

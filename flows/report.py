@@ -12,7 +12,7 @@ from typing import Any
 from prefect import flow
 
 from flows import observe
-from flows.registry import PIPELINE, load_catalog
+from flows.registry import load_catalog, pipeline_stages
 from pipeline.records import ReportManifest, read_manifest
 from pipeline.stages import report
 
@@ -26,7 +26,9 @@ def report_flow(
 ) -> dict[str, Any]:
     """Write the catalog's report.html (skipped when nothing it shows changed since the last one)."""
     catalog = load_catalog(catalog_file, catalog_name)
-    manifests = {stage: read_manifest(catalog.store_path, stage) for stage in PIPELINE if stage != report.STAGE}
+    manifests = {
+        stage: read_manifest(catalog.store_path, stage) for stage in pipeline_stages() if stage != report.STAGE
+    }
     key = report.report_key(catalog, manifests)
     page = catalog.layout.report_page
     why = report.page_problem(catalog, ReportManifest.read(catalog.store_path), key)

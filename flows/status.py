@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict
 from typing import Any
 
-from flows.registry import PIPELINE, load_catalog, load_catalog_file
+from flows.registry import load_catalog, load_catalog_file, pipeline_stages
 from pipeline import store
 from pipeline.lock import read_holder
 from pipeline.records import read_manifest
@@ -29,7 +29,7 @@ def catalog_status(catalog_file: str, name: str | None = None) -> list[dict[str,
         out.append(entry)
         if not entry["exists"]:
             continue
-        for stage in PIPELINE:
+        for stage in pipeline_stages():
             manifest = read_manifest(catalog.store_path, stage)
             entry["stages"].append(
                 {

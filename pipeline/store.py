@@ -14,7 +14,7 @@ go, and every array carries ``dimension_names`` and ``units``/``frame`` attrs, s
       assets/<asset_id>/        per-vertex maps of a deformed asset
       failures/<stage>__<id>/   a failed shape: attrs {stage, shape_id, source, reason, key}
 
-Why records are written the way they are (see STACK.md): concurrent writers lose attribute updates on a
+Why records are written the way they are (see docs/STACK.md): concurrent writers lose attribute updates on a
 shared group, so each task writes only its own child group, under a temporary name, and renames it into
 place when complete. A killed task therefore leaves either the old record or the new one, never half of
 one, and the record's own attrs (its cache key) are the truth a restarted run reads. Root attrs are
@@ -53,7 +53,14 @@ from pipeline import integrity, outputs
 from pipeline.errors import DamagedRecordError, StoreError
 from pipeline.files import TMP_PREFIX, atomic_write, remove_path, replace_dir
 
-STAGE_GROUPS = ("survey", "shapes", "canonical", "correspondence", "assets", "failures")
+
+def stage_groups() -> tuple[str, ...]:
+    """The store's groups: every declared stage's record groups and `failures` (pipeline.stages.registry)."""
+    from pipeline.stages.registry import record_groups
+
+    return record_groups()
+
+
 UNCHECKED = "written by an older version (without checksums of its metadata)"
 
 
@@ -215,7 +222,7 @@ def group_problem(store_path: Path, group: str) -> str | None:
 
 def restore_groups(store_path: Path) -> None:
     """Write each stage group's zarr.json that is missing or not what it always is (it holds nothing else)."""
-    for group in STAGE_GROUPS:
+    for group in stage_groups():
         path = Path(store_path) / group / "zarr.json"
         if not path.is_file() or group_problem(store_path, group):
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -335,7 +342,7 @@ def remove_record(store_path: Path, group: str, name: str) -> None:
 def clean_temporaries(store_path: Path) -> int:
     """Delete what killed tasks left under temporary names. Returns how many were removed."""
     removed = 0
-    for group in STAGE_GROUPS:
+    for group in stage_groups():
         group_dir = Path(store_path) / group
         if group_dir.is_dir():
             for child in group_dir.iterdir():

@@ -24,9 +24,8 @@ from pipeline.catalog import Catalog
 from pipeline.errors import StoreError
 from pipeline.files import TMP_PREFIX, atomic_write
 from pipeline.records import CorrespondManifest, ModelManifest, ReportManifest
+from pipeline.stages.registry import owners
 
-# The stage that writes (and recomputes) each group's records.
-OWNER = {"shapes": "preprocess", "canonical": "canonicalize", "correspondence": "correspond", "assets": "assets"}
 ROOT = "(root)"
 REPORT = "(report)"  # the report page and its renderings (their ledger in the report's manifest)
 SCORES = "(scores)"  # the SMS files beside the report (their ledger in the correspond manifest)
@@ -71,7 +70,7 @@ def verify_catalog(catalog: Catalog) -> Verification:
         store.read_root_attrs(store_path)
     except Exception as exc:  # noqa: BLE001 - unreadable root metadata, whatever zarr raises for it
         found.damaged[ROOT] = f"{store_path / 'zarr.json'}: the stage manifests are unreadable ({type(exc).__name__})"
-    for group in store.STAGE_GROUPS:
+    for group in store.stage_groups():
         if problem := store.group_problem(store_path, group):
             found.damaged[group] = problem
         names = _records(store_path / group)
@@ -102,15 +101,16 @@ def repair_catalog(catalog: Catalog, found: Verification) -> list[str]:
     """Remove the damaged records found (their stages recompute them; see the module doc). Returns what it did.
     Call it holding the store's writer lock."""
     store_path, done = catalog.store_path, []
+    owner, groups = owners(), store.stage_groups()  # the stage that recomputes each group's records
     if ROOT in found.damaged:
         atomic_write(store_path / "zarr.json", EMPTY_ROOT)
         done.append(f"{ROOT}: rewritten empty; every stage rewrites its manifest on its next run")
     elif CONSOLIDATED in found.damaged:
         store.consolidate(store_path)
         done.append(f"{CONSOLIDATED}: rewritten from the records' own metadata")
-    if groups := sorted(set(found.damaged) & set(store.STAGE_GROUPS)):
+    if damaged_groups := sorted(set(found.damaged) & set(groups)):
         store.restore_groups(store_path)
-        done += [f"{group}: its metadata rewritten (an empty group)" for group in groups]
+        done += [f"{group}: its metadata rewritten (an empty group)" for group in damaged_groups]
     for record, problem in sorted(found.damaged.items()):
         if record.startswith(f"{ROOT} ") and ROOT not in found.damaged:  # an edited manifest: its stage rewrites it
             stage = record.split(" ")[1]
@@ -120,21 +120,21 @@ def repair_catalog(catalog: Catalog, found: Verification) -> list[str]:
             done.append(f"{record}: the next `shapeflow report {catalog.name}` writes it anew")
         if record == SCORES:  # the correspond stage sees it itself and scores anew
             done.append(f"{record}: the next `shapeflow correspond {catalog.name}` writes them anew")
-        if record.startswith(ROOT) or record in (CONSOLIDATED, REPORT, SCORES) or record in store.STAGE_GROUPS:
+        if record.startswith(ROOT) or record in (CONSOLIDATED, REPORT, SCORES) or record in groups:
             continue
         group, name = record.split("/", 1)
         store.remove_record(store_path, group, name)
-        if group not in OWNER:  # a failure record: its item is retried anyway
+        if group not in owner:  # a failure record: its item is retried anyway
             done.append(f"{record}: removed")
             continue
         reason = (
             f"record {record} was damaged ({problem}) and removed by `shapeflow verify --repair`; "
-            f"the next run of {OWNER[group]} recomputes it"
+            f"the next run of {owner[group]} recomputes it"
         )
         store.write_failure(
-            store_path, store.FailureRecord(OWNER[group], name, problem.split(":", 1)[0], reason, "", retry=True)
+            store_path, store.FailureRecord(owner[group], name, problem.split(":", 1)[0], reason, "", retry=True)
         )
-        done.append(f"{record}: removed; the next `shapeflow {OWNER[group]} {catalog.name}` recomputes it")
+        done.append(f"{record}: removed; the next `shapeflow {owner[group]} {catalog.name}` recomputes it")
     found.repaired = done
     return done
 

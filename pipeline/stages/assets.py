@@ -366,3 +366,12 @@ def finish(catalog: Catalog, run: StageRun, seconds: float) -> dict[str, Any]:
         seconds=seconds,
     ).write(catalog.store_path)
     return summary
+
+
+def plan_catalog(catalog: Catalog) -> tuple[list[Item], Context]:
+    """The declaration's plan: `plan` on the catalog's current model."""
+    return plan(catalog, ModelManifest.current(catalog.store_path, catalog.name))
+
+
+def finish_stage(catalog: Catalog, run: StageRun, context: Context, seconds: float) -> dict[str, Any]:
+    return finish(catalog, run, seconds)

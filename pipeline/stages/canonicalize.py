@@ -3,7 +3,7 @@ the input mesh at full resolution when preprocessing kept it).
 
 `canonicalize_shapes(model, shapes, latents)` is the pure function: many shapes per solve (batched), and
 for each the round-trip error |Phi_0i(Phi_i0(x)) - x| of its samples, the integrator's quality figure
-(MODEL.md). A record is keyed by the shape's preprocess key, its latent and the checkpoint: a new
+(docs/MODEL.md). A record is keyed by the shape's preprocess key, its latent and the checkpoint: a new
 checkpoint or a re-embedded shape recomputes, an unchanged one does nothing.
 """
 
@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from pipeline import store
+from pipeline.catalog import Catalog
 from pipeline.files import content_key
 from pipeline.records import CanonicalManifest, ModelManifest, load_latent_table
 from pipeline.stages.base import Item, ItemStage, StageRun, now
@@ -93,6 +94,12 @@ def plan(model: ModelManifest) -> list[Item]:
     return [Item(sid, key) for sid, key in sorted(canonical_keys(model).items())]
 
 
+def plan_catalog(catalog: Catalog) -> tuple[list[Item], Context]:
+    """Every shape of the catalog's current latent table, and what its chunks share (the declaration's plan)."""
+    model = ModelManifest.current(catalog.store_path, catalog.name)
+    return plan(model), Context(catalog.store_path, model.checkpoint, model.latent_table)
+
+
 def _check(ctx: Context) -> None:
     from shapeflow_model import load_model
 
@@ -164,3 +171,9 @@ def finish(catalog_name: str, store_path: Path, model: ModelManifest, run: Stage
         seconds=seconds,
     ).write(store_path)
     return summary
+
+
+def finish_stage(catalog: Catalog, run: StageRun, context: Context, seconds: float) -> dict[str, Any]:
+    """The manifest and the summary (the declaration's finish)."""
+    model = ModelManifest.current(catalog.store_path, catalog.name)
+    return finish(catalog.name, catalog.store_path, model, run, seconds)

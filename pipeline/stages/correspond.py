@@ -307,3 +307,22 @@ def finish(
         seconds=seconds,
     ).write(catalog.store_path)
     return summary
+
+
+def plan_catalog(catalog: Catalog) -> tuple[list[Item], Context]:
+    """The declaration's plan: `plan` on the catalog's current model."""
+    return plan(catalog, ModelManifest.current(catalog.store_path, catalog.name))
+
+
+def finish_stage(catalog: Catalog, run: StageRun, context: Context, seconds: float) -> dict[str, Any]:
+    """The scores (reused while the maps, the config and the score files are as the manifest says; else
+    scored and written anew), then the manifest; returns the summary (the declaration's finish)."""
+    cfg = catalog.config(STAGE)
+    previous = CorrespondManifest.read(catalog.store_path)
+    current = previous is not None and previous.sms_key == scores_key(run, cfg)
+    if current and scores_problem(catalog, previous) is None:
+        sms, errors, files = previous.sms, previous.correspondence_error or None, previous.files
+    else:
+        sms, errors = score(catalog.store_path, run.ready, cfg)
+        files = write_scores(catalog, sms, errors)
+    return finish(catalog, run, context.templates, sms, errors, seconds, files)

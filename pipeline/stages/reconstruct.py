@@ -16,6 +16,7 @@ report embeds, notes and a JSON record keyed by everything that changes them.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Callable, Collection, Mapping
@@ -26,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from pipeline import store
-from pipeline.config import config_dict, load_config
+from pipeline.config import load_config
 from pipeline.errors import CatalogError, ConfigError, InvalidMeshError, StoreError
 from pipeline.files import atomic_write, content_key, file_sha256, read_json, write_json
 from pipeline.geometry import normalise_to_unit_cube, sample_surface
@@ -86,8 +87,22 @@ class ReconstructSettings:
             load_config(ReconstructConfig, {k: v for k, v in data.items() if k in rec_keys}, where),
         )
 
-    def to_section(self) -> dict[str, Any]:
-        return {**config_dict(self.model), **config_dict(self.observation)}
+    def with_overrides(self, where: str = STAGE, **overrides: Any) -> ReconstructSettings:
+        """These settings with the command's overrides (None: not given) applied once, each checked by its
+        class (a ConfigError naming `where`)."""
+        given = {k: v for k, v in overrides.items() if v is not None}
+        obs = {k: v for k, v in given.items() if k in {f.name for f in fields(ObservationConfig)}}
+        rec = {k: v for k, v in given.items() if k not in obs}
+        try:
+            return dataclasses.replace(
+                self,
+                observation=dataclasses.replace(self.observation, **obs),
+                model=dataclasses.replace(self.model, **rec),
+            )
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{where}: {exc}") from exc
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from flows.registry import PIPELINE, load_catalog
+from flows.registry import load_catalog, pipeline_stages
 from pipeline.verify import verify_catalog
 from tests.flows.catalogs import write_folder_catalog
 from tests.flows.test_faults import TRAIN
@@ -79,7 +79,7 @@ def test_a_full_disk_names_the_stage_and_a_rerun_after_freeing_space_completes(s
     fill(small_disk, 9 * MB)
     line = one_error_line(shapeflow(*run, env=own_server))
     stage = line.split("disk full: ", 1)[1].split(" ", 1)[0]
-    assert stage in PIPELINE and " MB free there, " in line, line
+    assert stage in pipeline_stages() and " MB free there, " in line, line
     assert not catalog.store_path.exists() or verify_catalog(catalog).ok  # no half record
 
     ballast.unlink()

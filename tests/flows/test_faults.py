@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from flows.registry import PIPELINE, load_catalog
+from flows.registry import load_catalog, pipeline_stages
 from pipeline import store
 from pipeline.files import TMP_PREFIX
 from pipeline.lock import read_holder
@@ -137,7 +137,8 @@ def run_until(command, env, log: Path, store_path: Path, stage: str | None, dela
         if at is None:  # not started yet, or its lock file caught being rewritten: look again
             time.sleep(0.05)
             continue
-        if stage is not None and at in PIPELINE and PIPELINE.index(at) >= PIPELINE.index(stage) and not started_at:
+        order = pipeline_stages()
+        if stage is not None and at in order and order.index(at) >= order.index(stage) and not started_at:
             started_at = time.monotonic()  # (a stage too short to be seen is killed at the next one's start)
         if started_at is not None and (at != stage or time.monotonic() - started_at >= delay):
             killed_in = at

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from flows import cli
-from flows.registry import BY_NAME, PIPELINE, SECTIONS, load_catalog, load_catalog_file, parse_stages
+from flows.registry import by_name, load_catalog, load_catalog_file, parse_stages, pipeline_stages, sections
 from pipeline.errors import CatalogError, ConfigError
 from tests.conftest import write_tiny_catalog
 
@@ -26,13 +26,13 @@ def test_project_catalog_parses_and_demo_is_procedural():
 
 
 def test_the_stage_list_is_written_once():
-    assert PIPELINE == ("preprocess", "train", "canonicalize", "correspond", "assets", "report")
-    assert parse_stages("train,preprocess") == ["preprocess", "train"] and parse_stages(None) == list(PIPELINE)
+    assert pipeline_stages() == ("preprocess", "train", "canonicalize", "correspond", "assets", "report")
+    assert parse_stages("train,preprocess") == ["preprocess", "train"] and parse_stages(None) == list(pipeline_stages())
     with pytest.raises(CatalogError, match="unknown stage"):
         parse_stages("preprocess,canonicalise")
     commands = set(cli.build_parser()._subparsers._group_actions[0].choices)
-    assert set(BY_NAME) <= commands and set(SECTIONS) <= set(BY_NAME)
-    assert "canonicalize" not in SECTIONS  # it has no options: a `canonicalize:` section is refused
+    assert set(by_name()) <= commands and set(sections()) <= set(by_name())
+    assert "canonicalize" not in sections()  # it has no options: a `canonicalize:` section is refused
 
 
 @pytest.mark.parametrize(
