@@ -4,7 +4,7 @@ when there are any.
     python bench/bench_distributed.py [--steps 40] [--warmup 5] [--out bench/results/distributed.md]
 
 Every configuration trains the light preset (rk4 x4, the fused CPU engine) on the same synthetic shapes,
-launched by `shapeflow_model.distributed.launch` (torchrun; one rank is the one-process loop under it), one
+launched by `pipeline.data_parallel.launch` (torchrun; one rank is the one-process loop under it), one
 thread per rank; steps/s is measured on rank 0's progress lines after `--warmup` steps, so process start,
 rendezvous and the first step are left out. Strong scaling: the same global batch (8 pairs, the light
 default) on 1 and 2 ranks; weak scaling: 8 pairs per rank. Efficiency = steps/s on N ranks /
@@ -29,8 +29,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pipeline.data_parallel import launch  # noqa: E402
 from shapeflow_model import FlowConfig, TrainConfig, train_deformation_space  # noqa: E402
-from shapeflow_model.distributed import launch  # noqa: E402
 
 
 def shapes(count: int = 24, points: int = 4096, seed: int = 0) -> dict[str, np.ndarray]:

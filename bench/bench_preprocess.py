@@ -19,7 +19,8 @@ from pathlib import Path
 import yaml
 
 from flows.cluster import dask_task_runner
-from flows.runtime import apply_quiet_env, prefect_api
+from flows.environment import apply_quiet_env
+from flows.runtime import prefect_api
 
 apply_quiet_env()
 

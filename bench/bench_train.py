@@ -34,7 +34,7 @@ import tempfile
 import time
 from pathlib import Path
 
-# As every process of the pipeline runs (flows/runtime.py QUIET_ENV): torch's OpenMP threads sleep when
+# As every process of the pipeline runs (flows/environment.py QUIET_ENV): torch's OpenMP threads sleep when
 # they wait instead of spinning on the cores the fused engine's threads need. Set it to ACTIVE to measure
 # the other way.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

@@ -17,7 +17,8 @@ from collections.abc import Iterator
 
 from prefect_dask import DaskTaskRunner
 
-from flows.runtime import WORKER_ENV, kill_workers
+from flows.environment import WORKER_ENV
+from flows.runtime import kill_workers
 
 LOCAL_CLUSTER_KWARGS = {
     "threads_per_worker": 1,

@@ -1,7 +1,7 @@
 """A Prefect server of our own on loopback: started in its own process group, health-checked, stopped by PID.
 
 It dies with the command that started it, also when that is killed with kill -9 (the kernel's parent-death
-signal, set by `shapeflow_model.lifeline` before it becomes the server), and keeps its database in the PREFECT_HOME
+signal, set by `pipeline.lifeline` before it becomes the server), and keeps its database in the PREFECT_HOME
 it is given (the catalog's, under the data root), never in the user's ~/.prefect.
 """
 
@@ -19,7 +19,7 @@ import time
 import urllib.request
 from pathlib import Path
 
-from flows.runtime import apply_quiet_env
+from flows.environment import apply_quiet_env
 from pipeline.errors import ShapeFlowError
 
 
@@ -85,7 +85,7 @@ def start_prefect_server(
         [
             sys.executable,
             "-m",
-            "shapeflow_model.lifeline",
+            "pipeline.lifeline",
             str(os.getpid()),  # dies with this process
             _prefect_executable(),
             "server",

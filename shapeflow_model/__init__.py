@@ -53,8 +53,9 @@ PUBLIC: dict[str, tuple[str, ...]] = {
         "summarise_sequence",
         "volume_table",
     ),
-    # data-parallel training: the points file of its torchrun entry
-    "distributed": ("save_points", "load_points"),
+    # data-parallel training's torchrun entry (`python -m shapeflow_model.distributed`): its points file, and
+    # what a launcher of its ranks needs (its checks, their arguments, rank 0's progress lines and result)
+    "distributed": ("save_points", "load_points", "check_ranks", "rank_arguments", "rank_progress", "read_result"),
 }
 
 _MODULE_OF = {name: module for module, names in PUBLIC.items() for name in names}

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import distributed
+from ._impl import collectives
 from .checkpoint import build_deformer, read_checkpoint, save_checkpoint
 from .config import FlowConfig, TrainConfig
 from .deformer import Deformer
@@ -135,9 +135,9 @@ class _Run:
         self.best: dict[str, Any] | None = None
         self.val_latents: Tensor | None = None
         self.best_val_latents: Tensor | None = None
-        # Data-parallel hooks (distributed.py): this process's shard, and the loss's one call of the network
+        # Data-parallel hooks (_impl/collectives.py): this process's shard, and the loss's one call of the network
         # (Deformer.forward; through DDP when data-parallel).
-        self.shard: distributed.Shard = distributed.SINGLE
+        self.shard: collectives.Shard = collectives.SINGLE
         self.net = self.model.forward
 
     def _make_optimizer(self) -> torch.optim.Adam:
@@ -380,7 +380,7 @@ def train_deformation_space(
     if cfg.symmetric_duplication and flow_cfg.symmetry_plane is None:
         raise TrainingError("symmetric_duplication needs a FlowConfig.symmetry_plane to mirror about")
     train_ids, val_ids = split_shapes(list(points), cfg.val_fraction, cfg.seed)
-    shard = distributed.shard_for(cfg)  # one process: SINGLE, and every hook below is the identity
+    shard = collectives.shard_for(cfg)  # one process: SINGLE, and every hook below is the identity
     device = shard.train_device(cfg.device)
     run = _Run(cfg, flow_cfg, train_ids, val_ids, device)
     last_path, best_path = out_dir / LAST, out_dir / BEST

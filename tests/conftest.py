@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from flows.runtime import apply_quiet_env
+from flows.environment import apply_quiet_env
 from flows.server import start_prefect_server, stop_process
 
 apply_quiet_env()

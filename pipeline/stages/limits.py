@@ -4,7 +4,7 @@
 loaded model for instance, copy-on-write): the child's address space is capped (`RLIMIT_AS`, on top of
 what the worker already uses) and it is killed when its time is up; either way the item's failure says
 which bound it passed, and the worker (and the run) go on. A crash in native code kills the child only.
-The child dies with its parent (`shapeflow_model.lifeline`), so a killed worker leaves no item running.
+The child dies with its parent (`pipeline.lifeline`), so a killed worker leaves no item running.
 Bounds are the catalog's `limits:` section (`ItemLimits`); `isolate: false` runs items in-process, and so
 does a worker that holds a CUDA context (CUDA does not survive a fork), unbounded.
 """
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from pipeline.errors import ConfigError, ShapeFlowError, StoreError
-from shapeflow_model.lifeline import die_with_parent
+from pipeline.lifeline import die_with_parent
 
 T = TypeVar("T")
 GB = 1 << 30

@@ -181,8 +181,8 @@ def train_space(
     """Train the deformation space of `points` ({shape_id: surface points (N, 3)}) in `run_dir`: in this
     process, or data-parallel over `world_size` processes on this machine (torchrun). `meshes` ({shape_id:
     (vertices, faces)}) for the edge-length loss (one process only)."""
+    from pipeline.data_parallel import launch
     from shapeflow_model import train_deformation_space
-    from shapeflow_model.distributed import launch
 
     try:
         if world_size > 1:

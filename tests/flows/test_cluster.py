@@ -15,9 +15,9 @@ import time
 
 import pytest
 
+from flows.environment import WORKER_ENV
 from flows.pipeline import pipeline_flow
 from flows.registry import load_catalog
-from flows.runtime import WORKER_ENV
 from pipeline import store
 from pipeline.lock import StoreLock
 from tests.flows.test_deployment import BIN, start_background, stop_and_assert_gone, write_tiny_catalog

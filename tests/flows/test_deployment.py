@@ -23,8 +23,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from flows.environment import QUIET_ENV
 from flows.registry import load_catalog
-from flows.runtime import QUIET_ENV
 from flows.server import stop_process
 from pipeline import store
 

@@ -13,8 +13,8 @@ import pytest
 from prefect import flow, task
 
 from flows.cluster import Cluster, dask_task_runner, placed
+from flows.environment import WORKER_ENV
 from flows.pipeline import pipeline_flow
-from flows.runtime import WORKER_ENV
 from tests.conftest import TINY_SECTIONS
 from tests.flows.test_cluster import free_port
 from tests.flows.test_deployment import BIN, start_background, stop_and_assert_gone, write_tiny_catalog

@@ -1,8 +1,9 @@
-"""Data-parallel training (shapeflow_model.distributed): 2 gloo ranks on the CPU, one thread each, launched by
-torchrun, reach one process's losses with the same global batch and seed, on the fused engine, on the torch
-path and with a curl field in direct mode, with the recipe's priors and schedule; a resume continues them on
-both ranks; rank 0's errors come back as themselves; every process started is gone afterwards (checked by
-PID), also when the launching process is killed."""
+"""Data-parallel training (shapeflow_model.distributed, its collectives, and pipeline.data_parallel.launch):
+2 gloo ranks on the CPU, one thread each, launched by torchrun, reach one process's losses with the same
+global batch and seed, on the fused engine, on the torch path and with a curl field in direct mode, with the
+recipe's priors and schedule; a resume continues them on both ranks; rank 0's errors come back as
+themselves; every process started is gone afterwards (checked by PID), also when the launching process is
+killed."""
 
 from __future__ import annotations
 
@@ -18,10 +19,19 @@ import pytest
 import torch
 
 import shapeflow_model.fused as fused
-from shapeflow_model import FlowConfig, TrainConfig, train_deformation_space
-from shapeflow_model.checkpoint import read_checkpoint
-from shapeflow_model.distributed import SINGLE, Shard, launch, load_points, save_points
-from shapeflow_model.errors import CheckpointError, ConfigError, TrainingError
+from pipeline.data_parallel import launch
+from shapeflow_model import (
+    CheckpointError,
+    ConfigError,
+    FlowConfig,
+    TrainConfig,
+    TrainingError,
+    load_points,
+    read_checkpoint,
+    save_points,
+    train_deformation_space,
+)
+from shapeflow_model._impl.collectives import SINGLE, Shard
 from tests.shapeflow_model.test_training import family
 
 pytestmark = [pytest.mark.usefixtures("torch_one_thread"), pytest.mark.slow]
@@ -176,8 +186,8 @@ def test_killing_the_launching_process_stops_torchrun_and_its_ranks(tmp_path, sh
     save_points(tmp_path / "points.npz", shapes)
     code = (
         "import sys\n"
-        "from shapeflow_model import FlowConfig, TrainConfig\n"
-        "from shapeflow_model.distributed import launch, load_points\n"
+        "from pipeline.data_parallel import launch\n"
+        "from shapeflow_model import FlowConfig, TrainConfig, load_points\n"
         f"cfg = TrainConfig(steps=100000, batch_pairs=4, points_per_shape=32, val_every=0, val_fraction=0.0, "
         f"checkpoint_every=100000, device='cpu')\n"
         f"launch(load_points({str(tmp_path / 'points.npz')!r}), cfg, FlowConfig(latent_size=4, widths=(16,), steps=2), "

@@ -2,9 +2,11 @@
 
 Linux delivers a chosen signal to a process when its parent dies (`prctl(PR_SET_PDEATHSIG)`); a process
 asks for it itself, right after it starts, then checks that its parent did not already go in between.
-`python -m shapeflow_model.lifeline PARENT_PID PROGRAM ARGS...` does that and then becomes PROGRAM (exec, same
-PID): how the command's own Prefect server and data-parallel training (torchrun) are started. Standard library
-only, so that both the pipeline and the torch library use it. Elsewhere than Linux it does nothing.
+`python -m pipeline.lifeline PARENT_PID PROGRAM ARGS...` does that and then becomes PROGRAM (exec, same
+PID): how the command's own Prefect server (flows/server.py), torchrun's agent and each of its ranks
+(pipeline/data_parallel.py) are started; PARENT_PID `parent` is whichever process started this one (a
+rank's agent). Item children call `die_with_parent` themselves (pipeline/stages/limits.py). Standard library
+only. Elsewhere than Linux it does nothing.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ def die_with_parent(parent_pid: int, sig: int = signal.SIGKILL) -> None:
 
 
 def main(argv: list[str]) -> None:
-    parent, program = int(argv[0]), argv[1:]
+    parent, program = (os.getppid() if argv[0] == "parent" else int(argv[0])), argv[1:]
     die_with_parent(parent)
     os.execv(program[0], program)
 
