@@ -4,7 +4,8 @@ self-intersection (a uniform-grid broad phase, then Moller's (1997) triangle-tri
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Iterator
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -190,6 +191,81 @@ def _adjacent_pairs_intersect(
     return out
 
 
+class _CellGrid(NamedTuple):
+    """The broad phase's grid: each triangle's bounding box entered in every cell it overlaps, the entries
+    sorted by cell."""
+
+    ilo: np.ndarray  # (T, 3) the cell of each box's low corner
+    dims: np.ndarray  # (3,) cells per axis
+    key: np.ndarray  # (E,) each entry's cell (a flat index), sorted
+    rep: np.ndarray  # (E,) each entry's triangle
+
+    def cell(self, cells: np.ndarray) -> np.ndarray:
+        """The flat index of (N, 3) cells."""
+        return (cells[:, 0] * self.dims[1] + cells[:, 1]) * self.dims[2] + cells[:, 2]
+
+
+def _cell_grid(lo: np.ndarray, hi: np.ndarray, origin: np.ndarray, diag: float) -> _CellGrid:
+    """The boxes lo..hi (T, 3) in a grid of cells the median triangle extent wide, coarsened while a few
+    huge triangles would enter too many cells."""
+    h = max(float(np.median((hi - lo).max(axis=1))), diag * 1e-6)
+    budget = 16 * len(lo) + 100_000
+    while True:
+        ilo = np.floor((lo - origin) / h).astype(np.int64)
+        ihi = np.floor((hi - origin) / h).astype(np.int64)
+        span = ihi - ilo + 1
+        counts = span.prod(axis=1)
+        if counts.sum() <= budget:
+            break
+        h *= 2.0
+    total = int(counts.sum())
+    rep = np.repeat(np.arange(len(lo)), counts)
+    k = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+    sx, sy = span[rep, 0], span[rep, 1]
+    grid = _CellGrid(ilo, ihi.max(axis=0) + 1, np.empty(0, np.int64), rep)
+    key = grid.cell(ilo[rep] + np.stack([k % sx, (k // sx) % sy, k // (sx * sy)], axis=1))
+    order = np.argsort(key, kind="stable")
+    return grid._replace(key=key[order], rep=rep[order])
+
+
+def _candidate_pairs(
+    grid: _CellGrid, lo: np.ndarray, hi: np.ndarray, pair_chunk: int
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Triangles (a, b) whose boxes overlap, at most about `pair_chunk` candidates at a time: pairs of
+    entries in one cell, each pair only in the cell holding the low corner of its boxes' intersection (so
+    no pair comes twice)."""
+    total = len(grid.key)
+    pos = np.arange(total)
+    n_after = np.searchsorted(grid.key, grid.key, side="right") - pos - 1  # later entries in the same cell
+    cum = np.cumsum(n_after)
+    start = 0
+    while start < total:
+        # Take entries until their candidate pairs fill a chunk (at least one entry per chunk).
+        base = cum[start - 1] if start else 0
+        stop = max(int(np.searchsorted(cum, base + pair_chunk, side="right")), start + 1)
+        cnt = n_after[start:stop]
+        m = int(cnt.sum())
+        if m:
+            first = np.repeat(pos[start:stop], cnt)
+            second = first + 1 + np.arange(m) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            a, b = grid.rep[first], grid.rep[second]
+            overlap = np.all((lo[a] <= hi[b]) & (lo[b] <= hi[a]), axis=1)
+            owner = grid.cell(np.maximum(grid.ilo[a], grid.ilo[b])) == grid.key[first]
+            sel = overlap & owner
+            if sel.any():
+                yield a[sel], b[sel]
+        start = stop
+
+
+def _pairs_intersect(tri: np.ndarray, fv: np.ndarray, a: np.ndarray, b: np.ndarray, eps: float) -> np.ndarray:
+    """The narrow phase: whether triangles a[k] and b[k] meet other than along what they share."""
+    shared = np.any(fv[a][:, :, None] == fv[b][:, None, :], axis=(1, 2))
+    hit = np.zeros(len(a), dtype=bool)
+    hit[~shared] = triangles_intersect(tri[a[~shared]], tri[b[~shared]], eps)
+    hit[shared] = _adjacent_pairs_intersect(tri[a[shared]], tri[b[shared]], fv[a[shared]], fv[b[shared]], eps)
+    return hit
+
+
 def self_intersecting_pairs(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -226,61 +302,14 @@ def self_intersecting_pairs(
     diag = float(np.linalg.norm(hi.max(axis=0) - origin))
     if not diag > 0:
         return empty
-    eps = tol * diag
-    ext = (hi - lo).max(axis=1)
-    h = max(float(np.median(ext)), diag * 1e-6)
-    budget = 16 * len(tri) + 100_000
-    while True:
-        ilo = np.floor((lo - origin) / h).astype(np.int64)
-        ihi = np.floor((hi - origin) / h).astype(np.int64)
-        span = ihi - ilo + 1
-        counts = span.prod(axis=1)
-        # A few huge triangles can cover many cells; coarsen until the grid stays within budget.
-        if counts.sum() <= budget:
-            break
-        h *= 2.0
-    dims = ihi.max(axis=0) + 1
-    total = int(counts.sum())
-    rep = np.repeat(np.arange(len(tri)), counts)
-    k = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
-    sx, sy = span[rep, 0], span[rep, 1]
-    cell = ilo[rep] + np.stack([k % sx, (k // sx) % sy, k // (sx * sy)], axis=1)
-    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    order = np.argsort(key, kind="stable")
-    key, rep = key[order], rep[order]
-    pos = np.arange(total)
-    n_after = np.searchsorted(key, key, side="right") - pos - 1  # later entries in the same cell
-    cum = np.cumsum(n_after)
     found: list[np.ndarray] = []
-    start = 0
-    while start < total:
-        # Take entries until their candidate pairs fill a chunk (at least one entry per chunk).
-        base = cum[start - 1] if start else 0
-        stop = max(int(np.searchsorted(cum, base + pair_chunk, side="right")), start + 1)
-        cnt = n_after[start:stop]
-        m = int(cnt.sum())
-        if m:
-            first = np.repeat(pos[start:stop], cnt)
-            second = first + 1 + np.arange(m) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-            a, b = rep[first], rep[second]
-            overlap = np.all((lo[a] <= hi[b]) & (lo[b] <= hi[a]), axis=1)
-            low = np.maximum(ilo[a], ilo[b])
-            owner = (low[:, 0] * dims[1] + low[:, 1]) * dims[2] + low[:, 2] == key[first]
-            sel = overlap & owner
-            a, b = a[sel], b[sel]
-            if len(a):
-                shared = np.any(fv[a][:, :, None] == fv[b][:, None, :], axis=(1, 2))
-                hit = np.zeros(len(a), dtype=bool)
-                hit[~shared] = triangles_intersect(tri[a[~shared]], tri[b[~shared]], eps)
-                hit[shared] = _adjacent_pairs_intersect(
-                    tri[a[shared]], tri[b[shared]], fv[a[shared]], fv[b[shared]], eps
-                )
-                if hit.any():
-                    pa, pb = face_ids[a[hit]], face_ids[b[hit]]
-                    found.append(np.stack([np.minimum(pa, pb), np.maximum(pa, pb)], axis=1))
-                    if stop_at_first:
-                        break
-        start = stop
+    for a, b in _candidate_pairs(_cell_grid(lo, hi, origin, diag), lo, hi, pair_chunk):
+        hit = _pairs_intersect(tri, fv, a, b, tol * diag)
+        if hit.any():
+            pa, pb = face_ids[a[hit]], face_ids[b[hit]]
+            found.append(np.stack([np.minimum(pa, pb), np.maximum(pa, pb)], axis=1))
+            if stop_at_first:
+                break
     if not found:
         return empty
     pairs = np.concatenate(found)
