@@ -365,7 +365,64 @@ def _surface_coverage(
     return float(np.mean(dist <= tolerance))
 
 
-WATERTIGHT_METHODS = ("keep", "pymeshlab", "winding_remesh")
+# The rungs of make_watertight's ladder: rung(v, f, topology, stats, remesh_resolution, min_remesh_coverage)
+# -> a closed mesh with positive volume (vertices, faces), or None with the reason in stats.
+def _keep_closed(v, f, topo, stats, resolution, min_coverage):
+    """A mesh already closed and manifold, its inward components flipped."""
+    if not topo.closed_manifold:
+        return None
+    f2, flipped = orient_outward(v, f)
+    stats["flipped_components"] = flipped
+    return (v, f2) if mesh_volume(v, f2) > 0 else None
+
+
+def _pymeshlab_rung(v, f, topo, stats, resolution, min_coverage):
+    """pymeshlab's repair: non-manifold edges and vertices, every hole closed, coherent orientation."""
+    try:
+        return _finish(*_pymeshlab_repair(v, f))
+    except Exception as exc:  # pymeshlab raises its own untyped errors on odd input
+        stats["pymeshlab_error"] = f"{type(exc).__name__}: {exc}"
+        return None
+
+
+def _winding_remesh_rung(v, f, topo, stats, resolution, min_coverage):
+    """The 0.5 level set of the generalised winding number, refused when it misses the input surface."""
+    remeshed = _winding_remesh(v, f, resolution)
+    if len(remeshed[1]) == 0:
+        stats["winding_remesh_error"] = "empty level set (an open surface that encloses no volume?)"
+        return None
+    candidate = _finish(*remeshed)
+    if candidate is None:
+        stats["winding_remesh_error"] = "the winding-number level set encloses no volume"
+        return None
+    candidate = _drop_specks(*candidate)
+    # An open surface (a range scan, a single sheet) gives a spotty level set that
+    # misses most of the input: refuse it rather than store a wrong shape.
+    cell = float(np.ptp(v, axis=0).max()) / resolution
+    coverage = _surface_coverage(v, f, *candidate, tolerance=1.5 * cell)
+    stats["remesh_coverage"] = round(coverage, 4)
+    if coverage < min_coverage:
+        stats["winding_remesh_error"] = (
+            f"the remeshed surface covers only {coverage:.0%} of the input surface "
+            "(an open surface such as a range scan or a single sheet?)"
+        )
+        return None
+    return candidate
+
+
+WATERTIGHT_RUNGS = {"keep": _keep_closed, "pymeshlab": _pymeshlab_rung, "winding_remesh": _winding_remesh_rung}
+WATERTIGHT_METHODS = tuple(WATERTIGHT_RUNGS)
+
+
+def _union_overlaps(v: np.ndarray, f: np.ndarray, stats: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Several closed components that overlap, unioned with manifold3d (their internal faces removed)."""
+    if mesh_topology(f).n_components > 1:
+        unioned = _union_components(v, f)
+        done = _finish(*unioned) if unioned is not None else None
+        if done is not None:
+            stats["unioned_overlaps"] = True
+            return done
+    return v, f
 
 
 def make_watertight(
@@ -380,7 +437,7 @@ def make_watertight(
 ) -> WatertightResult:
     """Turn a cleaned mesh into a closed, consistently wound, outward-facing 2-manifold.
 
-    Ladder (``methods`` selects and orders the rungs): "keep" a mesh that is already closed and
+    Ladder (``methods`` selects and orders the rungs of WATERTIGHT_RUNGS): "keep" a mesh that is already closed and
     manifold (inward components flipped); "pymeshlab" repair (non-manifold edges/vertices, every
     hole closed, coherent orientation); "winding_remesh": the 0.5 level set of the generalised
     winding number at ``remesh_resolution`` cells along the longest side. A result with several
@@ -397,42 +454,10 @@ def make_watertight(
     topo = mesh_topology(f)
     stats: dict = {"input_topology": _topo_dict(topo), "tried": []}
     candidate, method = None, None
-    for name in methods:
-        stats["tried"].append(name)
-        if name == "keep":
-            if topo.closed_manifold:
-                f2, flipped = orient_outward(v, f)
-                stats["flipped_components"] = flipped
-                if mesh_volume(v, f2) > 0:
-                    candidate = (v, f2)
-        elif name == "pymeshlab":
-            try:
-                candidate = _finish(*_pymeshlab_repair(v, f))
-            except Exception as exc:  # pymeshlab raises its own untyped errors on odd input
-                stats["pymeshlab_error"] = f"{type(exc).__name__}: {exc}"
-        else:
-            remeshed = _winding_remesh(v, f, remesh_resolution)
-            if len(remeshed[1]) == 0:
-                stats["winding_remesh_error"] = "empty level set (an open surface that encloses no volume?)"
-            else:
-                candidate = _finish(*remeshed)
-                if candidate is None:
-                    stats["winding_remesh_error"] = "the winding-number level set encloses no volume"
-            if candidate is not None:
-                candidate = _drop_specks(*candidate)
-                # An open surface (a range scan, a single sheet) gives a spotty level set that
-                # misses most of the input: refuse it rather than store a wrong shape.
-                cell = float(np.ptp(v, axis=0).max()) / remesh_resolution
-                coverage = _surface_coverage(v, f, *candidate, tolerance=1.5 * cell)
-                stats["remesh_coverage"] = round(coverage, 4)
-                if coverage < min_remesh_coverage:
-                    stats["winding_remesh_error"] = (
-                        f"the remeshed surface covers only {coverage:.0%} of the input surface "
-                        "(an open surface such as a range scan or a single sheet?)"
-                    )
-                    candidate = None
+    for method in methods:
+        stats["tried"].append(method)
+        candidate = WATERTIGHT_RUNGS[method](v, f, topo, stats, remesh_resolution, min_remesh_coverage)
         if candidate is not None:
-            method = name
             break
     if candidate is None:
         detail = "; ".join(f"{k}: {stats[k]}" for k in ("pymeshlab_error", "winding_remesh_error") if k in stats)
@@ -441,14 +466,7 @@ def make_watertight(
             f"cannot be made watertight (tried {', '.join(methods)})" + (f": {detail}" if detail else ""),
         )
     stats["method"] = method
-    nv, nf = candidate
-    if union_overlaps and mesh_topology(nf).n_components > 1:
-        unioned = _union_components(nv, nf)
-        if unioned is not None:
-            done = _finish(*unioned)
-            if done is not None:
-                nv, nf = done
-                stats["unioned_overlaps"] = True
+    nv, nf = _union_overlaps(*candidate, stats) if union_overlaps else candidate
     changed = method != "keep" or stats.get("unioned_overlaps", False)
     new_labels = transfer_face_labels(v, f, labels, nv, nf) if changed else labels
     stats["faces"] = len(nf)
