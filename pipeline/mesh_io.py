@@ -80,67 +80,87 @@ def read_face_labels(
     """
     label_path = Path(label_path)
     src = str(label_path)
-    n_faces = len(faces)
     try:
         text = label_path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise InvalidMeshError(src, f"cannot read label file: {exc}") from exc
     suffix = label_path.suffix.lower()
     if suffix == ".seg":
-        lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
-        try:
-            values = np.asarray([int(ln) for ln in lines], dtype=np.int64)
-        except ValueError:
-            raise InvalidMeshError(src, "label file has a line that is not an integer") from None
-        n_poly = int(polygon_of_face.max()) + 1 if polygon_of_face is not None and len(polygon_of_face) else None
-        if len(values) == n_faces:
-            labels = values
-        elif n_poly is not None and len(values) == n_poly:
-            labels = values[polygon_of_face]
-        else:
-            expect = f"{n_faces} triangles" + (f" or {n_poly} polygons" if n_poly not in (None, n_faces) else "")
-            raise InvalidMeshError(src, f"label file has {len(values)} lines but the mesh has {expect}")
-        if len(labels) and labels.min() < -1:
-            raise InvalidMeshError(src, f"label id {int(labels.min())} is negative (only -1 = unlabelled allowed)")
-        if label_names is not None and len(labels) and labels.max() >= len(label_names):
-            raise InvalidMeshError(
-                src,
-                f"label id {int(labels.max())} has no name ({len(label_names)} label names: {label_names})",
-            )
-        return labels.astype(np.int32), 0
+        return _seg_face_labels(src, text, len(faces), label_names, polygon_of_face), 0
     if suffix == ".json":
         if label_names is None:
             raise InvalidMeshError(src, "a JSON label file needs the catalog's label names to map names to ids")
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise InvalidMeshError(src, f"label file is not valid JSON: {exc}") from exc
-        if not isinstance(data, dict):
-            raise InvalidMeshError(src, "label file must be a JSON object {label_name: [vertex ids]}")
-        vertex_labels = np.full(n_vertices, -1, dtype=np.int64)
-        overlapping = np.zeros(n_vertices, dtype=bool)
-        for name, ids in data.items():
-            if name not in label_names:
-                raise InvalidMeshError(src, f"unknown label {name!r}; label names: {label_names}")
-            if not isinstance(ids, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
-                raise InvalidMeshError(src, f"label {name!r} must map to a list of integer vertex ids")
-            arr = np.asarray(ids, dtype=np.int64)
-            if len(arr) and (arr.min() < 0 or arr.max() >= n_vertices):
-                bad = int(arr.min()) if arr.min() < 0 else int(arr.max())
-                raise InvalidMeshError(src, f"label {name!r}: vertex id {bad} out of range for {n_vertices} vertices")
-            lid = label_names.index(name)
-            taken = (vertex_labels[arr] != -1) & (vertex_labels[arr] != lid)
-            if taken.any() and overlap == "error":
-                other = label_names[int(vertex_labels[arr[taken][0]])]
-                raise InvalidMeshError(
-                    src,
-                    f"vertex {int(arr[taken][0])} is listed under {other!r} and {name!r} "
-                    "(label_overlap: error; first or last resolve overlaps)",
-                )
-            overlapping[arr[taken]] = True
-            vertex_labels[arr[~taken] if overlap == "first" else arr] = lid
-        return _majority_face_labels(vertex_labels[faces], len(label_names)), int(overlapping.sum())
+        vertex_labels, overlapping = _json_vertex_labels(src, _json_parts(src, text), n_vertices, label_names, overlap)
+        return _majority_face_labels(vertex_labels[faces], len(label_names)), overlapping
     raise InvalidMeshError(src, f"unknown label file type {suffix!r}; expected one of {LABEL_SUFFIXES}")
+
+
+def _seg_face_labels(
+    src: str, text: str, n_faces: int, label_names: list[str] | None, polygon_of_face: np.ndarray | None
+) -> np.ndarray:
+    """A ``.seg`` file's label ids (F,) int32: one line per triangle, or per polygon of the mesh file."""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    try:
+        values = np.asarray([int(ln) for ln in lines], dtype=np.int64)
+    except ValueError:
+        raise InvalidMeshError(src, "label file has a line that is not an integer") from None
+    n_poly = int(polygon_of_face.max()) + 1 if polygon_of_face is not None and len(polygon_of_face) else None
+    if len(values) == n_faces:
+        labels = values
+    elif n_poly is not None and len(values) == n_poly:
+        labels = values[polygon_of_face]
+    else:
+        expect = f"{n_faces} triangles" + (f" or {n_poly} polygons" if n_poly not in (None, n_faces) else "")
+        raise InvalidMeshError(src, f"label file has {len(values)} lines but the mesh has {expect}")
+    if len(labels) and labels.min() < -1:
+        raise InvalidMeshError(src, f"label id {int(labels.min())} is negative (only -1 = unlabelled allowed)")
+    if label_names is not None and len(labels) and labels.max() >= len(label_names):
+        raise InvalidMeshError(
+            src,
+            f"label id {int(labels.max())} has no name ({len(label_names)} label names: {label_names})",
+        )
+    return labels.astype(np.int32)
+
+
+def _json_parts(src: str, text: str) -> dict:
+    """A ``.json`` label file's {label_name: [vertex ids]}."""
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidMeshError(src, f"label file is not valid JSON: {exc}") from exc
+    if not isinstance(data, dict):
+        raise InvalidMeshError(src, "label file must be a JSON object {label_name: [vertex ids]}")
+    return data
+
+
+def _json_vertex_labels(
+    src: str, data: dict, n_vertices: int, label_names: list[str], overlap: str
+) -> tuple[np.ndarray, int]:
+    """(each vertex's label id (V,), -1 for none; how many vertices are listed under two parts), a vertex
+    listed twice resolved by ``overlap``."""
+    vertex_labels = np.full(n_vertices, -1, dtype=np.int64)
+    overlapping = np.zeros(n_vertices, dtype=bool)
+    for name, ids in data.items():
+        if name not in label_names:
+            raise InvalidMeshError(src, f"unknown label {name!r}; label names: {label_names}")
+        if not isinstance(ids, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
+            raise InvalidMeshError(src, f"label {name!r} must map to a list of integer vertex ids")
+        arr = np.asarray(ids, dtype=np.int64)
+        if len(arr) and (arr.min() < 0 or arr.max() >= n_vertices):
+            bad = int(arr.min()) if arr.min() < 0 else int(arr.max())
+            raise InvalidMeshError(src, f"label {name!r}: vertex id {bad} out of range for {n_vertices} vertices")
+        lid = label_names.index(name)
+        taken = (vertex_labels[arr] != -1) & (vertex_labels[arr] != lid)
+        if taken.any() and overlap == "error":
+            other = label_names[int(vertex_labels[arr[taken][0]])]
+            raise InvalidMeshError(
+                src,
+                f"vertex {int(arr[taken][0])} is listed under {other!r} and {name!r} "
+                "(label_overlap: error; first or last resolve overlaps)",
+            )
+        overlapping[arr[taken]] = True
+        vertex_labels[arr[~taken] if overlap == "first" else arr] = lid
+    return vertex_labels, int(overlapping.sum())
 
 
 def _majority_face_labels(corner_labels: np.ndarray, n_labels: int) -> np.ndarray:
