@@ -32,7 +32,7 @@ import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -307,6 +307,49 @@ _GL_FLOAT, _GL_UNSIGNED_BYTE, _GL_UNSIGNED_INT = 5126, 5121, 5125
 _GL_ARRAY_BUFFER, _GL_ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
+class _GlbArray(NamedTuple):
+    """One array of the GLB's binary chunk: its glTF attribute (None: the triangle indices), its data and
+    its accessor's component type, type, bufferView target and whether it is normalised."""
+
+    attribute: str | None
+    data: np.ndarray
+    component: int
+    type: str
+    target: int = _GL_ARRAY_BUFFER
+    normalized: bool = False
+
+
+def _glb_buffer(arrays: list[_GlbArray]) -> tuple[bytearray, list[dict], list[dict]]:
+    """The binary chunk (each bufferView 4-byte aligned, as vertex attributes must be), its bufferViews
+    and its accessors, one of each per array in order."""
+    buffer = bytearray()
+    views, accessors = [], []
+    for arr in arrays:
+        buffer += b"\0" * (-len(buffer) % 4)
+        views.append({"buffer": 0, "byteOffset": len(buffer), "byteLength": arr.data.nbytes, "target": arr.target})
+        acc = {"bufferView": len(views) - 1, "componentType": arr.component, "count": len(arr.data), "type": arr.type}
+        if arr.normalized:
+            acc["normalized"] = True
+        accessors.append(acc)
+        buffer += arr.data.tobytes()
+    buffer += b"\0" * (-len(buffer) % 4)
+    return buffer, views, accessors
+
+
+def _glb_file(gltf: dict[str, Any], buffer: bytes) -> bytes:
+    """The GLB container: its header, the JSON chunk (padded with spaces) and the binary one (zeros)."""
+    js = json.dumps(gltf, separators=(",", ":")).encode("utf-8")
+    js += b" " * (-len(js) % 4)
+    total = 12 + 8 + len(js) + 8 + len(buffer)
+    return (
+        struct.pack("<4sII", b"glTF", 2, total)
+        + struct.pack("<I4s", len(js), b"JSON")
+        + js
+        + struct.pack("<I4s", len(buffer), b"BIN\0")
+        + bytes(buffer)
+    )
+
+
 def write_asset_glb(
     path: str | os.PathLike, mesh: AnnotatedMesh, metadata: Mapping[str, Any] | None = None, name: str = "asset"
 ) -> Path:
@@ -322,51 +365,26 @@ def write_asset_glb(
         if a.size and np.abs(a).max() >= _FLOAT32_EXACT_INT:
             raise InvalidMeshError(str(path), f"{key}: values of 2^24 or more are not exact in a GLB float")
     pos = np.ascontiguousarray(v, dtype="<f4")
-    blobs: list[tuple[np.ndarray, int, str, int, bool]] = [
-        (pos, _GL_FLOAT, "VEC3", _GL_ARRAY_BUFFER, False),
-        (np.ascontiguousarray(rgba), _GL_UNSIGNED_BYTE, "VEC4", _GL_ARRAY_BUFFER, True),
-        (np.ascontiguousarray(c, dtype="<f4"), _GL_FLOAT, "VEC3", _GL_ARRAY_BUFFER, False),
-        (lab.astype("<f4"), _GL_FLOAT, "SCALAR", _GL_ARRAY_BUFFER, False),
-        (idx.astype("<f4"), _GL_FLOAT, "SCALAR", _GL_ARRAY_BUFFER, False),
-        (
-            np.ascontiguousarray(f.reshape(-1), dtype="<u4"),
-            _GL_UNSIGNED_INT,
-            "SCALAR",
-            _GL_ELEMENT_ARRAY_BUFFER,
-            False,
+    arrays = [
+        _GlbArray("POSITION", pos, _GL_FLOAT, "VEC3"),
+        _GlbArray("COLOR_0", np.ascontiguousarray(rgba), _GL_UNSIGNED_BYTE, "VEC4", normalized=True),
+        _GlbArray("_CANONICAL", np.ascontiguousarray(c, dtype="<f4"), _GL_FLOAT, "VEC3"),
+        _GlbArray("_LABEL", lab.astype("<f4"), _GL_FLOAT, "SCALAR"),
+        _GlbArray("_TARGET_VERTEX", idx.astype("<f4"), _GL_FLOAT, "SCALAR"),
+        _GlbArray(
+            None, np.ascontiguousarray(f.reshape(-1), dtype="<u4"), _GL_UNSIGNED_INT, "SCALAR", _GL_ELEMENT_ARRAY_BUFFER
         ),
     ]
-    buffer = bytearray()
-    views, accessors = [], []
-    for arr, ctype, atype, target, normalized in blobs:
-        buffer += b"\0" * (-len(buffer) % 4)  # bufferViews of vertex attributes must be 4-byte aligned
-        views.append({"buffer": 0, "byteOffset": len(buffer), "byteLength": arr.nbytes, "target": target})
-        acc = {"bufferView": len(views) - 1, "componentType": ctype, "count": len(arr), "type": atype}
-        if normalized:
-            acc["normalized"] = True
-        accessors.append(acc)
-        buffer += arr.tobytes()
-    accessors[-1]["count"] = int(f.size)
+    buffer, views, accessors = _glb_buffer(arrays)
     # POSITION accessors must carry min and max (glTF 2.0, 3.6.2.4); computed on the stored float32.
     accessors[0]["min"] = pos.min(axis=0).tolist() if len(pos) else [0.0] * 3
     accessors[0]["max"] = pos.max(axis=0).tolist() if len(pos) else [0.0] * 3
-    buffer += b"\0" * (-len(buffer) % 4)
-    gltf_mesh: dict[str, Any] = {
-        "name": name,
-        "primitives": [
-            {
-                "attributes": {
-                    "POSITION": 0,
-                    "COLOR_0": 1,
-                    "_CANONICAL": 2,
-                    "_LABEL": 3,
-                    "_TARGET_VERTEX": 4,
-                },
-                "indices": 5,
-                "mode": 4,
-            }
-        ],
+    primitive = {
+        "attributes": {arr.attribute: k for k, arr in enumerate(arrays) if arr.attribute is not None},
+        "indices": len(arrays) - 1,
+        "mode": 4,
     }
+    gltf_mesh: dict[str, Any] = {"name": name, "primitives": [primitive]}
     if metadata:
         gltf_mesh["extras"] = dict(metadata)
     gltf = {
@@ -379,17 +397,7 @@ def write_asset_glb(
         "bufferViews": views,
         "buffers": [{"byteLength": len(buffer)}],
     }
-    js = json.dumps(gltf, separators=(",", ":")).encode("utf-8")
-    js += b" " * (-len(js) % 4)  # the JSON chunk is padded with spaces, the binary one with zeros
-    total = 12 + 8 + len(js) + 8 + len(buffer)
-    data = (
-        struct.pack("<4sII", b"glTF", 2, total)
-        + struct.pack("<I4s", len(js), b"JSON")
-        + js
-        + struct.pack("<I4s", len(buffer), b"BIN\0")
-        + bytes(buffer)
-    )
-    atomic_write(path, data)
+    atomic_write(path, _glb_file(gltf, buffer))
     return path
 
 
