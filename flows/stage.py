@@ -15,8 +15,7 @@ from typing import Any
 
 from prefect import flow
 
-from flows import observe
-from flows.registry import by_name, describe, hooks, load_catalog
+from flows import observe, registry
 from flows.runner import run_stage
 
 
@@ -31,11 +30,11 @@ def item_flow(
 ) -> dict[str, Any]:
     """Bring the stage's records up to date (the items whose record is missing, stale or damaged)."""
     started = time.perf_counter()
-    declared = by_name()[stage]
-    catalog = load_catalog(catalog_file, catalog_name)
+    declared = registry.by_name()[stage]
+    catalog = registry.load_catalog(catalog_file, catalog_name)
     items, context = declared.plan(catalog)
     run = run_stage(declared.items, catalog, items, context, retry_failed, chunk_size, show_progress)
     summary = declared.finish(catalog, run, context, time.perf_counter() - started)
-    if (published := getattr(hooks(declared), "published", None)) is not None:
+    if (published := getattr(registry.hooks(declared), "published", None)) is not None:
         published(catalog, run, summary)
-    return observe.publish(declared.name, summary, lambda s: describe(declared, s))
+    return observe.publish(declared.name, summary, lambda s: registry.describe(declared, s))
