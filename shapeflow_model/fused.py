@@ -679,7 +679,7 @@ class MLPLayout:
 
 
 class _TapePool:
-    """Kept tapes' buffers, reused from step to step: a fresh 100 MB buffer per leg costs more in page
+    """Kept tapes' buffers, reused from step to step: a fresh 70 MB buffer per leg costs more in page
     faults (first touch) than solving the leg again would."""
 
     def __init__(self, budget: int = 2 * TAPE_BUDGET):

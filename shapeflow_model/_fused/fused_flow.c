@@ -10,7 +10,7 @@
  *
  * Backward (discretise-then-optimise, i.e. exactly what autograd computes through the solver): per tile,
  * every stage's activations are read from a tile-local tape, then the RK4 steps are reversed stage by
- * stage. The tape is either kept by the forward pass (`tapes`, ~100 MB per light training leg) or, without
+ * stage. The tape is either kept by the forward pass (`tapes`, ~70 MB per light training leg) or, without
  * it, recomputed per tile by solving the leg again into a few hundred KB that stay in cache: which is
  * faster depends on the target (its compute against its memory bandwidth; fused.py's TARGETS, measured by
  * bench/tune_engine.py). Parameter gradients accumulate into the
@@ -21,8 +21,10 @@
  * TARGETS): the vector width VL (16 floats for AVX-512, 8 for AVX2, 4 for SSE2 and NEON) and the register
  * blocks of the dense products (PB points by NB vectors of outputs; RB rows of a weight gradient) are
  * macros set by the build, so that each target's accumulators fit its register file (32 AVX-512 registers
- * of 16 floats, 16 AVX2 registers of 8). No libm in the vector code: exp is a Cephes-style polynomial,
- * accurate to ~2 ulp on the range the activations use.
+ * of 16 floats, 16 AVX2 registers of 8). No libm in the vector code: ELU's expm1 is a polynomial
+ * within ~1 ulp (x86 builds take min and max from the intrinsics: C's vector extensions lack them). The tape
+ * does not keep layer 0's activations: the backward recomputes them from the stage input (3 products per
+ * output, cheaper than reading them back from memory).
  *
  * Layouts (float32, row-major, contiguous):
  *   x       (B, N, 3)        points of B rows (each row its own latent context)
@@ -96,34 +98,59 @@ static inline float hsum(vf v) {
     return v[0];
 }
 
-/* exp(x) for x <= 0 (clamped below at -87: exp underflows to the smallest normal range there). */
-static inline vf exp_neg(vf x) {
-    x = vselect(x < -87.0f, splat(-87.0f), x);
-    const float magic = 12582912.0f; /* 1.5 * 2^23: adding and subtracting it rounds to the nearest integer */
-    vf n = (x * 1.44269504088896341f + magic) - magic;
+/* Lane-wise minimum and maximum; NaN in b gives NaN (as the x86 instructions do with their second operand). */
+#if defined(__AVX512F__) && VL == 16
+#include <immintrin.h>
+static inline vf vmin(vf a, vf b) { return (vf)_mm512_min_ps((__m512)a, (__m512)b); }
+static inline vf vmax(vf a, vf b) { return (vf)_mm512_max_ps((__m512)a, (__m512)b); }
+#elif defined(__AVX__) && VL == 8
+#include <immintrin.h>
+static inline vf vmin(vf a, vf b) { return (vf)_mm256_min_ps((__m256)a, (__m256)b); }
+static inline vf vmax(vf a, vf b) { return (vf)_mm256_max_ps((__m256)a, (__m256)b); }
+#elif defined(__SSE__) && VL == 4
+#include <immintrin.h>
+static inline vf vmin(vf a, vf b) { return (vf)_mm_min_ps((__m128)a, (__m128)b); }
+static inline vf vmax(vf a, vf b) { return (vf)_mm_max_ps((__m128)a, (__m128)b); }
+#else
+static inline vf vmin(vf a, vf b) { return vselect(a < b, a, b); }
+static inline vf vmax(vf a, vf b) { return vselect(a > b, a, b); }
+#endif
+
+/* exp(x) - 1 for x <= 0 (x clamped below at -87, where exp reaches the smallest normal numbers): x = n ln2 + r
+ * with |r| <= ln2 / 2, exp(r) = 1 + r + r^2 P(r) (P a degree-4 fit, within ~1 ulp), then
+ * exp(x) - 1 = (r + r^2 P) 2^n + (2^n - 1), which keeps expm1's accuracy near 0 (n = 0 there). */
+static inline vf expm1_neg(vf x) {
+    x = vmax(splat(-87.0f), x);
+    const float magic = 12582912.0f; /* 1.5 * 2^23: adding it rounds to an integer, kept in the low bits */
+    vf t = x * 1.44269504088896341f + magic;
+    vf n = t - magic;
     vf r = x - n * 0.693359375f - n * -2.12194440e-4f;
-    vf p = splat(1.9875691500E-4f);
-    p = p * r + 1.3981999507E-3f;
-    p = p * r + 8.3334519073E-3f;
-    p = p * r + 4.1665795894E-2f;
-    p = p * r + 1.6666665459E-1f;
-    p = p * r + 5.0000001201E-1f;
-    p = p * r * r + r + 1.0f;
-    vi e = (__builtin_convertvector(n, vi) + 127) << 23;
-    return p * (vf)e;
+    vf p = splat(1.3753e-3f);
+    p = p * r + 8.36891e-3f;
+    p = p * r + 4.166951e-2f;
+    p = p * r + 1.6666518e-1f;
+    p = p * r + 4.9999988e-1f;
+    vf q = p * (r * r) + r;
+    vi bits;
+    memcpy(&bits, &t, sizeof bits);
+    vi e = (bits - 0x4B400000 + 127) << 23; /* t's bits minus magic's: n; as a float exponent, 2^n */
+    vf s;
+    memcpy(&s, &e, sizeof s);
+    return q * s + (s - 1.0f);
 }
 
+/* ELU is max(v, exp(min(v, 0)) - 1): exp(v) - 1 >= v everywhere, with equality only at 0. */
 static inline vf act_fwd(vf v, int act) {
+    if (act == ACT_ELU) return vmax(expm1_neg(vmin(splat(0.0f), v)), v);
     vi pos = v > 0.0f;
-    if (act == ACT_ELU) return vselect(pos, v, exp_neg(vselect(pos, splat(0.0f), v)) - 1.0f);
     if (act == ACT_RELU) return vselect(pos, v, splat(0.0f));
     return vselect(pos, v, v * 0.01f); /* torch's leaky_relu default slope */
 }
 
 /* The activation's derivative from its OUTPUT h (ELU: h + 1 = exp(pre) below zero). */
 static inline vf act_grad(vf h, int act) {
+    if (act == ACT_ELU) return vmin(splat(1.0f), h + 1.0f); /* 1 above zero, h + 1 = exp(pre) below */
     vi pos = h > 0.0f;
-    if (act == ACT_ELU) return vselect(pos, splat(1.0f), h + 1.0f);
     if (act == ACT_RELU) return vselect(pos, splat(1.0f), splat(0.0f));
     return vselect(pos, splat(1.0f), splat(0.01f));
 }
@@ -132,7 +159,7 @@ typedef struct {
     int L, S, act;
     int w[MAX_LAYERS], fed[MAX_LAYERS];
     const float *wx, *W[MAX_LAYERS], *WT[MAX_LAYERS], *b[MAX_LAYERS], *woT, *bo;
-    int tape_floats; /* per point and evaluation: 3 (stage input) + sum of widths + 3 (raw output) */
+    int tape_floats; /* per point and evaluation: 3 (stage input) + widths of layers 1.. + 3 (raw output) */
     int mirror;      /* reflected axis, or -1 */
     int slots;       /* MLP evaluations per RK4 stage: 2 with a mirror (at x and at Rx), else 1 */
 } Net;
@@ -164,7 +191,7 @@ static int net_init(Net *net, const int32_t *meta, const float *params) {
     net->woT = p;
     p += 3 * net->w[net->L - 1];
     net->bo = p;
-    net->tape_floats = 3 + sumw + 3;
+    net->tape_floats = 3 + sumw - net->w[0] + 3; /* layer 0 is recomputed from y by the backward */
     net->mirror = meta[3 + 2 * net->L];
     if (net->mirror < -1 || net->mirror > 2) return -4;
     net->slots = net->mirror >= 0 ? 2 : 1;
@@ -208,11 +235,23 @@ static void reflect(const Net *net, float *v) {
             for (int v = 0; v < NV; v++) st(out + (p + q) * wo + jb + VL * v, act_fwd(acc[q][v], act));   \
     }
 
-static void dense_fwd(int wi, int wo, const float *in, const float *W, const float *init, const float *x,
-                      const float *wxc, int S, float *out, int act) {
+static inline __attribute__((always_inline)) void dense_fwd_as(int wi, int wo, const float *in, const float *W,
+                                                              const float *init, const float *x, const float *wxc,
+                                                              int S, float *out, const int act) {
     int jb = 0;
     for (; jb + NB * VL <= wo; jb += NB * VL) { DENSE_BLOCK(NB) }
     for (; jb < wo; jb += VL) { DENSE_BLOCK(1) }
+}
+
+/* The same, compiled once per activation (the activation a constant of each copy, not a test per vector). */
+static void dense_fwd(int wi, int wo, const float *in, const float *W, const float *init, const float *x,
+                      const float *wxc, int S, float *out, int act) {
+    if (act == ACT_ELU)
+        dense_fwd_as(wi, wo, in, W, init, x, wxc, S, out, ACT_ELU);
+    else if (act == ACT_RELU)
+        dense_fwd_as(wi, wo, in, W, init, x, wxc, S, out, ACT_RELU);
+    else
+        dense_fwd_as(wi, wo, in, W, init, x, wxc, S, out, ACT_LEAKY);
 }
 
 /* The flow's raw output g = h_L W_o + b_o for the tile (3 per point); hL (TILE, wL). */
@@ -244,10 +283,11 @@ typedef struct {
     float *g;      /* raw MLP output (TILE, 3) */
 } Eval;
 
-static void eval_bind(const Net *net, float *base, Eval *e) {
+static void eval_bind(const Net *net, float *base, float *h0, Eval *e) {
     e->y = base;
+    e->h[0] = h0;
     float *p = base + 3 * TILE;
-    for (int k = 0; k < net->L; k++) {
+    for (int k = 1; k < net->L; k++) {
         e->h[k] = p;
         p += TILE * net->w[k];
     }
@@ -266,9 +306,16 @@ static void prefetch_slot(const Net *net, const float *tape, size_t idx) {
 }
 
 /* Bind the tape slots of stage `idx` (slot 0: the MLP at y; slot 1 with a mirror: at Ry). */
-static void stage_bind(const Net *net, float *tape, size_t idx, Eval *e) {
+static void stage_bind(const Net *net, float *tape, size_t idx, float *h0, Eval *e) {
     for (int m = 0; m < net->slots; m++)
-        eval_bind(net, tape + (idx * net->slots + m) * net->tape_floats * TILE, &e[m]);
+        eval_bind(net, tape + (idx * net->slots + m) * net->tape_floats * TILE, h0, &e[m]);
+}
+
+/* Layer 0's activations of an evaluation, again from its stage input: the tape does not keep them (they are
+ * 3 products per output from y and the latent context, cheaper to recompute than to read back). */
+static void first_layer(const Net *net, Eval *e, const float *lat) {
+    int off = net->fed[0];
+    dense_fwd(0, net->w[0], NULL, NULL, lat + off, e->y, net->wx + off, net->S, e->h[0], net->act);
 }
 
 /* The field at a stage from its slots' raw outputs: g, or (g0 + R g1) / 2 with a mirror. */
@@ -285,7 +332,7 @@ static void stage_field(const Net *net, const Eval *e, float *out) {
 /* Integrate one tile (TILE points of one row) through the leg. With `tape` (4 steps x slots evaluations of
  * tape_floats * TILE floats each), every evaluation's state is kept for the backward sweep. */
 static void tile_solve(const Net *net, const float *a, const float *d, float s, const float *grid, int steps,
-                       float *y, float *tape, float *scratch, float *lat) {
+                       float *y, float *tape, float *scratch, float *lat, float *h0) {
     Eval e[2] = {{0}};
     float k[4][TILE * 3], yin[TILE * 3], f[TILE * 3];
     for (int n = 0; n < steps; n++) {
@@ -300,7 +347,7 @@ static void tile_solve(const Net *net, const float *a, const float *d, float s, 
                 if (st_ == 3) v = y[i] + dt * (k[0][i] - k[1][i] + k[2][i]);
                 yin[i] = v;
             }
-            stage_bind(net, tape ? tape : scratch, tape ? (size_t)(4 * n + st_) : 0, e);
+            stage_bind(net, tape ? tape : scratch, tape ? (size_t)(4 * n + st_) : 0, h0, e);
             context_at(net, a, d, ts[st_], lat);
             for (int m = 0; m < net->slots; m++) {
                 memcpy(e[m].y, yin, sizeof yin);
@@ -334,7 +381,7 @@ static void tile_store(float *x, int N, int tile, const float *buf, int n) {
 
 static float *scratch_alloc(const Net *net, int with_tape, int steps) {
     size_t per_stage = (size_t)net->tape_floats * TILE * net->slots;
-    size_t n = per_stage * (with_tape ? 4 * (size_t)steps : 1) + 2 * (size_t)net->S + 64;
+    size_t n = per_stage * (with_tape ? 4 * (size_t)steps : 1) + 2 * (size_t)net->S + (size_t)TILE * net->w[0] + 64;
     return (float *)aligned_alloc(64, ((n * sizeof(float) + 63) / 64) * 64);
 }
 
@@ -361,7 +408,7 @@ int leg_forward(const int32_t *meta, const float *params, int B, int N, const fl
         int row, n = tile_load(x, N, tile, y, &row);
         float *tape = tapes ? tapes + (size_t)tile * tile_tape(&net, steps) : NULL;
         tile_solve(&net, ctx_a + (size_t)row * net.S, ctx_d + (size_t)row * net.S, scale[row], grid, steps, y,
-                   tape, scratch, lat);
+                   tape, scratch, lat, lat + 2 * net.S);
         tile_store(out, N, tile, y, n);
     }
     free(scratch);
@@ -525,7 +572,7 @@ int leg_backward(const int32_t *meta, const float *params, int B, int N, const f
         if (tapes)
             tape = tapes + (size_t)tile * tile_tape(&net, steps);
         else
-            tile_solve(&net, ra, rd, s, grid, steps, y, tape, NULL, lat);
+            tile_solve(&net, ra, rd, s, grid, steps, y, tape, NULL, lat, lat + 2 * net.S);
         /* dL/dy at the end of the leg; padded points get zero so they contribute nothing */
         int per_row = tile_count(N), p0 = (tile % per_row) * TILE;
         memset(G, 0, sizeof G);
@@ -548,7 +595,8 @@ int leg_backward(const int32_t *meta, const float *params, int B, int N, const f
                 }
                 Eval e[2] = {{0}};
                 size_t idx = (size_t)(4 * step + stage);
-                stage_bind(&net, tape, idx, e);
+                stage_bind(&net, tape, idx, lat + 2 * net.S, e);
+                context_at(&net, ra, rd, ts[stage], lat);
                 if (tapes && idx > 0) /* the kept tape comes from memory: fetch the next stage while this one runs */
                     prefetch_slot(&net, tape, idx - 1);
                 /* k = s f: dL/ds = sum gk . f; dL/dg = s gk (the MLP at y), and with a mirror s gk / 2 at y
@@ -562,10 +610,12 @@ int leg_backward(const int32_t *meta, const float *params, int B, int N, const f
                 }
                 float *gl = glat_d; /* dL/dlat of this evaluation, then split into a and t * d parts */
                 memset(gl, 0, sizeof(float) * net.S);
+                first_layer(&net, &e[0], lat);
                 mlp_vjp(&net, &e[0], gg, a[stage], grads, gl, gbuf, gbuf + TILE * wmax);
                 if (net.slots == 2) {
                     reflect(&net, gg);
                     memset(gm, 0, sizeof gm);
+                    first_layer(&net, &e[1], lat);
                     mlp_vjp(&net, &e[1], gg, gm, grads, gl, gbuf, gbuf + TILE * wmax);
                     reflect(&net, gm);
                     for (int i = 0; i < TILE * 3; i++) a[stage][i] += gm[i];
