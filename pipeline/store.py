@@ -53,12 +53,32 @@ from pipeline import integrity, outputs
 from pipeline.errors import DamagedRecordError, StoreError
 from pipeline.files import TMP_PREFIX, atomic_write, remove_path, replace_dir
 
+FAILURES = "failures"
+# The record groups of the declared stages, in their order: `pipeline.stages.registry.declare` adds a
+# stage's (the store knows no stage itself).
+_DECLARED: dict[str, None] = {}
 
-def stage_groups() -> tuple[str, ...]:
-    """The store's groups: every declared stage's record groups and `failures` (pipeline.stages.registry)."""
-    from pipeline.stages.registry import record_groups
 
-    return record_groups()
+def declare_groups(*groups: str) -> None:
+    _DECLARED.update(dict.fromkeys(g for g in groups if g != FAILURES))
+
+
+def forget_groups(*groups: str) -> None:
+    for group in groups:
+        _DECLARED.pop(group, None)
+
+
+def stage_groups(store_path: Path | None = None) -> tuple[str, ...]:
+    """The store's groups: the declared stages' record groups, those found in the store at `store_path`
+    (a store written with another stage declared), and `failures` last."""
+    found = []
+    if store_path is not None and Path(store_path).is_dir():
+        found = sorted(
+            c.name
+            for c in Path(store_path).iterdir()
+            if c.is_dir() and not c.name.startswith((TMP_PREFIX, ".")) and c.name not in _DECLARED
+        )
+    return tuple(dict.fromkeys([*_DECLARED, *found, FAILURES]))
 
 
 UNCHECKED = "written by an older version (without checksums of its metadata)"
@@ -222,7 +242,7 @@ def group_problem(store_path: Path, group: str) -> str | None:
 
 def restore_groups(store_path: Path) -> None:
     """Write each stage group's zarr.json that is missing or not what it always is (it holds nothing else)."""
-    for group in stage_groups():
+    for group in stage_groups(store_path):
         path = Path(store_path) / group / "zarr.json"
         if not path.is_file() or group_problem(store_path, group):
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -342,7 +362,7 @@ def remove_record(store_path: Path, group: str, name: str) -> None:
 def clean_temporaries(store_path: Path) -> int:
     """Delete what killed tasks left under temporary names. Returns how many were removed."""
     removed = 0
-    for group in stage_groups():
+    for group in stage_groups(store_path):
         group_dir = Path(store_path) / group
         if group_dir.is_dir():
             for child in group_dir.iterdir():

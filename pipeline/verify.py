@@ -70,7 +70,7 @@ def verify_catalog(catalog: Catalog) -> Verification:
         store.read_root_attrs(store_path)
     except Exception as exc:  # noqa: BLE001 - unreadable root metadata, whatever zarr raises for it
         found.damaged[ROOT] = f"{store_path / 'zarr.json'}: the stage manifests are unreadable ({type(exc).__name__})"
-    for group in store.stage_groups():
+    for group in store.stage_groups(store_path):
         if problem := store.group_problem(store_path, group):
             found.damaged[group] = problem
         names = _records(store_path / group)
@@ -101,7 +101,7 @@ def repair_catalog(catalog: Catalog, found: Verification) -> list[str]:
     """Remove the damaged records found (their stages recompute them; see the module doc). Returns what it did.
     Call it holding the store's writer lock."""
     store_path, done = catalog.store_path, []
-    owner, groups = owners(), store.stage_groups()  # the stage that recomputes each group's records
+    owner, groups = owners(), store.stage_groups(store_path)  # the stage that recomputes each group's records
     if ROOT in found.damaged:
         atomic_write(store_path / "zarr.json", EMPTY_ROOT)
         done.append(f"{ROOT}: rewritten empty; every stage rewrites its manifest on its next run")

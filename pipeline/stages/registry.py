@@ -26,11 +26,11 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
+from pipeline import store
 from pipeline.errors import CatalogError
 from pipeline.stages.base import ItemStage
 
 ITEM_FLOW = "flows.stage:item_flow"  # the one generic flow of a stage of items (plan, run_stage, finish)
-FAILURES = "failures"  # the store group of every stage's failure records
 
 
 @dataclass(frozen=True)
@@ -221,11 +221,14 @@ def declare(stage: Stage, after: str | None = None) -> Stage:
         raise CatalogError(f"stage {stage.name!r}: store group(s) {clash} belong to another stage")
     at = len(STAGES) if after is None else [s.name for s in STAGES].index(after) + 1
     STAGES.insert(at, stage)
+    store.declare_groups(*stage.record_groups)
     return stage
 
 
 def undeclare(name: str) -> None:
-    STAGES[:] = [s for s in STAGES if s.name != name]
+    for stage in [s for s in STAGES if s.name == name]:
+        STAGES.remove(stage)
+        store.forget_groups(*stage.record_groups)
 
 
 @contextlib.contextmanager
@@ -257,8 +260,8 @@ def sections() -> dict[str, type]:
 
 
 def record_groups() -> tuple[str, ...]:
-    """Every store group a stage writes, in the stages' order, and `failures` last."""
-    return tuple(dict.fromkeys([g for stage in STAGES for g in stage.record_groups] + [FAILURES]))
+    """Every store group a stage writes, in the stages' order, and `failures` last (the store's groups)."""
+    return tuple(dict.fromkeys([g for stage in STAGES for g in stage.record_groups] + [store.FAILURES]))
 
 
 def owners() -> dict[str, str]:
