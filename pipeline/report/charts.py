@@ -109,14 +109,7 @@ def svg_lines(
     def sy(y):
         return m["top"] + ph - (y - y0) / (y1 - y0) * ph
 
-    if log:
-        yt = [float(k) for k in range(math.ceil(y0), math.floor(y1) + 1)]
-        if len(yt) < 2:
-            yt = _nice_ticks(y0, y1)
-        ylab = [f"1e{int(t)}" if float(t).is_integer() else fmt(10**t) for t in yt]
-    else:
-        yt = _nice_ticks(y0, y1)
-        ylab = None
+    yt, ylab = _log_ticks(y0, y1) if log else (_nice_ticks(y0, y1), None)
     out = [
         f'<svg class="chart" id="{chart_id}" xmlns="http://www.w3.org/2000/svg" width="{width}" '
         f'height="{height}" viewBox="0 0 {width} {height}">'
@@ -139,20 +132,7 @@ def svg_lines(
     )
     for k, (name, a) in enumerate(series):
         color = _PALETTE[k % len(_PALETTE)]
-        ok = np.isfinite(a).all(axis=1) & (a[:, 1] > 0 if log else True)
-        # A non-finite value breaks the line instead of being bridged.
-        runs = np.split(np.arange(len(a)), np.flatnonzero(~ok))
-        for run in runs:
-            run = run[ok[run]]
-            if len(run) >= 2:
-                pts = " ".join(f"{sx(a[i, 0]):.1f},{sy(fy(a[i, 1])):.1f}" for i in run)
-                out.append(f'<polyline fill="none" stroke="{color}" stroke-width="1.6" points="{pts}"/>')
-        if ok.sum() <= 60:  # sparse series (validation) get markers so single points show
-            out += [
-                f'<circle cx="{sx(a[i, 0]):.1f}" cy="{sy(fy(a[i, 1])):.1f}" r="2.6" fill="{color}">'
-                f"<title>{html.escape(name)} step {fmt(a[i, 0])}: {fmt(a[i, 1])}</title></circle>"
-                for i in np.flatnonzero(ok)
-            ]
+        out += _series_marks(name, a, color, lambda x, y: (sx(x), sy(fy(y))), log)
         ly = height - legend_h + 14 + 18 * k
         lx = m["left"]
         out.append(
@@ -161,6 +141,35 @@ def svg_lines(
         )
     out.append("</svg>")
     return "".join(out)
+
+
+def _log_ticks(y0: float, y1: float) -> tuple[list[float], list[str]]:
+    """Ticks of a log axis (y0..y1 in decades): each whole decade, or nice ticks within less than two."""
+    yt = [float(k) for k in range(math.ceil(y0), math.floor(y1) + 1)]
+    if len(yt) < 2:
+        yt = _nice_ticks(y0, y1)
+    return yt, [f"1e{int(t)}" if float(t).is_integer() else fmt(10**t) for t in yt]
+
+
+def _series_marks(name: str, a: np.ndarray, color: str, at, log: bool) -> list[str]:
+    """One series' polylines (a non-finite value, or one not positive on a log axis, breaks the line
+    instead of being bridged) and, for a sparse series (validation), a marker per point so single points
+    show; `at(x, y)` is a point's place on the chart."""
+    out = []
+    ok = np.isfinite(a).all(axis=1) & (a[:, 1] > 0 if log else True)
+    for run in np.split(np.arange(len(a)), np.flatnonzero(~ok)):
+        run = run[ok[run]]
+        if len(run) >= 2:
+            pts = " ".join("{:.1f},{:.1f}".format(*at(a[i, 0], a[i, 1])) for i in run)
+            out.append(f'<polyline fill="none" stroke="{color}" stroke-width="1.6" points="{pts}"/>')
+    if ok.sum() <= 60:
+        for i in np.flatnonzero(ok):
+            cx, cy = at(a[i, 0], a[i, 1])
+            out.append(
+                f'<circle cx="{cx:.1f}" cy="{cy:.1f}" r="2.6" fill="{color}">'
+                f"<title>{html.escape(name)} step {fmt(a[i, 0])}: {fmt(a[i, 1])}</title></circle>"
+            )
+    return out
 
 
 def _svg_axes(xt, yt, sx, sy, x0, x1, y0, y1, xlabel, ylabel, width, height, m, ylabels=None) -> list[str]:
