@@ -108,13 +108,26 @@ def _chair(rng: np.random.Generator) -> tuple[list[_Part], dict]:
     p["leg_style"] = str(rng.choice(["four", "pedestal"]))
     p["back_style"] = str(rng.choice(["solid", "slatted"]))
     p["has_arms"] = bool(rng.random() < 0.35)
-    p["back_height"] = bh = _u(rng, 0.32, 0.52)  # above the seat top
+    p["back_height"] = _u(rng, 0.32, 0.52)  # above the seat top
     p["back_tilt_deg"] = tilt = _u(rng, 0.0, 15.0)
     p["back_thickness"] = bt = _u(rng, 0.025, 0.05)
     parts: list[_Part] = [_Part(_box([w, t, d], [0, h - t / 2, 0]), "seat")]
-    seat_bottom = h - t
+    parts += _chair_legs(rng, p, h - t)
+    # Back, built upright with its foot sunk into the seat, then tilted about the seat's rear edge.
+    z_back = -d / 2 + bt / 2 + 0.004
+    pivot = [0.0, h, z_back]
+    for solid in _chair_back(rng, p, z_back):
+        solid = solid.translate([-c for c in pivot]).rotate([-tilt, 0.0, 0.0]).translate(pivot)
+        parts.append(_Part(solid, "back"))
+    if p["has_arms"]:
+        parts += _chair_arms(rng, p, z_back)
+    return parts, p
 
-    # Legs.
+
+def _chair_legs(rng: np.random.Generator, p: dict, seat_bottom: float) -> list[_Part]:
+    """Four legs (square or round, maybe with stretchers), or a pedestal: a column on a star base."""
+    w, d = p["seat_width"], p["seat_depth"]
+    parts: list[_Part] = []
     if p["leg_style"] == "four":
         p["leg_profile"] = prof = str(rng.choice(["square", "round"]))
         p["leg_thickness"] = lt = _u(rng, 0.03, 0.055)
@@ -146,10 +159,13 @@ def _chair(rng: np.random.Generator) -> tuple[list[_Part], dict]:
         # A mounting plate under the seat.
         parts.append(_Part(_box([0.6 * w, 0.02, 0.6 * d], [0, seat_bottom - 0.01 + _EMBED / 2, 0]), "leg"))
 
-    # Back, built upright with its foot sunk into the seat, then tilted about the seat's rear edge.
-    z_back = -d / 2 + bt / 2 + 0.004
-    y_foot = h - t + 0.006
-    pivot = [0.0, h, z_back]
+    return parts
+
+
+def _chair_back(rng: np.random.Generator, p: dict, z_back: float) -> list[m3.Manifold]:
+    """The back upright (before its tilt): one solid panel, or posts, a top rail and slats."""
+    w, h, bh, bt = p["seat_width"], p["seat_height"], p["back_height"], p["back_thickness"]
+    y_foot = h - p["seat_thickness"] + 0.006
     back_parts: list[m3.Manifold] = []
     if p["back_style"] == "solid":
         p["back_width"] = bw = w * _u(rng, 0.8, 0.98)
@@ -179,26 +195,27 @@ def _chair(rng: np.random.Generator) -> tuple[list[_Part], dict]:
             for k in range(ns):
                 y = h + (k + 1) * inner_h / (ns + 1)
                 back_parts.append(_box([inner_w + 2 * _EMBED, sw, slat_t], [0, y, z_back]))
-    for solid in back_parts:
-        solid = solid.translate([-c for c in pivot]).rotate([-tilt, 0.0, 0.0]).translate(pivot)
-        parts.append(_Part(solid, "back"))
+    return back_parts
 
-    # Arms: a rest from the front post into the back, on each side: one more loop per arm.
-    if p["has_arms"]:
-        p["arm_height"] = ah = _u(rng, 0.17, 0.25)  # above the seat top
-        p["arm_width"] = aw = _u(rng, 0.035, 0.06)
-        at = 0.03
-        # Where the (tilted) back's mid-plane is at the arm's height.
-        z_rear = z_back - ah * math.tan(math.radians(tilt))
-        z_front = d / 2 - _u(rng, 0.0, 0.04)
-        # Over the seat's edge, but reaching at least 12 mm into a (narrower) solid back.
-        x_arm = min(w / 2 - aw / 2 - 0.006, bw / 2 + aw / 2 - 0.012)
-        for sx in (-1, 1):
-            rest = _box([aw, at, z_front - z_rear], [sx * x_arm, h + ah, (z_front + z_rear) / 2])
-            post = _box([0.7 * aw, ah + _EMBED, 0.7 * aw], [sx * x_arm, h + ah / 2 - _EMBED / 2, z_front - 0.6 * aw])
-            parts.append(_Part(rest, "arm"))
-            parts.append(_Part(post, "arm"))
-    return parts, p
+
+def _chair_arms(rng: np.random.Generator, p: dict, z_back: float) -> list[_Part]:
+    """A rest from a front post into the back, on each side: one more loop per arm."""
+    w, d, h, bw, tilt = p["seat_width"], p["seat_depth"], p["seat_height"], p["back_width"], p["back_tilt_deg"]
+    parts: list[_Part] = []
+    p["arm_height"] = ah = _u(rng, 0.17, 0.25)  # above the seat top
+    p["arm_width"] = aw = _u(rng, 0.035, 0.06)
+    at = 0.03
+    # Where the (tilted) back's mid-plane is at the arm's height.
+    z_rear = z_back - ah * math.tan(math.radians(tilt))
+    z_front = d / 2 - _u(rng, 0.0, 0.04)
+    # Over the seat's edge, but reaching at least 12 mm into a (narrower) solid back.
+    x_arm = min(w / 2 - aw / 2 - 0.006, bw / 2 + aw / 2 - 0.012)
+    for sx in (-1, 1):
+        rest = _box([aw, at, z_front - z_rear], [sx * x_arm, h + ah, (z_front + z_rear) / 2])
+        post = _box([0.7 * aw, ah + _EMBED, 0.7 * aw], [sx * x_arm, h + ah / 2 - _EMBED / 2, z_front - 0.6 * aw])
+        parts.append(_Part(rest, "arm"))
+        parts.append(_Part(post, "arm"))
+    return parts
 
 
 # --------------------------------------------------------------------------------------------
