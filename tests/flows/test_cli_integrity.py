@@ -75,17 +75,8 @@ def test_readers_are_never_blocked(held, capsys):
 def test_wait_queues_behind_the_holder_and_runs_when_it_dies(held, tmp_path, prefect_server):
     """Case 3: two `preprocess` on one catalog both wrote the store; now the second queues (--wait)."""
     catalog_file, store_path, holder = held
-    command = [
-        str(BIN / "shapeflow"),
-        "preprocess",
-        "tiny",
-        "--catalog-file",
-        str(catalog_file),
-        "--workers",
-        "1",
-        "--no-progress",
-        "--wait",
-    ]
+    command = [str(BIN / "shapeflow"), "preprocess", "tiny", "--catalog-file", str(catalog_file), "--workers", "1"]
+    command += ["--no-progress", "--wait"]
     waiter = subprocess.Popen(
         command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL
     )

@@ -8,6 +8,7 @@ stopped by its PID and its process group checked to be gone.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
@@ -31,54 +32,43 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-@pytest.fixture
-def external_cluster(tmp_path, prefect_server):
-    """`dask scheduler` + two single-threaded `dask worker`s on loopback; yields (address, worker names)."""
+@contextlib.contextmanager
+def users_cluster(tmp_path, prefect_server: str, workers: dict[str, list[str]]):
+    """A user's Dask cluster on loopback: `dask scheduler` and one single-threaded `dask worker` per name
+    (with its extra arguments), each with PREFECT_API_URL; yields (address, processes) once every worker
+    is up, and stops them by PID, workers first."""
     from distributed import Client
 
     address = f"tcp://127.0.0.1:{free_port()}"
     env = {**os.environ, **WORKER_ENV, "PREFECT_API_URL": prefect_server}
-    processes = [
-        start_background(
-            [
-                str(BIN / "dask"),
-                "scheduler",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                address.rsplit(":", 1)[1],
-                "--no-dashboard",
-            ],
-            tmp_path / "scheduler.log",
-            env,
-        )
-    ]
+    dask = str(BIN / "dask")
+    scheduler = [dask, "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1], "--no-dashboard"]
+    processes = [start_background(scheduler, tmp_path / "scheduler.log", env)]
     try:
-        for name in ("w0", "w1"):
-            processes.append(
-                start_background(
-                    [
-                        str(BIN / "dask"),
-                        "worker",
-                        address,
-                        "--nthreads",
-                        "1",
-                        "--name",
-                        name,
-                        "--host",
-                        "127.0.0.1",
-                        "--no-dashboard",
-                    ],
-                    tmp_path / f"worker-{name}.log",
-                    env,
-                )
-            )
+        for name, extra in workers.items():
+            worker = [dask, "worker", address, "--nthreads", "1", "--name", name, "--host", "127.0.0.1"]
+            worker += ["--no-dashboard", *extra]
+            processes.append(start_background(worker, tmp_path / f"worker-{name}.log", env))
         with Client(address, timeout="60s") as client:
-            client.wait_for_workers(2, timeout=120)
+            client.wait_for_workers(len(workers), timeout=120)
         yield address, processes
     finally:
         for process in reversed(processes):  # workers first, then the scheduler
             stop_and_assert_gone(process)
+
+
+def run_tiny_on(address: str, catalog_file, stages: str) -> dict:
+    """The pipeline flow's `stages` of catalog `tiny` on the Dask cluster at `address`."""
+    return pipeline_flow(
+        catalog_name="tiny", catalog_file=str(catalog_file), stages=stages, dask_address=address, show_progress=False
+    )
+
+
+@pytest.fixture
+def external_cluster(tmp_path, prefect_server):
+    """`dask scheduler` + two single-threaded `dask worker`s on loopback; yields (address, processes)."""
+    with users_cluster(tmp_path, prefect_server, {"w0": [], "w1": []}) as cluster:
+        yield cluster
 
 
 def test_pipeline_runs_on_an_existing_cluster(tmp_path, external_cluster):
@@ -94,13 +84,7 @@ def test_pipeline_runs_on_an_existing_cluster(tmp_path, external_cluster):
         # the workers got PREFECT_API_URL (else each would start its own temporary server)
         assert set(client.run(lambda: os.environ.get("PREFECT_API_URL")).values()) == {os.environ["PREFECT_API_URL"]}
 
-        run = pipeline_flow(
-            catalog_name="tiny",
-            catalog_file=str(catalog_file),
-            stages="preprocess,train,canonicalize",
-            dask_address=address,
-            show_progress=False,
-        )
+        run = run_tiny_on(address, catalog_file, "preprocess,train,canonicalize")
         records = client.get_task_stream()
 
     assert run["summaries"]["preprocess"]["processed"] == 5

@@ -27,26 +27,19 @@ from flows.environment import QUIET_ENV
 from flows.registry import load_catalog
 from flows.server import stop_process
 from pipeline import store
+from tests.conftest import TINY_SECTIONS
 
 pytestmark = [pytest.mark.server, pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
 FLOW = "shapeflow-pipeline"
+# The test suite's tiny sections (tests/conftest.py), a little larger where a deployment's run shows it.
 TINY_STAGES = {
-    "preprocess": {"n_surface": 1024, "n_occupancy": 4096},
-    "train": {
-        "train": {
-            "steps": 5,
-            "val_every": 0,
-            "checkpoint_every": 5,
-            "batch_pairs": 2,
-            "points_per_shape": 128,
-            "val_fraction": 0.0,
-        }
-    },
-    "correspond": {"n_templates": 1, "sms_pairs": 4, "sms_points": 256},
-    "assets": {"top_k": 1, "formats": ["ply"], "quality_samples": 1000},
+    "preprocess": {**TINY_SECTIONS["preprocess"], "n_occupancy": 4096},
+    "train": {"train": {**TINY_SECTIONS["train"]["train"], "steps": 5, "checkpoint_every": 5}},
+    "correspond": {**TINY_SECTIONS["correspond"], "n_templates": 1},
+    "assets": {**TINY_SECTIONS["assets"], "top_k": 1, "quality_samples": 1000},
 }
 
 

@@ -161,18 +161,8 @@ def test_kill_9_at_random_points_in_each_stage_then_rerun(tmp_path):
     catalog = load_catalog(catalog_file, "chairs")
     home = tmp_path / "home"
     env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_HOME")} | {"HOME": str(home)}
-    command = [
-        str(BIN / "shapeflow"),
-        "run",
-        "chairs",
-        "--catalog-file",
-        str(catalog_file),
-        "--workers",
-        "1",
-        "--no-progress",
-        "--summary-json",
-        str(tmp_path / "summary.json"),
-    ]
+    command = [str(BIN / "shapeflow"), "run", "chairs", "--catalog-file", str(catalog_file), "--workers", "1"]
+    command += ["--no-progress", "--summary-json", str(tmp_path / "summary.json")]
     rng = random.Random(SEED)
     log = tmp_path / "runs.log"
     figures, most = [], 0

@@ -13,11 +13,9 @@ import pytest
 from prefect import flow, task
 
 from flows.cluster import Cluster, dask_task_runner, placed
-from flows.environment import WORKER_ENV
-from flows.pipeline import pipeline_flow
 from tests.conftest import TINY_SECTIONS
-from tests.flows.test_cluster import free_port
-from tests.flows.test_deployment import BIN, start_background, stop_and_assert_gone, write_tiny_catalog
+from tests.flows.test_cluster import run_tiny_on, users_cluster
+from tests.flows.test_deployment import write_tiny_catalog
 
 pytestmark = [pytest.mark.server, pytest.mark.slow]
 
@@ -44,35 +42,8 @@ def test_without_a_cluster_of_the_users_a_task_asking_for_gpus_runs_here(prefect
 @pytest.fixture
 def gpu_cluster(tmp_path, prefect_server):
     """`dask scheduler` + worker `gpu` (--resources GPU=2) + worker `cpu` on loopback; yields the address."""
-    from distributed import Client
-
-    address = f"tcp://127.0.0.1:{free_port()}"
-    env = {**os.environ, **WORKER_ENV, "PREFECT_API_URL": prefect_server}
-    dask = str(BIN / "dask")
-    scheduler = [dask, "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1], "--no-dashboard"]
-    processes = [start_background(scheduler, tmp_path / "scheduler.log", env)]
-    try:
-        for name, extra in (("gpu", ["--resources", "GPU=2"]), ("cpu", [])):
-            worker = [
-                dask,
-                "worker",
-                address,
-                "--nthreads",
-                "1",
-                "--name",
-                name,
-                "--host",
-                "127.0.0.1",
-                "--no-dashboard",
-                *extra,
-            ]
-            processes.append(start_background(worker, tmp_path / f"worker-{name}.log", env))
-        with Client(address, timeout="60s") as client:
-            client.wait_for_workers(2, timeout=120)
+    with users_cluster(tmp_path, prefect_server, {"gpu": ["--resources", "GPU=2"], "cpu": []}) as (address, _):
         yield address
-    finally:
-        for process in reversed(processes):  # workers first, then the scheduler
-            stop_and_assert_gone(process)
 
 
 def test_the_train_task_lands_on_the_gpu_worker_and_trains_there_on_two_ranks(tmp_path, gpu_cluster):
@@ -85,13 +56,7 @@ def test_the_train_task_lands_on_the_gpu_worker_and_trains_there_on_two_ranks(tm
         info = client.scheduler_info()["workers"]
         workers = {w["name"]: a for a, w in info.items()}
         assert {w["name"]: w["resources"] for w in info.values()} == {"gpu": {"GPU": 2}, "cpu": {}}
-        run = pipeline_flow(
-            catalog_name="tiny",
-            catalog_file=str(catalog_file),
-            stages="preprocess,train",
-            dask_address=gpu_cluster,
-            show_progress=False,
-        )
+        run = run_tiny_on(gpu_cluster, catalog_file, "preprocess,train")
         records = client.get_task_stream()
 
     trained = [r for r in records if key_split(r["key"]) == "train_task"]

@@ -66,8 +66,7 @@ def test_every_stage_ran_and_reported(first_run):
 
 
 def test_canonical_coordinates_come_back_to_the_original(first_run):
-    from shapeflow_model.checkpoint import load_model
-    from shapeflow_model.inference import deform_many
+    from shapeflow_model import deform_many, load_model
 
     catalog = first_run["catalog"]
     model, latents, _ = load_model(ModelManifest.read(catalog.store_path).checkpoint)

@@ -22,18 +22,8 @@ pytestmark = [pytest.mark.server, pytest.mark.slow]
 def test_sigterm_in_a_dask_stage_is_one_clean_line(tmp_path):
     catalog_file, _ = write_folder_catalog(tmp_path, 3, train=TRAIN)
     env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_HOME")}
-    command = [
-        sys.executable,
-        "-m",
-        "flows.cli",
-        "run",
-        "chairs",
-        "--catalog-file",
-        str(catalog_file),
-        "--workers",
-        "1",
-        "--no-progress",
-    ]
+    command = [sys.executable, "-m", "flows.cli", "run", "chairs", "--catalog-file", str(catalog_file)]
+    command += ["--workers", "1", "--no-progress"]
     err = tmp_path / "stderr.txt"
     with open(err, "wb") as out:
         process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=out)

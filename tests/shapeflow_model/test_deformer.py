@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from shapeflow_model.config import FlowConfig
-from shapeflow_model.deformer import Deformer, deform_points
+from shapeflow_model import Deformer, FlowConfig, deform_points
 
 # One torch thread for tiny networks (the shared fixture in tests/conftest.py).
 pytestmark = pytest.mark.usefixtures("torch_one_thread")

@@ -32,7 +32,7 @@ from shapeflow_model import (
     train_deformation_space,
 )
 from shapeflow_model._impl.collectives import SINGLE, Shard
-from tests.shapeflow_model.test_training import family
+from tests.shapeflow_model.conftest import family, small_train
 
 pytestmark = [pytest.mark.usefixtures("torch_one_thread"), pytest.mark.slow]
 
@@ -45,20 +45,7 @@ RECIPE = dict(hub_displacement_weight=0.1, latent_reg=0.01, lr_schedule="cosine"
 
 
 def config(**kw) -> TrainConfig:
-    base = dict(
-        steps=4,
-        batch_pairs=4,
-        points_per_shape=32,
-        checkpoint_every=2,
-        val_every=2,
-        val_fraction=0.25,
-        val_pairs=2,
-        val_fit_steps=3,
-        val_points=32,
-        val_fit_points=32,
-        device="cpu",
-    )
-    return TrainConfig(**{**base, **kw})
+    return small_train(**{"steps": 4, "batch_pairs": 4, "checkpoint_every": 2, "val_fraction": 0.25, **kw})
 
 
 def proc_stat(pid: int) -> tuple[str, int] | None:

@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from shapeflow_model import latents as L
-from shapeflow_model.errors import ShapeFlowError
+from shapeflow_model import ShapeFlowError, choose_templates, nearest_in_latent, nearest_to_latent
 
 
 def _latents():
@@ -18,23 +17,23 @@ def _latents():
 
 
 def test_choose_templates_nearest_the_hub():
-    assert L.choose_templates(_latents(), 3) == ["d", "b", "c"]
-    assert L.choose_templates(_latents(), 10) == ["d", "b", "c", "e", "a"]
+    assert choose_templates(_latents(), 3) == ["d", "b", "c"]
+    assert choose_templates(_latents(), 10) == ["d", "b", "c", "e", "a"]
     shuffled = dict(reversed(list(_latents().items())))
-    assert L.choose_templates(shuffled, 3) == ["d", "b", "c"]  # independent of dict order
+    assert choose_templates(shuffled, 3) == ["d", "b", "c"]  # independent of dict order
     with pytest.raises(ValueError):
-        L.choose_templates(_latents(), 0)
+        choose_templates(_latents(), 0)
 
 
 def test_nearest_in_latent():
     lat = _latents()
     # Distances from a=(3,0): e 0.51, d 2.91, b 3.16, c 4.
-    assert L.nearest_in_latent(lat, "a", 2) == ["e", "d"]
-    assert L.nearest_in_latent(lat, "a", 2, exclude_self=False) == ["a", "e"]
-    assert L.nearest_in_latent(lat, "d", 10) == ["b", "c", "e", "a"]
-    assert L.nearest_to_latent(lat, np.zeros(2), 3) == ["d", "b", "c"]  # b and c tie at 1: by id
-    assert L.nearest_to_latent(lat, np.zeros(2), 3, exclude=["b"]) == ["d", "c", "e"]
+    assert nearest_in_latent(lat, "a", 2) == ["e", "d"]
+    assert nearest_in_latent(lat, "a", 2, exclude_self=False) == ["a", "e"]
+    assert nearest_in_latent(lat, "d", 10) == ["b", "c", "e", "a"]
+    assert nearest_to_latent(lat, np.zeros(2), 3) == ["d", "b", "c"]  # b and c tie at 1: by id
+    assert nearest_to_latent(lat, np.zeros(2), 3, exclude=["b"]) == ["d", "c", "e"]
     with pytest.raises(ShapeFlowError, match="'zz' has no latent"):
-        L.nearest_in_latent(lat, "zz", 2)
+        nearest_in_latent(lat, "zz", 2)
     with pytest.raises(ShapeFlowError, match="different sizes"):
-        L.choose_templates({**lat, "f": np.zeros(3)}, 1)
+        choose_templates({**lat, "f": np.zeros(3)}, 1)

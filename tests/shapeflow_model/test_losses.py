@@ -7,8 +7,7 @@ import math
 import pytest
 import torch
 
-from shapeflow_model.config import ConfigError
-from shapeflow_model.losses import chamfer, edge_length_loss, mesh_edges
+from shapeflow_model import ConfigError, chamfer, edge_length_loss, mesh_edges
 
 
 def test_chamfer_known_values():

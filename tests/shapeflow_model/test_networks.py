@@ -7,8 +7,7 @@ import pytest
 import torch
 import trimesh
 
-from shapeflow_model.config import FlowConfig
-from shapeflow_model.deformer import Deformer
+from shapeflow_model import Deformer, FlowConfig
 
 # One torch thread for tiny networks (the shared fixture in tests/conftest.py).
 pytestmark = pytest.mark.usefixtures("torch_one_thread")

@@ -8,18 +8,17 @@ import torch
 
 from pipeline.errors import TrainingError
 from pipeline.shapes.figure import built_in_pose_pair
-from shapeflow_model import enclosed_volume
-from shapeflow_model.config import ConfigError
-from shapeflow_model.pose import (
+from shapeflow_model import (
+    ConfigError,
     PoseConfig,
-    check_frames,
+    enclosed_volume,
     interpolate,
-    key_latents,
     linear_interpolation,
     summarise_sequence,
     train_pose_flow,
     volume_table,
 )
+from shapeflow_model.pose import check_frames, key_latents
 
 SHORT = dict(steps=8, vertices_per_step=128, edges_per_step=128, device="cpu")
 

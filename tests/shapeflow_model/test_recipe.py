@@ -8,11 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from shapeflow_model import TrainConfig, train_deformation_space
-from shapeflow_model.checkpoint import read_checkpoint
-from shapeflow_model.config import ConfigError
-
-from .test_training import TINY_FLOW, family, tiny_train
+from shapeflow_model import ConfigError, TrainConfig, read_checkpoint, train_deformation_space
+from tests.shapeflow_model.conftest import family
+from tests.shapeflow_model.test_training import TINY_FLOW, tiny_train
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -9,24 +9,22 @@ import trimesh
 
 from pipeline.errors import TrainingError
 from shapeflow_model import (
+    ConfigError,
     FlowConfig,
-    TrainConfig,
-    chamfer,
-    deform_points,
-    load_model,
-    nearest_to_latent,
-    train_deformation_space,
-)
-from shapeflow_model.config import ConfigError
-from shapeflow_model.reconstruction import (
-    Embedding,
     ReconstructConfig,
     Template,
+    chamfer,
+    deform_points,
     embed_observations,
+    load_model,
     nearest_by_chamfer,
+    nearest_to_latent,
     noisy_observation,
     reconstruct,
+    train_deformation_space,
 )
+from shapeflow_model.reconstruction import Embedding
+from tests.shapeflow_model.conftest import small_train
 
 
 def ellipsoid_mesh(a: float) -> tuple[np.ndarray, np.ndarray]:
@@ -44,15 +42,7 @@ def space(tmp_path_factory):
     """A small space over 8 ellipsoids trading the x axis for z, and its templates."""
     meshes = {f"e{k}": ellipsoid_mesh(a) for k, a in enumerate(np.linspace(0.1, 0.4, 8))}
     points = {sid: surface(v, f, 256, k) for k, (sid, (v, f)) in enumerate(meshes.items())}
-    cfg = TrainConfig(
-        steps=60,
-        batch_pairs=4,
-        points_per_shape=64,
-        val_fraction=0.0,
-        checkpoint_every=60,
-        lr_net=3e-3,
-        device="cpu",
-    )
+    cfg = small_train(steps=60, batch_pairs=4, points_per_shape=64, val_fraction=0.0, checkpoint_every=60, lr_net=3e-3)
     flow = FlowConfig(latent_size=4, widths=(16, 16), solver="rk4", steps=2)
     result = train_deformation_space(points, cfg, flow, tmp_path_factory.mktemp("space"), resume=False)
     model, latents, _ = load_model(result.best_checkpoint, "cpu")

@@ -16,43 +16,21 @@ from shapeflow_model import (
     deform_points,
     embed_shapes,
     load_model,
+    read_checkpoint,
     train_deformation_space,
 )
-from shapeflow_model.checkpoint import read_checkpoint, save_checkpoint
+from shapeflow_model.checkpoint import save_checkpoint
+from tests.shapeflow_model.conftest import family, small_train
 
 # One torch thread for tiny networks (the shared fixture in tests/conftest.py).
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
-
-
-def ellipsoid(axes, n: int, seed: int) -> np.ndarray:
-    v = np.random.default_rng(seed).normal(size=(n, 3))
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    return (v * np.asarray(axes)).astype(np.float32)
-
-
-def family(n_shapes: int = 10, n_points: int = 256) -> dict[str, np.ndarray]:
-    """Ellipsoids trading the x axis for the z axis: a one-parameter family a flow can learn."""
-    return {f"e{k}": ellipsoid((a, 0.25, 0.5 - a), n_points, k) for k, a in enumerate(np.linspace(0.1, 0.4, n_shapes))}
 
 
 TINY_FLOW = FlowConfig(latent_size=4, widths=(8,), solver="rk4", steps=2)
 
 
 def tiny_train(**kw) -> TrainConfig:
-    base = dict(
-        steps=6,
-        batch_pairs=2,
-        points_per_shape=32,
-        checkpoint_every=3,
-        val_every=2,
-        val_fraction=0.4,
-        val_pairs=2,
-        val_fit_steps=3,
-        val_points=32,
-        val_fit_points=32,
-        device="cpu",
-    )
-    return TrainConfig(**{**base, **kw})
+    return small_train(**{"steps": 6, "batch_pairs": 2, "checkpoint_every": 3, "val_fraction": 0.4, **kw})
 
 
 @pytest.fixture(scope="module")
