@@ -4,7 +4,7 @@ Prefect: when PREFECT_API_URL is set the user's server is used. Otherwise `prefe
 real server on loopback for the duration of the command (`flows.server`), with its own PREFECT_HOME
 (the catalog's, under the data root; a temporary one without a catalog), and stops it (by PID)
 afterwards; it dies with the command even on kill -9. Ephemeral mode is never used: combined with
-Dask each worker would start its own temporary server and task runs would go unrecorded (STACK.md).
+Dask each worker would start its own temporary server and task runs would go unrecorded (docs/STACK.md).
 """
 
 from __future__ import annotations

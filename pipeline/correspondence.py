@@ -1,6 +1,6 @@
 """Dense correspondence in the canonical (hub) space, semantic label transfer and the Semantic Matching Score.
 
-See MODEL.md, "Using the space". Every shape i is deformed to the hub, giving canonical coordinates
+See docs/MODEL.md, "Using the space". Every shape i is deformed to the hub, giving canonical coordinates
 Phi_i0(X_i) (an (N, 3) array per shape; this module never sees the deformer). Then
 
 - psi_ij(x) = argmin_{y in X_j} ||Phi_i0(x) - Phi_j0(y)||: nearest neighbours in canonical space, by a
@@ -26,7 +26,7 @@ from pipeline.errors import InvalidMeshError
 
 UNLABELLED = -1
 
-# cKDTree queries use every core the process may use (STACK.md: 100k x 100k in ~0.2 s on 2 cores).
+# cKDTree queries use every core the process may use (docs/STACK.md: 100k x 100k in ~0.2 s on 2 cores).
 DEFAULT_WORKERS = -1
 
 # Query points per cKDTree call: bounds the temporary (index, distance) buffers of one call to ~1.5 MB
@@ -173,7 +173,7 @@ def semantic_matching_terms(
 def semantic_matching_score(
     labels_i: np.ndarray, canon_i: np.ndarray, labels_j: np.ndarray, canon_j: np.ndarray, **options: Any
 ) -> float:
-    """Semantic Matching Score S(X_i, X_j) in [0, 1] (MODEL.md), matching in the space of the coordinates
+    """Semantic Matching Score S(X_i, X_j) in [0, 1] (docs/MODEL.md), matching in the space of the coordinates
     given: canonical coordinates for ShapeFlow, original normalised ones for the baseline.
 
     labels_i (N,) int, canon_i (N, 3), labels_j (M,), canon_j (M, 3). Unlabelled points (-1) are

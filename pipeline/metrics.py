@@ -2,7 +2,7 @@
 
 Every function here is pure numpy (plus scipy's cKDTree) and works in the normalised frame of the
 shapes: the unit cube [-0.5, 0.5]^3, occupancy points uniform in the cube padded by ``padding`` on
-each side (OccNet: 0.1). See MODEL.md, "Metric conventions":
+each side (OccNet: 0.1). See docs/MODEL.md, "Metric conventions":
 
 - Chamfer-L1 = 0.5 (accuracy + completeness), each a mean UNSQUARED nearest-neighbour distance
   (accuracy: predicted points to ground truth, completeness: ground truth to prediction). The paper's

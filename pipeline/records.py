@@ -1,7 +1,7 @@
 """Typed records of a catalog's store: each stage's manifest, failures, and the latent table file.
 
 A manifest is what a stage leaves in the store's root attrs once per run (written by the flow only, never
-by tasks, STACK.md): which items are ready under which key, and the stage's own figures. The files a
+by tasks, docs/STACK.md): which items are ready under which key, and the stage's own figures. The files a
 manifest names (`PATHS`: checkpoint, latent table, index, report) are stored relative to the store's folder
 and read back as absolute paths, so that a data root can be moved or copied whole. Later stages and
 `status` read manifests through these classes, never as loose dicts. Reading is lenient about keys it

@@ -5,7 +5,7 @@ refused with the list of valid ones), so that a checkpoint can carry its configu
 and a resumed run can prove it trains the same model.
 
 Presets by name: `FlowConfig.preset("light" | "paper")`, `TrainConfig.preset("light" | "paper")`.
-`light` is the CPU default (its recipe measured in bench/results/train_ablation.md);
+`light` is the CPU default (its recipe measured in experiments/results/train_ablation.md);
 `paper` holds the paper's ShapeNet sizes and is meant for a GPU.
 """
 
@@ -100,7 +100,7 @@ class FlowConfig:
     adjoint: bool = False
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
-        # MODEL.md calibration: [x, z] -> 3 x 64 ELU -> 3, latent 32, rk4 with 4 steps per leg. Without the
+        # docs/MODEL.md calibration: [x, z] -> 3 x 64 ELU -> 3, latent 32, rk4 with 4 steps per leg. Without the
         # input re-concatenation: 13% cheaper per step and no worse on held-out chairs (measured, 300 steps).
         # The x input scaled by 4 (the unit cube's |x| <= 0.5 would leave the field nearly constant in space
         # at first): held-out ratio 0.196 instead of 0.235 on the demo chairs at 1,500 steps.
@@ -269,9 +269,9 @@ class TrainConfig:
     )
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
-        # Measured on 2 cores (bench/results/train_ablation.md): 8 pairs x 512 points; the network at 1e-2 and
+        # Measured on 2 cores (experiments/results/train_ablation.md): 8 pairs x 512 points; the network at 1e-2 and
         # the latents below it at 3e-3, 100 warm-up steps then a cosine to 0 over `steps`; the hub prior.
-        # At MODEL.md's calibration rates (1e-3 / 1e-2, constant, no prior) the held-out ratio after 1,500
+        # At docs/MODEL.md's calibration rates (1e-3 / 1e-2, constant, no prior) the held-out ratio after 1,500
         # steps was 0.34 on the demo chairs and canonical-space label transfer no better than the original's.
         "light": {
             "lr_net": 1e-2,

@@ -1,6 +1,6 @@
 """The ShapeFlow deformer: ODE legs to and from the hub, pairs as their composition.
 
-Hub-and-spoke legs (MODEL.md), shape i with latent z_i, t in [0, 1]:
+Hub-and-spoke legs (docs/MODEL.md), shape i with latent z_i, t in [0, 1]:
     to hub:    dx/dt = h(x, (1 - t) z_i) * ||z_i||,   Phi_i0(x) = x(1)
     from hub:  the same ODE integrated backward from t = 1 to t = 0 (Phi_0i = Phi_i0^-1)
     pair:      Phi_ij = Phi_0j o Phi_i0, two separate solves (never one solve across the kink at the hub);

@@ -1,4 +1,4 @@
-"""Encoder-free embedding of new point clouds into a trained deformation space (MODEL.md "Using the space").
+"""Encoder-free embedding of new point clouds into a trained deformation space (docs/MODEL.md "Using the space").
 
 For each new shape n only its latent z_n is optimised (network frozen) to minimise
     sum_i C(Phi_0i(Phi_n0(X_n)), X_i) + C(X_n, Phi_0n(Phi_i0(X_i)))

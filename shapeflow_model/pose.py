@@ -1,6 +1,6 @@
 """Pose interpolation with a learned flow between key frames of known dense correspondence.
 
-The paper's human animation experiment (MODEL.md, "Training" and "Volume ratio"): key frames X_0 .. X_{T-1}
+The paper's human animation experiment (docs/MODEL.md, "Training" and "Volume ratio"): key frames X_0 .. X_{T-1}
 of one mesh (same connectivity) get fixed 1-D latents z_k evenly spaced in [-1, 1], and a direct-mode flow
 (no hub: one solve from z_k to z_{k+1}, dx/dt = h(x, z_k + t dz) s(u) |dz|, s odd so the reverse solve is
 the inverse) is fitted to linearly interpolated frames with the vertex-to-vertex L2 loss:
@@ -44,7 +44,7 @@ POSE_VARIANTS: dict[str, dict[str, Any]] = {
     "divergence_free_edge": {"divergence_free": True, "edge_loss_weight": 2.0},
 }
 
-#: Volume ratio min..max along the paper's human interpolation (MODEL.md), for tables.
+#: Volume ratio min..max along the paper's human interpolation (docs/MODEL.md), for tables.
 PAPER_VOLUME_RATIO: dict[str, tuple[float, float]] = {
     "linear": (0.776, 1.000),
     "unconstrained": (0.735, 1.008),

@@ -1,4 +1,4 @@
-"""Reconstruction by retrieval and deformation (MODEL.md "Using the space"), batched over observations.
+"""Reconstruction by retrieval and deformation (docs/MODEL.md "Using the space"), batched over observations.
 
 For new observations (point clouds in the shapes' normalised frame):
   1. embed them all at once into the trained space (`embed_shapes`: only their latents are optimised,
@@ -54,7 +54,7 @@ class ReconstructConfig:
     # How they are retrieved: "latent" (the paper: the top_k nearest the embedded latent) or "fit" (every
     # template deformed to the embedded latent, the top_k nearest the input points by Chamfer-L1 kept).
     # "fit" costs one more batched solve over all templates; it does not trust latent distances, which a
-    # briefly trained space embeds new shapes too roughly for (see bench/results/reconstruction.md).
+    # briefly trained space embeds new shapes too roughly for (see experiments/results/reconstruction.md).
     retrieval: str = "latent"
     # Adam iterations of the embedding (only the new latents move), its learning rate and N(0, std^2) start.
     embed_iterations: int = 30
@@ -80,7 +80,7 @@ class ReconstructConfig:
     seed: int = 0
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
-        # MODEL.md: embed 30 iterations, top-5, fine-tune 30 iterations.
+        # docs/MODEL.md: embed 30 iterations, top-5, fine-tune 30 iterations.
         "paper": {},
         # Retrieval and deformation with the trained network as it is.
         "no_finetune": {"finetune_iterations": 0},

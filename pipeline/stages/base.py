@@ -63,7 +63,7 @@ class ItemStage:
     run: Callable[[Item, Any], dict[str, Any]]  # one item: writes its record, returns a small summary
     run_batch: Callable[[list[Item], Any], list[dict[str, Any]]] | None = None  # several at once
     check: Callable[[Any], None] | None = None  # once in the flow before any work (a model that loads)
-    chunk_size: int = 4  # items per Dask task: tasks should take seconds (STACK.md)
+    chunk_size: int = 4  # items per Dask task: tasks should take seconds (docs/STACK.md)
     unit: str = "shape"
 
 

@@ -25,7 +25,7 @@ STAGE = "interpolate"
 DEFAULT_OUT = "data/05_reports/pose"
 #: What a command leaves unset on a CPU (no CUDA). The paper's recipe draws every vertex and edge each
 #: step; on 2 cores that is about 16 times the points of these draws (the figure has 2,036 vertices), tens
-#: of minutes per variant. bench/results/pose.md measured these settings: every variant within its 160 s,
+#: of minutes per variant. experiments/results/pose.md measured these settings: every variant within its 160 s,
 #: one-sided ratios of the divergence-free flows within 0.15% of 1.
 CPU_DEFAULTS: dict[str, Any] = {"vertices_per_step": 128, "edges_per_step": 32, "max_seconds": 160.0}
 METHOD_LABELS = {

@@ -213,7 +213,7 @@ def embed_new(
     model, _, _ = load_model(checkpoint)
     ref_latents = {sid: torch.as_tensor(latents[sid]) for sid in references}
     # Start each new latent at its nearest training shape's: 30 iterations from N(0, 1e-4) do not travel
-    # far enough (held-out chairs: 0.59 vs 0.72 x the identity Chamfer, bench/results/train_quality.md).
+    # far enough (held-out chairs: 0.59 vs 0.72 x the identity Chamfer, measured in commit 295cf6d).
     result = embed_shapes(
         model, ref_latents, references, new_points, iterations=iterations, score=False, init="nearest"
     )
