@@ -25,7 +25,7 @@ from pipeline.config import config_dict
 from pipeline.files import content_key
 from pipeline.records import Manifest, preprocessed
 from pipeline.stages.base import Item, ItemStage, StageRun, now
-from pipeline.stages.registry import RETRY, Stage, chunk_option
+from pipeline.stages.declaration import RETRY, Stage, chunk_option
 
 ShapeFunction = Callable[[Mapping[str, np.ndarray], Any], Mapping[str, np.ndarray]]
 
