@@ -10,59 +10,24 @@ target, avx2 or avx512: a figure measured on one CPU is about that CPU).
 
 from __future__ import annotations
 
-import json
 import os
 import platform
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-import yaml
+from benchlib import RESULTS, catalog_entry, catalog_file, run_catalog, write_table
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from shapeflow_model import FlowConfig, fused  # noqa: E402
-
-RESULTS = ROOT / "bench" / "results" / f"demo_{fused.active_target().name}.md"  # a figure about this CPU
+from shapeflow_model import FlowConfig, fused
 
 INFERENCE_STEPS = FlowConfig.preset("light").inference_steps  # the demo's canonicalisation grid
 
 
-def run_pipeline(catalog_file: Path, summary: Path) -> tuple[dict, float]:
-    started = time.perf_counter()
-    subprocess.run(
-        [
-            str(Path(sys.executable).with_name("shapeflow")),
-            "run",
-            "demo",
-            "--catalog-file",
-            str(catalog_file),
-            "--no-progress",
-            "--summary-json",
-            str(summary),
-        ],
-        check=True,
-    )
-    return json.loads(summary.read_text()), time.perf_counter() - started
-
-
 def main() -> None:
-    document = yaml.safe_load((ROOT / "data_catalog.yaml").read_text())
     with tempfile.TemporaryDirectory() as tmp:
-        catalog_file = Path(tmp) / "data_catalog.yaml"
-        catalog_file.write_text(
-            yaml.safe_dump(
-                {
-                    "data_root": "data",
-                    "layout": document.get("layout", {}),
-                    "catalogs": {"demo": document["catalogs"]["demo"]},
-                }
-            )
-        )
-        first, first_wall = run_pipeline(catalog_file, Path(tmp) / "first.json")
-        second, second_wall = run_pipeline(catalog_file, Path(tmp) / "second.json")
+        catalog = catalog_file(Path(tmp), "demo", catalog_entry("demo"))
+        first, first_wall = run_catalog(catalog, "demo", Path(tmp) / "first.json")
+        second, second_wall = run_catalog(catalog, "demo", Path(tmp) / "second.json")
     s = first["summaries"]
     best = s["train"].get("best") or {}
     sms = s["correspond"]["sms"]
@@ -103,9 +68,7 @@ def main() -> None:
         f"- assets: mean Chamfer-L1 to the target {s['assets']['mean_chamfer_l1']:.4f}, "
         f"{s['assets']['self_intersecting']} of {s['assets']['assets']} self-intersecting",
     ]
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_table(RESULTS / f"demo_{fused.active_target().name}.md", lines)  # a figure about this CPU
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,10 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from pipeline.data_parallel import launch  # noqa: E402
-from shapeflow_model import FlowConfig, TrainConfig, train_deformation_space  # noqa: E402
+from pipeline.data_parallel import launch
+from shapeflow_model import FlowConfig, TrainConfig, train_deformation_space
 
 
 def shapes(count: int = 24, points: int = 4096, seed: int = 0) -> dict[str, np.ndarray]:

@@ -19,23 +19,20 @@ import json
 import os
 import platform
 import shutil
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-import yaml
+from benchlib import RESULTS as RESULT_FOLDER
+from benchlib import ROOT, catalog_entry, catalog_file, run_catalog, write_table
 from scipy.spatial.transform import Rotation
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-RESULTS = ROOT / "bench" / "results" / "figures.md"
+from pipeline import store
+from pipeline.alignment import rotation_angle_deg
+from pipeline.shapes.procedural import generate_shape
 
-from pipeline import store  # noqa: E402
-from pipeline.alignment import rotation_angle_deg  # noqa: E402
-from pipeline.shapes.procedural import generate_shape  # noqa: E402
+RESULTS = RESULT_FOLDER / "figures.md"
 
 
 def alignment_check(store_path: Path, source: dict) -> dict:
@@ -97,32 +94,13 @@ def main() -> None:
     parser.add_argument("--results", default=str(RESULTS), help=f"the Markdown file written (default {RESULTS})")
     args = parser.parse_args()
     results = Path(args.results).absolute()
-    document = yaml.safe_load((ROOT / "data_catalog.yaml").read_text())
-    entry = document["catalogs"]["demo_figures"]
+    entry = catalog_entry("demo_figures")
     for part, overrides in (args.recipe or {}).items():
         entry["train"][part] = {**entry["train"].get(part, {}), **overrides}
     with tempfile.TemporaryDirectory() as tmp:
-        catalog_file = Path(tmp) / "data_catalog.yaml"
-        catalog_file.write_text(
-            yaml.safe_dump(
-                {"data_root": "data", "layout": document.get("layout", {}), "catalogs": {"demo_figures": entry}}
-            )
-        )
-        command = [
-            str(Path(sys.executable).with_name("shapeflow")),
-            "run",
-            "demo_figures",
-            "--catalog-file",
-            str(catalog_file),
-            "--no-progress",
-            "--summary-json",
-            str(Path(tmp) / "run.json"),
-        ]
-        command += ["--steps", str(args.steps)] if args.steps else []
-        started = time.perf_counter()
-        subprocess.run(command, check=True)
-        wall = time.perf_counter() - started
-        run = json.loads((Path(tmp) / "run.json").read_text())
+        catalog = catalog_file(Path(tmp), "demo_figures", entry)
+        steps = ("--steps", str(args.steps)) if args.steps else ()
+        run, wall = run_catalog(catalog, "demo_figures", Path(tmp) / "run.json", *steps)
         store_path = Path(tmp) / "data" / "02_store" / "demo_figures.zarr"
         aligned = alignment_check(store_path, entry["source"])
         errors = json.loads((Path(tmp) / "data" / "05_reports" / "demo_figures" / "correspondence.json").read_text())
@@ -172,9 +150,7 @@ def main() -> None:
         "",
         f"![cumulative correspondence error]({curves.relative_to(ROOT) if curves.is_relative_to(ROOT) else curves})",
     ]
-    results.parent.mkdir(parents=True, exist_ok=True)
-    results.write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_table(results, lines)
 
 
 if __name__ == "__main__":

@@ -1,13 +1,13 @@
 """The GPU check of issue 9: the demo's training on CUDA, light and paper presets, scored as the ablation scores.
 
-    python bench/gpu_check.py [--device cuda] [--light-steps 3000] [--paper-steps 100] [--out FILE]
+    python bench/gpu_check.py [--device cuda] [--light-steps 3000] [--paper-steps 100] [--work DIR] [--out FILE]
 
-Trains on the demo chairs (bench/ablate_train.py's cached collection: SF_ABLATE_CACHE, default /tmp/sf9l;
-on the device machine carry it, since nothing can be generated there without the pipeline's mesh
-libraries) with
+Trains on the demo chairs (the experiments' cached collection, WORK/chairs.npz, `python -m
+experiments.ablate_train data`; on the device machine carry it, since nothing can be generated there without
+the pipeline's mesh libraries) with
 - the `light` preset exactly as `shapeflow run demo` trains it (3,000 steps), and
 - the `paper` preset's network and solver at 16 pairs per step (the paper's 256 pairs are 8 GPUs' worth),
-for a fixed number of steps, then scores each best checkpoint on the same device with bench/ablate_train.py's
+for a fixed number of steps, then scores each best checkpoint on the same device with experiments/ablate_train.py's
 `evaluate` (held-out ratio, SMS gain: the figures `shapeflow run demo` prints). Seconds per step are wall
 time on the device, validation excluded. Appends one Markdown section per preset to --out.
 
@@ -21,14 +21,11 @@ import argparse
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from ablate_train import evaluate, load_collection  # noqa: E402
+from experiments.ablate_train import evaluate
+from experiments.common import add_work_option, load_collection, scratch, use_work
 
 RESULTS = Path(__file__).resolve().parent / "results" / "gpu_check.md"
 
@@ -47,8 +44,8 @@ def train_and_score(preset: str, steps: int, device: str, overrides: dict, fit_s
     shapes = load_collection("chairs")
     cfg = TrainConfig.preset(preset, steps=steps, seed=0, device=device, checkpoint_every=10**6, **overrides)
     flow = FlowConfig.preset(preset)
-    with tempfile.TemporaryDirectory() as tmp:
-        res = train_deformation_space({s: d["points"] for s, d in shapes.items()}, cfg, flow, Path(tmp), resume=False)
+    with scratch(f"gpu-check-{preset}") as tmp:
+        res = train_deformation_space({s: d["points"] for s, d in shapes.items()}, cfg, flow, tmp, resume=False)
         ev = evaluate(res.best_checkpoint, res.latents, shapes, fit_steps=fit_steps, device=device)
     val_s = sum(v["seconds"] for v in res.val_history)
     return {
@@ -86,7 +83,9 @@ def main(argv=None) -> None:
     ap.add_argument("--light-steps", type=int, default=3000)
     ap.add_argument("--paper-steps", type=int, default=100)
     ap.add_argument("--out", type=Path, default=RESULTS)
+    add_work_option(ap)
     args = ap.parse_args(argv)
+    use_work(args.work)
     import torch
 
     if args.device.startswith("cuda") and not torch.cuda.is_available():

@@ -1,8 +1,8 @@
 """Why deformed assets self-intersect (issue 9's leftover): face size, solver steps or the flow itself?
 
-    python bench/asset_intersections.py [--checkpoint CKPT ...] [--pairs 24]
+    python -m experiments.asset_intersections [--checkpoint CKPT ...] [--pairs 24] [--work DIR]
 
-For random template -> target pairs of the demo chairs (bench/ablate_train.py's cached collection), the
+For random template -> target pairs of the demo chairs (the experiments' cached collection), the
 template's simplified mesh is moved by the space and its self-intersecting face pairs counted as the assets
 stage counts them (pipeline.assets.quality.self_intersecting_pairs, adjacency from welded rest positions):
 with the template as it is, subdivided 1 and 2 times (midpoint, conforming) and remeshed to well-shaped faces
@@ -10,8 +10,8 @@ with the template as it is, subdivided 1 and 2 times (midpoint, conforming) and 
 64 steps. A discretisation or rounding artefact would vanish with finer faces, more steps or float64.
 The largest and smallest singular values of the map's Jacobian over each template's samples (central
 differences, h = 1e-4; the median over the pairs) say how much the space stretches and squeezes.
-Default checkpoint: bench/sms_ceiling.py's preset (trained there when missing).
-Writes bench/results/asset_intersections.md.
+Default checkpoint: experiments/sms_ceiling.py's preset (trained when missing).
+Writes experiments/results/asset_intersections.md.
 """
 
 from __future__ import annotations
@@ -19,20 +19,13 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import os
-import platform
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from ablate_train import load_collection, preset_checkpoint  # noqa: E402
-
-RESULTS = Path(__file__).resolve().parent / "results" / "asset_intersections.md"
+from experiments.ablate_train import preset_checkpoint
+from experiments.common import RESULTS, add_work_option, load_collection, machine, today, use_work
 
 
 def moved_vertices(model, latents, vertices, src, dst) -> np.ndarray:
@@ -104,8 +97,10 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", type=Path, nargs="+")
     ap.add_argument("--pairs", type=int, default=24)
-    ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--out", type=Path, default=RESULTS / "asset_intersections.md")
+    add_work_option(ap)
     args = ap.parse_args(argv)
+    use_work(args.work)
     torch.set_num_threads(2)
     shapes = load_collection("chairs")
     ids = sorted(shapes)
@@ -115,15 +110,15 @@ def main(argv=None) -> None:
     lines = [
         "# Why deformed assets self-intersect",
         "",
-        f"Written by `{' '.join(['python bench/asset_intersections.py', *sys.argv[1:]])}` on "
-        f"{platform.machine()}, {os.cpu_count()} cores, "
-        f"{time.strftime('%Y-%m-%d')}: {len(pairs)} random template -> target pairs of the demo chairs (seed 3), "
+        f"Written by `{' '.join(['python -m experiments.asset_intersections', *sys.argv[1:]])}` on "
+        f"{machine()}, {today()}: {len(pairs)} random template -> target pairs of the demo chairs (seed 3), "
         "the template's simplified mesh (about 500 to 1,000 faces) moved by the space; per setting, the assets "
         "with any self-intersecting face pair and the face pairs in all. A space is named by its checkpoint's "
-        "folder: sms_ceiling_preset_1500 is the `light` preset after 1,500 steps (bench/sms_ceiling.py), "
-        "base600 the preset before issue 9 after 600 steps (`bench/ablate_train.py run --variant baseline "
-        "--steps 600 --keep /tmp/sf9l/base600`), a field that hardly bends; any other name is the "
-        "bench/ablate_train.py variant of that name after 1,500 steps (`run --variant NAME --keep /tmp/sf9l/NAME`).",
+        "folder: sms_ceiling_preset_1500 is the `light` preset after 1,500 steps (experiments/sms_ceiling.py), "
+        "base600 the preset before issue 9 after 600 steps (`python -m experiments.ablate_train run --variant "
+        "baseline --steps 600 --keep base600`), a field that hardly bends; any other name is the "
+        "experiments/ablate_train.py variant of that name after 1,500 steps (`run --variant NAME --keep NAME`; "
+        "kept under the work folder).",
         "",
         "| space | setting | faces (mean) | assets self-intersecting | intersecting face pairs | "
         "largest local stretch | smallest local squeeze |",

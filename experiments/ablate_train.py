@@ -1,12 +1,14 @@
 """Ablation of the training recipe (issue 9, part 2): held-out ratio and SMS gain per change.
 
-python bench/ablate_train.py data
+python -m experiments.ablate_train data
     Builds the two built-in collections the way the pipeline does (pipeline.shapes.procedural +
-    pipeline.preprocess with the demo catalog's settings) and caches them under /tmp.
-python bench/ablate_train.py run --collection chairs --steps 1500 --variant baseline ...
+    pipeline.preprocess with the demo catalog's settings) and caches them in the work folder.
+python -m experiments.ablate_train run --collection chairs --steps 1500 --variant baseline ...
     Trains each variant (1 torch thread) and appends a JSON line per run to the results log.
-python bench/ablate_train.py table
-    Writes bench/results/train_ablation.md from the log.
+python -m experiments.ablate_train table
+    Writes experiments/results/train_ablation.md from the log.
+
+Every mode takes `--work DIR` (default data/experiments): the cached collections and kept checkpoints.
 """
 
 from __future__ import annotations
@@ -15,58 +17,21 @@ import argparse
 import json
 import os
 import platform
-import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-CACHE = Path(os.environ.get("SF_ABLATE_CACHE", "/tmp/sf9l"))
-COLLECTIONS = {
-    # name: (family, count, seed) as the catalogs `demo` and `demo_tables` define them
-    "chairs": ("chair", 40, 0),
-    "tables": ("table", 24, 0),
-}
-
-
-def build_collection(name: str) -> Path:
-    """{sid: surface_points, sid/labels: surface_labels, sid/vertices, sid/faces} cached as .npz."""
-    path = CACHE / f"{name}.npz"
-    if path.exists():
-        return path
-    # Imported only to build: a cached collection needs no mesh library (the GPU machine has none).
-    from pipeline.shapes.procedural import generate_shape
-    from pipeline.stages.preprocess import PreprocessConfig, preprocess_shape
-
-    CACHE.mkdir(parents=True, exist_ok=True)
-    family, count, seed = COLLECTIONS[name]
-    # The demo catalog's preprocess settings; occupancy is not used here (its draw is independent of the
-    # surface samples', so a small count changes nothing else).
-    cfg = PreprocessConfig(simplify_ratio=0.1, n_surface=16384, n_occupancy=1000)
-    arrays = {}
-    t0 = time.perf_counter()
-    for index in range(count):
-        sid = f"{family}_{index:04d}"
-        p = preprocess_shape(generate_shape(family, index, seed), cfg)
-        arrays[f"{sid}/points"] = p.surface_points
-        arrays[f"{sid}/labels"] = p.surface_labels
-        arrays[f"{sid}/vertices"] = p.vertices
-        arrays[f"{sid}/faces"] = p.faces
-    np.savez(path, **arrays)
-    print(f"{name}: {count} shapes in {time.perf_counter() - t0:.0f} s -> {path}", flush=True)
-    return path
-
-
-def load_collection(name: str) -> dict[str, dict[str, np.ndarray]]:
-    with np.load(build_collection(name)) as data:
-        out: dict[str, dict[str, np.ndarray]] = {}
-        for key in data.files:
-            sid, _, part = key.partition("/")
-            out.setdefault(sid, {})[part] = data[key]
-    return out
+from experiments.common import (
+    COLLECTIONS,
+    RESULTS,
+    add_work_option,
+    build_collection,
+    load_collection,
+    scratch,
+    use_work,
+    work,
+)
 
 
 # ------------------------------------------------------------------------------------------ evaluation
@@ -154,7 +119,7 @@ def evaluate(
 def reconstruction_eval(
     ckpt: Path, shapes: dict[str, dict[str, np.ndarray]], observe_points: int = 300, noise: float = 0.005
 ) -> dict:
-    """The reconstruction task (bench/experiment_reconstruction.py, MODEL.md) on the run's held-out shapes:
+    """The reconstruction task (experiments/reconstruction.py, docs/MODEL.md) on the run's held-out shapes:
     300 noisy surface points each -> a complete mesh from the training templates; Chamfer-L1 x10 of the
     result against the true mesh (100,000 points on each), mean over the held-out shapes. Two modes: the
     paper's (latent retrieval, no fine-tuning: the one that got worse with longer training) and the best
@@ -292,7 +257,7 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "pairs4x1024": ({"batch_pairs": 4, "points_per_shape": 1024}, {}),
 }
 
-LOG = Path(__file__).resolve().parent / "results" / "train_ablation.jsonl"  # every run, one JSON line
+LOG = RESULTS / "train_ablation.jsonl"  # every run, one JSON line
 
 
 def variant_configs(name: str, train_over: dict, flow_over: dict, base: dict | None = None, steps: int | None = None):
@@ -338,8 +303,8 @@ def run_variant(
                 flush=True,
             )
 
-    with tempfile.TemporaryDirectory() as tmp:
-        out_dir = keep or Path(tmp)
+    with scratch(f"{collection}-{name}") as tmp:
+        out_dir = keep or tmp
         meshes = {s: (d["vertices"], d["faces"]) for s, d in shapes.items()} if cfg.edge_loss_weight > 0 else None
         res = train_deformation_space(
             {s: d["points"] for s, d in shapes.items()},
@@ -374,7 +339,6 @@ def run_variant(
         "date": time.strftime("%Y-%m-%d %H:%M"),
         **ev,
     }
-    CACHE.mkdir(parents=True, exist_ok=True)
     with open(LOG, "a") as fh:
         fh.write(json.dumps(rec) + "\n")
     print(json.dumps({k: v for k, v in rec.items() if k != "val_history"}), flush=True)
@@ -383,8 +347,8 @@ def run_variant(
 
 def preset_checkpoint(steps: int = 1500) -> Path:
     """best.pt of the `light` preset trained `steps` on the demo chairs, kept under the cache (trained here
-    the first time): the checkpoint bench/sms_ceiling.py and bench/asset_intersections.py study."""
-    keep = CACHE / f"sms_ceiling_preset_{steps}"
+    the first time): the checkpoint experiments/sms_ceiling.py and experiments/asset_intersections.py study."""
+    keep = work(f"sms_ceiling_preset_{steps}")
     if not (keep / "best.pt").exists():
         keep.mkdir(parents=True, exist_ok=True)
         run_variant("chairs", "preset", steps, 0, 500, keep=keep, tag="kept")
@@ -486,7 +450,7 @@ def longer_rows(records: list[dict]) -> list[str]:
 
 
 # --------------------------------------------------------------------------------------------- table
-RESULTS = Path(__file__).resolve().parent / "results" / "train_ablation.md"
+TABLE = RESULTS / "train_ablation.md"
 
 
 def read_log(path: Path = LOG) -> list[dict]:
@@ -550,12 +514,13 @@ def cost_rows(records: list[dict]) -> list[str]:
     return lines
 
 
-def write_table(out: Path = RESULTS, notes: Path | None = None) -> str:
+def write_table(out: Path = TABLE, notes: Path | None = None) -> str:
     records = read_log()
     head = [
         "# Training recipe ablation (issue 9, part 2)",
         "",
-        "Written by `python bench/ablate_train.py table` from the runs logged by `python bench/ablate_train.py run`"
+        "Written by `python -m experiments.ablate_train table` from the runs logged by "
+        "`python -m experiments.ablate_train run`"
         " (commands below). Data: the built-in collections as the pipeline builds them (catalog `demo`: 40 "
         "procedural chairs, seed 0; `demo_tables`: 24 tables, seed 0; preprocess as the demo catalog: 16,384 "
         "surface samples per shape); the trainer's own seeded split (20% held out: 8 chairs, 5 tables).",
@@ -593,7 +558,7 @@ def main(argv=None):
     sr.add_argument("--steps", type=int, default=1500)
     sr.add_argument("--seed", type=int, default=0)
     sr.add_argument("--val-every", type=int, default=500)
-    sr.add_argument("--keep", help="keep the checkpoints of the (single) run in this folder")
+    sr.add_argument("--keep", help="keep the checkpoints of the (single) run in this folder (under --work if relative)")
     sr.add_argument("--recon", action="store_true", help="also score reconstruction of the held-out shapes")
     sr.add_argument("--tag", help="label of this batch of runs in the table")
     sc = sub.add_parser("cost")
@@ -601,17 +566,19 @@ def main(argv=None):
     sc.add_argument("--variant", nargs="+", default=["baseline"])
     sc.add_argument("--rounds", type=int, default=5)
     st = sub.add_parser("table")
-    st.add_argument("--out", type=Path, default=RESULTS)
-    st.add_argument(
-        "--notes", type=Path, default=Path(__file__).resolve().parent / "results" / "train_ablation_notes.md"
-    )
+    st.add_argument("--out", type=Path, default=TABLE)
+    st.add_argument("--notes", type=Path, default=RESULTS / "train_ablation_notes.md")
     sl = sub.add_parser("longer", help="is a run twice as long at least as good? (held-out pairs, reconstruction)")
     sl.add_argument("--collection", default="chairs", choices=sorted(COLLECTIONS))
     sl.add_argument("--variant", default="preset")
     sl.add_argument("--steps", type=int, default=1500)
     sl.add_argument("--seed", type=int, default=0)
     sl.add_argument("--val-every", type=int, default=500)
+    for mode in (sub.choices[name] for name in ("data", "run", "cost", "longer")):
+        add_work_option(mode)
     args = ap.parse_args(argv)
+    if args.mode != "table":
+        use_work(args.work)
     if args.mode == "longer":
         rec = longer_check(args.collection, args.variant, args.steps, args.seed, args.val_every)
         print(json.dumps(rec, indent=1))
@@ -640,7 +607,7 @@ def main(argv=None):
             ap.error(f"unknown variant(s) {unknown}; known: {sorted(VARIANTS)}")
         for collection in args.collection:
             for name, steps in plan:
-                keep = Path(args.keep) if args.keep else None
+                keep = work(args.keep) if args.keep else None
                 if keep:
                     keep.mkdir(parents=True, exist_ok=True)
                 tag = args.tag or (f"equal time as {args.steps} steps" if steps != args.steps else None)

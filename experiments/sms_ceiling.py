@@ -1,8 +1,8 @@
 """Where the demo chairs' Semantic Matching Score is lost, and how much a better fit could win back (issue 9).
 
-python bench/sms_ceiling.py [--checkpoint CKPT] [--steps 1500] [--pair-steps 1000]
+python -m experiments.sms_ceiling [--checkpoint CKPT] [--steps 1500] [--pair-steps 1000] [--work DIR]
 
-1. Trains the `light` preset on the demo chairs (bench/ablate_train.py's data and run; skipped with
+1. Trains the `light` preset on the demo chairs (experiments/ablate_train.py's data and run; skipped with
    --checkpoint), then scores the SMS exactly as `shapeflow run demo` does (200 random pairs, 4,096
    points each, seed 0) and splits the pairs by the generator's parameters: leg style (four legs vs a
    pedestal) the same or not, and how many of the two chairs have arms.
@@ -12,27 +12,19 @@ python bench/sms_ceiling.py [--checkpoint CKPT] [--steps 1500] [--pair-steps 100
    same preset, no other shape to compromise with) against the collection's space on the same pair. If
    fitting the pair alone does not raise its SMS, the collection model is not what limits it.
 
-Writes bench/results/sms_ceiling.md.
+Writes experiments/results/sms_ceiling.md.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
-import sys
-import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from experiments.ablate_train import preset_checkpoint
+from experiments.common import RESULTS, add_work_option, load_collection, machine, scratch, today, use_work
 
-from ablate_train import load_collection, preset_checkpoint  # noqa: E402
-
-RESULTS = Path(__file__).resolve().parent / "results" / "sms_ceiling.md"
 SEAT, BACK, LEG, ARM = 0, 1, 2, 3  # LABEL_NAMES["chair"]
 
 
@@ -87,8 +79,10 @@ def main(argv=None) -> None:
     ap.add_argument("--checkpoint", type=Path, help="a preset checkpoint on the demo chairs (default: train one)")
     ap.add_argument("--steps", type=int, default=1500, help="training steps of the collection's space")
     ap.add_argument("--pair-steps", type=int, default=1000, help="training steps of each two-shape space")
-    ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--out", type=Path, default=RESULTS / "sms_ceiling.md")
+    add_work_option(ap)
     args = ap.parse_args(argv)
+    use_work(args.work)
     torch.set_num_threads(1)
     shapes = load_collection("chairs")
     ids = sorted(shapes)
@@ -101,8 +95,8 @@ def main(argv=None) -> None:
     lines = [
         "# Where the demo chairs' SMS is lost (issue 9)",
         "",
-        f"Written by `python bench/sms_ceiling.py --steps {args.steps} --pair-steps {args.pair_steps}` on "
-        f"{platform.machine()}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d')}. The collection's space: the "
+        f"Written by `python -m experiments.sms_ceiling --steps {args.steps} --pair-steps {args.pair_steps}` on "
+        f"{machine()}, {today()}. The collection's space: the "
         f"`light` preset ({ckpt if args.checkpoint else f'{args.steps} steps'}) on the 40 demo chairs (seed 0), "
         "scored as `shapeflow run demo` scores it (200 random pairs, 4,096 labelled points each, seed 0).",
         "",
@@ -197,12 +191,12 @@ def main(argv=None) -> None:
         cfg = TrainConfig.preset(
             "light", steps=args.pair_steps, val_fraction=0.0, val_every=0, checkpoint_every=10**6, batch_pairs=4
         )
-        with tempfile.TemporaryDirectory() as tmp:
+        with scratch(f"pair-{a}-{b}") as tmp:
             res = train_deformation_space(
                 {a: shapes[a]["points"], b: shapes[b]["points"]},
                 cfg,
                 FlowConfig.preset("light"),
-                Path(tmp),
+                tmp,
                 resume=False,
             )
             m2, l2, _ = load_model(res.last_checkpoint, "cpu")

@@ -1,0 +1,63 @@
+"""Copy the recorded result tables (bench/results/*.md, experiments/results/*.md) into the documents.
+
+README.md and docs/*.md hold blocks `<!-- bench/results/NAME.md -->` ... `<!-- /bench/results/NAME.md -->`
+(or experiments/results/...); each is replaced by the current content of that file, which the bench and
+experiment scripts write. A result file writes its links relative to the repository root; in a document
+under docs/ they are rewritten relative to the document. Run after any bench or experiment script:
+
+    python bench/update_docs.py
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BLOCK = re.compile(r"(<!-- (?P<name>(?:bench|experiments)/results/[\w.-]+\.md) -->\n).*?(<!-- /(?P=name) -->)", re.S)
+LINK = re.compile(r"\]\((?!https?:|#|/)([^)\s]+)\)")
+
+
+def documents() -> list[Path]:
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def relinked(text: str, document: Path) -> str:
+    """`text`'s repository-relative links made relative to `document`'s folder."""
+    if document.parent == ROOT:
+        return text
+    return LINK.sub(lambda m: f"]({os.path.relpath(ROOT / m[1], document.parent)})", text)
+
+
+def fill(document: Path) -> tuple[int, list[str]]:
+    """Replace every block of `document` by its file; returns (blocks, the files that are missing)."""
+    text = document.read_text()
+    missing: list[str] = []
+
+    def one(match: re.Match) -> str:
+        source = ROOT / match["name"]
+        if not source.is_file():
+            missing.append(match["name"])
+            return match[0]
+        return f"{match[1]}{relinked(source.read_text().rstrip(), document)}\n{match[3]}"
+
+    updated = BLOCK.sub(one, text)
+    if updated != text:
+        document.write_text(updated)
+    return len(BLOCK.findall(text)), missing
+
+
+def main() -> int:
+    for document in documents():
+        blocks, missing = fill(document)
+        for name in missing:
+            print(f"{name} does not exist yet: run the script that writes it", file=sys.stderr)
+        if blocks:
+            print(f"{document.relative_to(ROOT)}: {blocks} result block(s), {len(missing)} missing")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
