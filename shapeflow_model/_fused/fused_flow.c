@@ -61,8 +61,8 @@
 #define RB 4 /* rows of a weight gradient per register block (divides 16) */
 #endif
 #define MAX_LAYERS 8
-#if TILE % PB || 16 % RB || 16 % VL
-#error "TILE must be a multiple of PB, and RB and VL must divide 16"
+#if TILE % PB || TILE % 2 || 16 % RB || 16 % VL
+#error "TILE must be even and a multiple of PB, and RB and VL must divide 16"
 #endif
 
 typedef float vf __attribute__((vector_size(4 * VL)));
@@ -254,15 +254,31 @@ static void dense_fwd(int wi, int wo, const float *in, const float *W, const flo
         dense_fwd_as(wi, wo, in, W, init, x, wxc, S, out, ACT_LEAKY);
 }
 
+/* out[p][c] += sum_j A[p][j] W[c][j] over the tile (A (TILE, w); the 3 rows of W `stride` floats apart): two
+ * points at a time, so that six dot products run side by side instead of one chain after another. */
+static void dot3(int w, const float *A, const float *W, int stride, float *out) {
+    for (int p = 0; p < TILE; p += 2) {
+        vf s[2][3] = {{splat(0.0f), splat(0.0f), splat(0.0f)}, {splat(0.0f), splat(0.0f), splat(0.0f)}};
+        for (int j = 0; j < w; j += VL) {
+            vf w0 = ld(W + j), w1 = ld(W + stride + j), w2 = ld(W + 2 * stride + j);
+            for (int q = 0; q < 2; q++) {
+                vf a = ld(A + (p + q) * w + j);
+                s[q][0] += a * w0;
+                s[q][1] += a * w1;
+                s[q][2] += a * w2;
+            }
+        }
+        for (int q = 0; q < 2; q++)
+            for (int c = 0; c < 3; c++) out[(p + q) * 3 + c] += hsum(s[q][c]);
+    }
+}
+
 /* The flow's raw output g = h_L W_o + b_o for the tile (3 per point); hL (TILE, wL). */
 static void output_fwd(const Net *net, const float *hL, float *g) {
     int wL = net->w[net->L - 1];
     for (int p = 0; p < TILE; p++)
-        for (int c = 0; c < 3; c++) {
-            vf acc = splat(0.0f);
-            for (int j = 0; j < wL; j += VL) acc += ld(hL + p * wL + j) * ld(net->woT + c * wL + j);
-            g[p * 3 + c] = hsum(acc) + net->bo[c];
-        }
+        for (int c = 0; c < 3; c++) g[p * 3 + c] = net->bo[c];
+    dot3(wL, hL, net->woT, wL, g);
 }
 
 /* Evaluate the MLP on a tile at latent context lat (S): activations into h[k] (TILE, w_k), raw output g. */
@@ -469,6 +485,32 @@ static void back_input(int wi, int wo, const float *gpre, const float *WT, const
     for (; ib < wi; ib += VL) { BACK_BLOCK(1) }
 }
 
+/* acc[c][j] += sum_p a[p][c] B[p][j] over the tile (a (TILE, 3), B (TILE, w); the rows of acc `stride` floats
+ * apart): the 3-row weight gradients (the output layer's, and the x part of an input-fed layer's), NB vectors
+ * of j at a time so that 3 NB sums run side by side. */
+#define GRAD3_BLOCK(NV)                                                                                    \
+    {                                                                                                      \
+        vf s[3][NV];                                                                                       \
+        for (int c = 0; c < 3; c++)                                                                        \
+            for (int v = 0; v < NV; v++) s[c][v] = ld(acc + c * stride + jb + VL * v);                     \
+        for (int p = 0; p < TILE; p++) {                                                                   \
+            vf b[NV];                                                                                      \
+            for (int v = 0; v < NV; v++) b[v] = ld(B + p * w + jb + VL * v);                               \
+            for (int c = 0; c < 3; c++) {                                                                  \
+                float x = a[p * 3 + c];                                                                    \
+                for (int v = 0; v < NV; v++) s[c][v] += x * b[v];                                          \
+            }                                                                                              \
+        }                                                                                                  \
+        for (int c = 0; c < 3; c++)                                                                        \
+            for (int v = 0; v < NV; v++) st(acc + c * stride + jb + VL * v, s[c][v]);                      \
+    }
+
+static void grad3(int w, const float *a, const float *B, float *acc, int stride) {
+    int jb = 0;
+    for (; jb + NB * VL <= w; jb += NB * VL) GRAD3_BLOCK(NB)
+    for (; jb < w; jb += VL) GRAD3_BLOCK(1)
+}
+
 /* Column sums over the tile: acc[j] += sum_p gpre[p][j]. */
 static void colsum(int w, const float *gpre, float *acc) {
     for (int j = 0; j < w; j += VL) {
@@ -499,12 +541,8 @@ static void mlp_vjp(const Net *net, const Eval *e, const float *gg, float *gy, f
         float sb = 0.0f;
         for (int q = 0; q < TILE; q++) sb += gg[q * 3 + c];
         gbo[c] += sb;
-        for (int j = 0; j < wL; j += VL) {
-            vf acc = ld(gwoT + c * wL + j);
-            for (int q = 0; q < TILE; q++) acc += gg[q * 3 + c] * ld(e->h[L - 1] + q * wL + j);
-            st(gwoT + c * wL + j, acc);
-        }
     }
+    grad3(wL, gg, e->h[L - 1], gwoT, wL);
     float *gpre = gbufA, *gnext = gbufB;
     for (int q = 0; q < TILE; q++)
         for (int j = 0; j < wL; j += VL) {
@@ -519,18 +557,8 @@ static void mlp_vjp(const Net *net, const Eval *e, const float *gg, float *gy, f
         if (net->fed[k] >= 0) {
             int off = net->fed[k];
             colsum(w, gpre, glat + off);
-            for (int c = 0; c < 3; c++) {
-                for (int j = 0; j < w; j += VL) {
-                    vf acc = ld(gwx + c * S + off + j);
-                    for (int q = 0; q < TILE; q++) acc += e->y[q * 3 + c] * ld(gpre + q * w + j);
-                    st(gwx + c * S + off + j, acc);
-                }
-                for (int q = 0; q < TILE; q++) {
-                    vf acc = splat(0.0f);
-                    for (int j = 0; j < w; j += VL) acc += ld(gpre + q * w + j) * ld(net->wx + c * S + off + j);
-                    gy[q * 3 + c] += hsum(acc);
-                }
-            }
+            grad3(w, e->y, gpre, gwx + off, S);
+            dot3(w, gpre, net->wx + off, S, gy);
         } else {
             colsum(w, gpre, gb[k]);
         }
