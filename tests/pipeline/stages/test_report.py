@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from flows.registry import PIPELINE
+from flows.registry import pipeline_stages
 from pipeline.records import ModelManifest, ReportManifest, read_manifest
 from pipeline.report import render_report_html
 from pipeline.stages import assets, report
@@ -69,7 +69,7 @@ def test_correspondence_error_is_shown_when_the_file_exists(tiny_space, tmp_path
 
 
 def _manifests(catalog):
-    return {stage: read_manifest(catalog.store_path, stage) for stage in PIPELINE if stage != report.STAGE}
+    return {stage: read_manifest(catalog.store_path, stage) for stage in pipeline_stages() if stage != report.STAGE}
 
 
 def _page(catalog):

@@ -5,14 +5,16 @@ from __future__ import annotations
 
 import shutil
 
-from flows.registry import PIPELINE, load_catalog
+from flows.registry import load_catalog, pipeline_stages
 from pipeline import store
 from pipeline.records import read_manifest
 from pipeline.stages import report
 
 
 def key_of(catalog) -> str:
-    manifests = {stage: read_manifest(catalog.store_path, stage) for stage in PIPELINE if stage != report.STAGE}
+    manifests = {
+        stage: read_manifest(catalog.store_path, stage) for stage in pipeline_stages() if stage != report.STAGE
+    }
     return report.report_key(catalog, manifests)
 
 
