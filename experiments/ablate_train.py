@@ -362,7 +362,7 @@ def measure_cost(collection: str, names: list[str], rounds: int = 5, steps: int 
     all of them alike. The step is the trainer's own (`_step_loss`, backward, Adam)."""
     import torch
 
-    from shapeflow_model.sampling import PointBank
+    from shapeflow_model._impl.sampling import PointBank
     from shapeflow_model.training import _Run, _step_loss, split_shapes
 
     torch.set_num_threads(1)

@@ -15,21 +15,21 @@ from typing import Any
 
 #: {module: its public names}, the one list of the library's surface.
 PUBLIC: dict[str, tuple[str, ...]] = {
-    "errors": ("ShapeFlowError", "ConfigError", "CheckpointError", "TrainingError"),
+    "_impl.errors": ("ShapeFlowError", "ConfigError", "CheckpointError", "TrainingError"),
     # configs with presets "light" / "paper"
     "config": ("FlowConfig", "TrainConfig", "check_world_size"),
     # the deformer and chunked / batched inference
     "deformer": ("Deformer", "deform_points"),
-    "inference": ("deform_many",),
+    "_impl.inference": ("deform_many",),
     # training (checkpoints, resume, held-out validation); a trained model + latent table from a checkpoint
     "training": ("train_deformation_space", "TrainResult"),
-    "checkpoint": ("load_model", "read_checkpoint", "ModelInfo"),
+    "_impl.checkpoint": ("load_model", "read_checkpoint", "ModelInfo"),
     # encoder-free embedding of new point clouds
     "embedding": ("embed_shapes", "EmbedResult"),
     "losses": ("chamfer", "edge_length_loss", "mesh_edges"),
     # latent-table queries
-    "latents": ("choose_templates", "nearest_in_latent", "nearest_to_latent"),
-    "geometry": ("enclosed_volume",),
+    "_impl.latents": ("choose_templates", "nearest_in_latent", "nearest_to_latent"),
+    "_impl.geometry": ("enclosed_volume",),
     # reconstruction by retrieval and deformation
     "reconstruction": (
         "ReconstructConfig",

@@ -16,7 +16,7 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
-from .errors import ConfigError
+from ._impl.errors import ConfigError
 
 #: activation names accepted by the flow network (case-insensitive).
 ACTIVATIONS: tuple[str, ...] = ("elu", "silu", "softplus", "relu", "leakyrelu")

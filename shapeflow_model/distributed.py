@@ -26,9 +26,9 @@ import torch
 import torch.distributed as dist
 
 from ._impl.collectives import SINGLE, setup, teardown, wants_cuda
-from .checkpoint import save_checkpoint
+from ._impl.checkpoint import save_checkpoint
 from .config import FlowConfig, TrainConfig, check_world_size
-from .errors import CheckpointError, ConfigError, ShapeFlowError, TrainingError
+from ._impl.errors import CheckpointError, ConfigError, ShapeFlowError, TrainingError
 from .training import TrainResult, train_deformation_space
 
 PROGRESS = "shapeflow-progress "  # rank 0's progress lines on stdout (--progress)

@@ -17,9 +17,9 @@ from torch import Tensor
 
 from .config import EMBED_INITS, ConfigError
 from .deformer import Deformer
-from .errors import TrainingError
+from ._impl.errors import TrainingError
 from .losses import chamfer
-from .sampling import PointBank
+from ._impl.sampling import PointBank
 
 
 def _nearest_reference_latents(

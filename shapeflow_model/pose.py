@@ -30,8 +30,8 @@ from torch import Tensor
 
 from .config import SMOOTH_ACTIVATIONS, ConfigError, FlowConfig
 from .deformer import Deformer, resolve_device
-from .errors import TrainingError
-from .geometry import enclosed_volume
+from ._impl.errors import TrainingError
+from ._impl.geometry import enclosed_volume
 from .losses import mesh_edges
 
 #: progress(step, loss): called after every training step.

@@ -33,10 +33,10 @@ from torch import Tensor
 from .config import CHAMFER_KINDS, ConfigError
 from .deformer import Deformer
 from .embedding import embed_shapes
-from .errors import TrainingError
-from .latents import nearest_to_latent
+from ._impl.errors import TrainingError
+from ._impl.latents import nearest_to_latent
 from .losses import chamfer
-from .sampling import PointBank, as_points
+from ._impl.sampling import PointBank, as_points
 
 #: retrieval modes of ReconstructConfig.retrieval.
 RETRIEVALS: tuple[str, ...] = ("latent", "fit")

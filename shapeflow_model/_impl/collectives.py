@@ -35,7 +35,7 @@ from torch import Tensor
 
 from ..config import TrainConfig, check_world_size
 from ..deformer import Deformer, resolve_device
-from ..errors import ConfigError, TrainingError
+from .errors import ConfigError, TrainingError
 
 # A collective waits this long for the other ranks (rank 0's validation keeps them waiting).
 TIMEOUT = timedelta(hours=1)

@@ -19,7 +19,7 @@ from shapeflow_model import (
     read_checkpoint,
     train_deformation_space,
 )
-from shapeflow_model.checkpoint import save_checkpoint
+from shapeflow_model._impl.checkpoint import save_checkpoint
 from tests.shapeflow_model.conftest import family, small_train
 
 # One torch thread for tiny networks (the shared fixture in tests/conftest.py).

@@ -22,8 +22,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .config import ConfigError, FlowConfig, TrainConfig
-from .deformer import Deformer, resolve_device
+from ..config import ConfigError, FlowConfig, TrainConfig
+from ..deformer import Deformer, resolve_device
 from .errors import CheckpointError
 
 FORMAT = "shapeflow-checkpoint-v1"
