@@ -31,8 +31,8 @@ def relinked(text: str, document: Path) -> str:
     return LINK.sub(lambda m: f"]({os.path.relpath(ROOT / m[1], document.parent)})", text)
 
 
-def fill(document: Path) -> tuple[int, list[str]]:
-    """Replace every block of `document` by its file; returns (blocks, the files that are missing)."""
+def filled(document: Path) -> tuple[str, int, list[str]]:
+    """`document`'s text with every block replaced by its file, the number of blocks, the files missing."""
     text = document.read_text()
     missing: list[str] = []
 
@@ -43,15 +43,14 @@ def fill(document: Path) -> tuple[int, list[str]]:
             return match[0]
         return f"{match[1]}{relinked(source.read_text().rstrip(), document)}\n{match[3]}"
 
-    updated = BLOCK.sub(one, text)
-    if updated != text:
-        document.write_text(updated)
-    return len(BLOCK.findall(text)), missing
+    return BLOCK.sub(one, text), len(BLOCK.findall(text)), missing
 
 
 def main() -> int:
     for document in documents():
-        blocks, missing = fill(document)
+        text, blocks, missing = filled(document)
+        if text != document.read_text():
+            document.write_text(text)
         for name in missing:
             print(f"{name} does not exist yet: run the script that writes it", file=sys.stderr)
         if blocks:

@@ -61,6 +61,12 @@ def scratch(name: str) -> Iterator[Path]:
         shutil.rmtree(folder, ignore_errors=True)
 
 
+def shown(path: Path) -> str:
+    """`path` as a result names it: relative to the repository when it lies inside."""
+    path = Path(path).resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
 def machine() -> str:
     """The machine, for a result's header line."""
     return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"

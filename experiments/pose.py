@@ -18,7 +18,18 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import RESULTS, ROOT, add_work_option, machine, shapeflow, today, use_work, work, write_result
+from experiments.common import (
+    RESULTS,
+    ROOT,
+    add_work_option,
+    machine,
+    shapeflow,
+    shown,
+    today,
+    use_work,
+    work,
+    write_result,
+)
 
 HEADER = """\
 - Paper settings: n_f 16 (widths 256-128-64-32-16), ELU, Adam 2e-3, RK4 (one step between the 5 \
@@ -80,7 +91,7 @@ def main(argv: list[str] | None = None) -> None:
     for name, row in rows.items():
         r = np.asarray(row["ratios"])
         lines.append(f"| {name} | " + " | ".join(f"{r[i]:.4f}" for i in (0, 5, 10, 15, 20)) + " |")
-    lines += ["", f"Frames, plot (volume_ratio.png) and JSON: {folder}"]
+    lines += ["", f"Frames, plot (volume_ratio.png) and JSON: {shown(folder)}"]
     write_result(args.out, "\n".join(lines) + "\n")
 
 

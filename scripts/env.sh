@@ -1,6 +1,6 @@
 # Sourced by scripts/demo.sh and scripts/test.sh: creates .venv/ at the repository root if missing and
 # installs the project into it. torch is installed first, pinned, so pip takes the CPU wheel that lies
-# on disk instead of resolving a multi-GB CUDA build (see ../shared/docs/STACK.md).
+# on disk instead of resolving a multi-GB CUDA build (see docs/STACK.md).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
