@@ -3,9 +3,9 @@ embedding, reconstruction and pose interpolation (torch + torchdiffeq; nothing f
 
 The public surface is `PUBLIC` below, listed once: every name in it is `shapeflow_model.<name>`, imported
 from its module on first use (PEP 562), so that importing the error classes or the numpy helpers does not
-load torch (about 4 s). Everything else is internal and may change. Two modules are also public as
-modules: `python -m shapeflow_model.distributed` is the torchrun entry of data-parallel training, and
-`shapeflow_model.fused` is the CPU engine's control (`prepare`, `forced`, `active_target`).
+load torch (about 4 s). `MODULES` are public as modules: `python -m shapeflow_model.distributed` is the
+torchrun entry of data-parallel training, `shapeflow_model.fused` the CPU engine's control (`prepare`,
+`forced`, `active_target`). Everything else (`shapeflow_model._impl`, the other modules) is internal.
 """
 
 from __future__ import annotations
@@ -58,11 +58,16 @@ PUBLIC: dict[str, tuple[str, ...]] = {
     "distributed": ("save_points", "load_points", "check_ranks", "rank_arguments", "rank_progress", "read_result"),
 }
 
+#: The modules that are public as modules (see above).
+MODULES = ("distributed", "fused")
+
 _MODULE_OF = {name: module for module, names in PUBLIC.items() for name in names}
 __all__ = sorted(_MODULE_OF)
 
 
 def __getattr__(name: str) -> Any:
+    if name in MODULES:
+        return importlib.import_module(f".{name}", __name__)  # importing it sets the attribute
     module = _MODULE_OF.get(name)
     if module is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
@@ -72,4 +77,4 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+    return sorted(set(globals()) | set(__all__) | set(MODULES))
