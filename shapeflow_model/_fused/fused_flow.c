@@ -124,7 +124,7 @@ static inline vf expm1_neg(vf x) {
     const float magic = 12582912.0f; /* 1.5 * 2^23: adding it rounds to an integer, kept in the low bits */
     vf t = x * 1.44269504088896341f + magic;
     vf n = t - magic;
-    vf r = x - n * 0.693359375f - n * -2.12194440e-4f;
+    vf r = x - n * 0.693147181f; /* one step: ln2's rounding error times n stays below the result's ulp */
     vf p = splat(1.3753e-3f);
     p = p * r + 8.36891e-3f;
     p = p * r + 4.166951e-2f;
