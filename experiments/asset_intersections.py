@@ -16,7 +16,6 @@ Writes experiments/results/asset_intersections.md.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 import sys
@@ -25,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.ablate_train import preset_checkpoint
-from experiments.common import RESULTS, add_work_option, load_collection, machine, today, use_work
+from experiments.common import experiment_parser, load_collection, machine, parse, today
 
 
 def moved_vertices(model, latents, vertices, src, dst) -> np.ndarray:
@@ -94,13 +93,10 @@ def main(argv=None) -> None:
     from pipeline.assets.quality import self_intersecting_pairs, weld_ids
     from shapeflow_model import load_model
 
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = experiment_parser(__doc__, "asset_intersections.md")
     ap.add_argument("--checkpoint", type=Path, nargs="+")
     ap.add_argument("--pairs", type=int, default=24)
-    ap.add_argument("--out", type=Path, default=RESULTS / "asset_intersections.md")
-    add_work_option(ap)
-    args = ap.parse_args(argv)
-    use_work(args.work)
+    args = parse(ap, argv)
     torch.set_num_threads(2)
     shapes = load_collection("chairs")
     ids = sorted(shapes)

@@ -38,6 +38,21 @@ def add_work_option(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def experiment_parser(doc: str, result: str) -> argparse.ArgumentParser:
+    """An experiment's command line: `doc` as its help, `--out` (default experiments/results/RESULT), `--work`."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=RESULTS / result, help="the Markdown file written")
+    add_work_option(parser)
+    return parser
+
+
+def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """The arguments, with their work folder made this process's (`use_work`)."""
+    args = parser.parse_args(argv)
+    use_work(args.work)
+    return args
+
+
 def use_work(folder: Path) -> Path:
     """Make `folder` the work folder of this process (created); returns it."""
     _work[0] = Path(folder).resolve()

@@ -11,25 +11,12 @@ frames at five points of the way to experiments/results/pose.md.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
-from experiments.common import (
-    RESULTS,
-    ROOT,
-    add_work_option,
-    machine,
-    shapeflow,
-    shown,
-    today,
-    use_work,
-    work,
-    write_result,
-)
+from experiments.common import ROOT, experiment_parser, machine, parse, shapeflow, shown, today, work, write_result
 
 HEADER = """\
 - Paper settings: n_f 16 (widths 256-128-64-32-16), ELU, Adam 2e-3, RK4 (one step between the 5 \
@@ -47,15 +34,12 @@ change: mean relative edge-length change against pose A."""
 def main(argv: list[str] | None = None) -> None:
     from shapeflow_model.pose import volume_table
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = experiment_parser(__doc__, "pose.md")
     parser.add_argument("--steps", type=int, default=1000, help="training steps per variant (paper: 1000)")
     parser.add_argument("--vertices", type=int, default=128, help="vertices drawn per step")
     parser.add_argument("--edges", type=int, default=32, help="edges drawn per step (edge-loss variant)")
     parser.add_argument("--max-seconds", type=float, default=160.0, help="wall-clock budget per variant")
-    parser.add_argument("--out", type=Path, default=RESULTS / "pose.md")
-    add_work_option(parser)
-    args = parser.parse_args(argv)
-    use_work(args.work)
+    args = parse(parser, argv)
     started = time.perf_counter()
     folder = work("pose")
     shapeflow(

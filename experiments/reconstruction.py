@@ -15,7 +15,6 @@ A rerun with the same settings reuses the preprocessed shapes and the trained mo
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import time
@@ -24,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from experiments.common import RESULTS, add_work_option, machine, shapeflow, today, use_work, work, write_result
+from experiments.common import experiment_parser, machine, parse, shapeflow, today, work, write_result
 
 LABELS = {
     "fit_ft": "ShapeFlow, fit retrieval, fine-tuned",
@@ -83,17 +82,14 @@ def best_template(observation: dict) -> str:
 def main(argv: list[str] | None = None) -> None:
     from pipeline.stages.reconstruct import summary_table
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = experiment_parser(__doc__, "reconstruction.md")
     parser.add_argument("--train", type=int, default=32, help="training chairs (seed 0)")
     parser.add_argument("--test", type=int, default=8, help="held-out chairs (seed 1)")
     parser.add_argument("--minutes", type=float, default=3.0, help="training wall-clock budget")
     parser.add_argument("--embed-iterations", type=int, default=30, help="embedding Adam steps (paper: 30)")
     parser.add_argument("--workers", type=int, default=2, help="preprocessing workers")
-    parser.add_argument("--out", type=Path, default=RESULTS / "reconstruction.md")
     parser.add_argument("--append", action="store_true", help="append this run's section to --out")
-    add_work_option(parser)
-    args = parser.parse_args(argv)
-    use_work(args.work)
+    args = parse(parser, argv)
     started = time.perf_counter()
     folder = work("reconstruction")
     catalog = str(write_catalog(folder, args.train, args.test, args.minutes, args.embed_iterations))

@@ -17,13 +17,12 @@ Writes experiments/results/sms_ceiling.md.
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 
 from experiments.ablate_train import preset_checkpoint
-from experiments.common import RESULTS, add_work_option, load_collection, machine, scratch, today, use_work
+from experiments.common import experiment_parser, load_collection, machine, parse, scratch, today
 
 SEAT, BACK, LEG, ARM = 0, 1, 2, 3  # LABEL_NAMES["chair"]
 
@@ -75,14 +74,11 @@ def main(argv=None) -> None:
     from pipeline.correspondence import semantic_matching_score, sms_table
     from shapeflow_model import FlowConfig, TrainConfig, load_model, train_deformation_space
 
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = experiment_parser(__doc__, "sms_ceiling.md")
     ap.add_argument("--checkpoint", type=Path, help="a preset checkpoint on the demo chairs (default: train one)")
     ap.add_argument("--steps", type=int, default=1500, help="training steps of the collection's space")
     ap.add_argument("--pair-steps", type=int, default=1000, help="training steps of each two-shape space")
-    ap.add_argument("--out", type=Path, default=RESULTS / "sms_ceiling.md")
-    add_work_option(ap)
-    args = ap.parse_args(argv)
-    use_work(args.work)
+    args = parse(ap, argv)
     torch.set_num_threads(1)
     shapes = load_collection("chairs")
     ids = sorted(shapes)
