@@ -93,6 +93,19 @@ def test_every_document_the_source_or_the_documents_name_is_in_the_repository():
     assert missing == []
 
 
+CODE_PATH = re.compile(r"(?<![\w/.-])((?:pipeline|flows|shapeflow_model|tests|bench|experiments|scripts)/[\w./-]*\w)")
+
+
+def test_every_file_or_folder_the_user_documents_name_is_there():
+    """README.md and docs/ (but ARCHITECTURE.md, whose example stage is made up) name code as it is laid out."""
+    guides = [doc for doc in DOCUMENTS if doc.name != "ARCHITECTURE.md"]
+    named = {(doc.name, name) for doc in guides for name in CODE_PATH.findall(doc.read_text())}
+    gone = [
+        (doc, name) for doc, name in named if not any(p in name for p in PLACEHOLDERS) and not (ROOT / name).exists()
+    ]
+    assert sorted(gone) == []
+
+
 def test_no_document_points_outside_the_repository():
     outside = re.compile(r"\.\./shared|/work/shared|\.\./paper/")
     here = Path(__file__).resolve()
