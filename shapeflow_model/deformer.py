@@ -14,6 +14,7 @@ state (B, N, 3)); nothing about a call is kept on the module except the NFE stat
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -128,7 +129,7 @@ class Deformer(nn.Module):
         dtype, dev = points.dtype, points.device
         steps = cfg.steps if torch.is_grad_enabled() or cfg.inference_steps is None else cfg.inference_steps
         fixed = grid if grid is not None else torch.linspace(t0, t1, steps + 1, dtype=dtype, device=dev)
-        if not cfg.adaptive and fused.supports(cfg, points, torch.is_grad_enabled()):
+        if not cfg.adaptive and fused.supports(cfg, points, torch.is_grad_enabled(), probe=time_leg):
             return self._solve_fused(points, a, d, scale.reshape(-1), fixed, every=grid is not None)
         func = _LegFunc(self.field, a, d, scale.unsqueeze(-1), min(t0, t1), max(t0, t1), self.nfe)
         if cfg.adaptive:
@@ -294,3 +295,32 @@ def deform_points(
             y = model.pair(x, zs[None], zd[None])
         out[lo : lo + chunk] = y[0].cpu().numpy()
     return out
+
+
+def time_leg(cfg, points: int, grad: bool) -> tuple[float, float]:
+    """The fused engine's timing probe: seconds of one leg on the engine and on the torch path, best of two
+    interleaved, on `points` random points (at most fused.PROBE_POINTS) of a freshly initialised network of
+    cfg's shape."""
+    # Solves without gradient take the training grid here too: the ratio is per step, the probe 4x cheaper.
+    model = Deformer(cfg.replace(inference_steps=None), generator=torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(0)
+    total = min(max(points, 1), fused.PROBE_POINTS)
+    rows = min(16, total)
+    x = torch.rand(rows, total // rows, 3, generator=g) - 0.5
+    z = torch.randn(rows, cfg.latent_size, generator=g) * 0.3
+
+    def leg() -> float:
+        start = time.perf_counter()
+        if grad:
+            model.to_hub(x, z).square().sum().backward()
+        else:
+            with torch.no_grad():
+                model.to_hub(x, z)
+        return time.perf_counter() - start
+
+    best = {True: float("inf"), False: float("inf")}
+    for _ in range(3):  # the first round warms both paths up
+        for engine in (True, False):
+            with fused.forced(engine):
+                best[engine] = min(best[engine], leg())
+    return best[True], best[False]

@@ -46,8 +46,8 @@ import shutil
 import subprocess
 import tempfile
 import threading
-import time
 import warnings
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -65,6 +65,7 @@ ACTIVATIONS = {"elu": 0, "relu": 1, "leakyrelu": 2}
 _FLAGS = ("-O3", "-std=gnu11", "-fPIC", "-shared")
 MODES = ("off", "auto", "require")
 PROBE_POINTS = 8192  # the timing guard measures a leg of at most this many points (cost is linear above)
+Probe = Callable[[object, int, bool], tuple[float, float]]  # (cfg, points, grad) -> (engine s, torch s)
 TAPE_BUDGET = 1 << 30  # bytes of kept tape per leg; a larger leg's backward solves it again instead
 
 
@@ -410,9 +411,11 @@ def _static_support(cfg, points: Tensor, grad: bool) -> bool:
     )
 
 
-def supports(cfg, points: Tensor, grad: bool) -> bool:
+def supports(cfg, points: Tensor, grad: bool, probe: Probe | None = None) -> bool:
     """Whether a leg of a model with FlowConfig `cfg` on `points` runs on the fused engine: a configuration
-    it supports, built, and (mode auto) not slower here than the torch path."""
+    it supports, built, and (mode auto) not slower here than the torch path. `probe` times one leg on
+    both paths (the deformer's `time_leg`) where no decision is recorded yet; without it such a
+    configuration stays on the torch path."""
     if not _enabled or not _static_support(cfg, points, grad):
         return False
     if _forced is not None:
@@ -420,7 +423,7 @@ def supports(cfg, points: Tensor, grad: bool) -> bool:
     how = mode()
     if how == "off" or library() is None:
         return False
-    return how == "require" or _engine_wins(cfg, points.shape[0] * points.shape[1], grad)
+    return how == "require" or _engine_wins(cfg, points.shape[0] * points.shape[1], grad, probe)
 
 
 # ------------------------------------------------------------------------------------------------ guard
@@ -441,37 +444,7 @@ def _guard_key(cfg, points: int, grad: bool) -> str:
     )
 
 
-def _time_leg(cfg, points: int, grad: bool) -> tuple[float, float]:
-    """Seconds of one leg on the engine and on the torch path, best of two interleaved, on `points`
-    random points (at most PROBE_POINTS) of a freshly initialised network of cfg's shape."""
-    from .deformer import Deformer  # deformer imports this module
-
-    # Solves without gradient take the training grid here too: the ratio is per step, the probe 4x cheaper.
-    model = Deformer(cfg.replace(inference_steps=None), generator=torch.Generator().manual_seed(0))
-    g = torch.Generator().manual_seed(0)
-    total = min(max(points, 1), PROBE_POINTS)
-    rows = min(16, total)
-    x = torch.rand(rows, total // rows, 3, generator=g) - 0.5
-    z = torch.randn(rows, cfg.latent_size, generator=g) * 0.3
-
-    def leg() -> float:
-        start = time.perf_counter()
-        if grad:
-            model.to_hub(x, z).square().sum().backward()
-        else:
-            with torch.no_grad():
-                model.to_hub(x, z)
-        return time.perf_counter() - start
-
-    best = {True: float("inf"), False: float("inf")}
-    for _ in range(3):  # the first round warms both paths up
-        for engine in (True, False):
-            with forced(engine):
-                best[engine] = min(best[engine], leg())
-    return best[True], best[False]
-
-
-def _engine_wins(cfg, points: int, grad: bool) -> bool:
+def _engine_wins(cfg, points: int, grad: bool, probe: Probe | None) -> bool:
     """The timing guard: whether the engine beats the torch path for this network, gradient mode, size and
     thread count on this CPU: measured once per machine (cached beside the built engines), said once."""
     key = _guard_key(cfg, points, grad)
@@ -486,18 +459,22 @@ def _engine_wins(cfg, points: int, grad: bool) -> bool:
                 with _cache_lock(folder):
                     entry = _read_choices(table).get(key)
                     if entry is None:
-                        entry = _measure(cfg, points, grad)
+                        if probe is None:
+                            return False
+                        entry = _measure(cfg, points, grad, probe)
                         _write_choices(table, {**_read_choices(table), key: entry})
             except OSError as exc:  # a cache that cannot be written (disk full, ...): decided for this process only
                 warnings.warn(f"fused CPU engine: cannot record its timing in {table} ({exc})", stacklevel=3)
-                entry = entry or _measure(cfg, points, grad)
+                if entry is None and probe is None:
+                    return False
+                entry = entry or _measure(cfg, points, grad, probe)
             _choices[key] = entry["engine"]
             _say_choice(key, entry)
     return _choices[key]
 
 
-def _measure(cfg, points: int, grad: bool) -> dict:
-    engine_s, torch_s = _time_leg(cfg, points, grad)
+def _measure(cfg, points: int, grad: bool, probe: Probe) -> dict:
+    engine_s, torch_s = probe(cfg, points, grad)
     return {"engine_s": engine_s, "torch_s": torch_s, "engine": engine_s <= torch_s}
 
 

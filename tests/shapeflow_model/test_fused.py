@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from shapeflow_model import Deformer, FlowConfig, chamfer, fused
+from shapeflow_model.deformer import time_leg
 from shapeflow_model.losses import nearest_indices
 
 HERE = [t.name for t in fused.runnable_targets()]  # every target this CPU runs, best first
@@ -291,11 +292,11 @@ def test_the_timing_guard_keeps_the_faster_path_and_remembers_it(tmp_path, monke
         timed.append((points, grad))
         return 0.002, 0.001  # the engine twice as slow as the torch path
 
-    monkeypatch.setattr(fused, "_time_leg", engine_loses)
     cfg = FlowConfig.preset("light")
     model = Deformer(cfg, generator=torch.Generator().manual_seed(5))
     x, z = torch.rand(2, 50, 3) - 0.5, torch.randn(2, 32)
-    assert not fused.supports(cfg, x, grad=True)
+    assert not fused.supports(cfg, x, grad=True)  # no probe and nothing recorded: the torch path, untimed
+    assert not fused.supports(cfg, x, grad=True, probe=engine_loses)
     out = model.to_hub(x, z)
     with fused.disabled():
         assert torch.equal(out, model.to_hub(x, z))  # the torch path's own result
@@ -306,10 +307,9 @@ def test_the_timing_guard_keeps_the_faster_path_and_remembers_it(tmp_path, monke
     assert "torch path (2.0 ms vs torch path 1.0 ms)" in fused.describe()
     # another process on this machine reads the decision instead of timing again
     monkeypatch.setattr(fused, "_choices", {})
-    assert not fused.supports(cfg, x, grad=True) and timed == [(100, True)]
+    assert not fused.supports(cfg, x, grad=True, probe=engine_loses) and timed == [(100, True)]
     # where the engine wins it is used
-    monkeypatch.setattr(fused, "_time_leg", lambda cfg, points, grad: (0.001, 0.002))
-    assert fused.supports(cfg, torch.rand(4, 3000, 3), grad=False)
+    assert fused.supports(cfg, torch.rand(4, 3000, 3), grad=False, probe=lambda cfg, points, grad: (0.001, 0.002))
 
 
 def test_a_damaged_or_unwritable_timing_record_is_measured_again(tmp_path, monkeypatch):
@@ -317,11 +317,11 @@ def test_a_damaged_or_unwritable_timing_record_is_measured_again(tmp_path, monke
     monkeypatch.setenv("SHAPEFLOW_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(fused, "_choices", {})
     timed = []
-    monkeypatch.setattr(fused, "_time_leg", lambda cfg, points, grad: timed.append(points) or (0.001, 0.002))
+    probe = lambda cfg, points, grad: timed.append(points) or (0.001, 0.002)  # noqa: E731
     cfg, x = FlowConfig.preset("light"), torch.rand(2, 50, 3)
     key = fused._guard_key(cfg, 100, True)
     (tmp_path / "engine-choices.json").write_text(json.dumps({key: {"engine": "yes", "engine_s": -1}}))
-    assert fused.supports(cfg, x, grad=True) and timed == [100]  # the malformed entry is not trusted
+    assert fused.supports(cfg, x, grad=True, probe=probe) and timed == [100]  # the malformed entry is not trusted
     assert json.loads((tmp_path / "engine-choices.json").read_text())[key]["engine"] is True
     # a record that cannot be written (a full disk): the decision holds for this process, with a warning
     monkeypatch.setattr(fused, "_choices", {})
@@ -332,12 +332,12 @@ def test_a_damaged_or_unwritable_timing_record_is_measured_again(tmp_path, monke
 
     monkeypatch.setattr(fused, "_write_choices", disk_full)
     with pytest.warns(UserWarning, match="cannot record its timing"):
-        assert fused.supports(cfg, x, grad=True)
+        assert fused.supports(cfg, x, grad=True, probe=probe)
     assert timed == [100, 100]  # measured once, not again because it could not be written
 
 
 def test_the_real_guard_times_both_paths():
-    engine_s, torch_s = fused._time_leg(FlowConfig.preset("light"), 300, True)
+    engine_s, torch_s = time_leg(FlowConfig.preset("light"), 300, True)
     assert 0 < engine_s < 10 and 0 < torch_s < 10
 
 
