@@ -15,9 +15,9 @@
         timing guard chose, the same step on the torch path (fused engine off) and on each engine target
         this CPU runs (avx512, avx2, baseline: what SHAPEFLOW_CPU_CAPABILITY selects), a plain torchdiffeq
         step of the same configuration written from scratch (MLP on [x, z] per point, odeint rk4 x 4 per
-        leg, two legs, argmin-then-gather Chamfer, Adam; as ../shared/bench/plain_step.py), and a 2048^3
-        matmul for the ceiling. Prints medians, the ratio, GFLOP/s and % of the ceiling, and the s/step of
-        train_deformation_space itself.
+        leg, two legs, argmin-then-gather Chamfer, Adam: the plain step the speed target is stated
+        against), and a 2048^3 matmul for the ceiling. Prints medians, the ratio, GFLOP/s and % of the
+        ceiling, and the s/step of train_deformation_space itself.
 
     Training quality (held-out ratio, SMS gain, per recipe change): bench/ablate_train.py.
 
@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -41,8 +40,6 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from shapeflow_model import Deformer, FlowConfig, TrainConfig, chamfer, train_deformation_space  # noqa: E402
 from shapeflow_model.deformer import default_device  # noqa: E402  # an internal: where the model trains
@@ -447,7 +444,7 @@ def run_compare(args) -> str:
         f"(3 x 64 ELU on [x, z], latent 32), rk4 x {cfg.steps} per leg, two legs (to the hub and from it), "
         "squared Chamfer by argmin-then-gather, backward, Adam",
         "- plain torchdiffeq: nn.Linear MLP on the concatenated [x, z], `odeint(..., method='rk4')` per leg "
-        "(as ../shared/bench/plain_step.py); project: `Deformer.pair` + `chamfer` (what "
+        "(the plain step the speed target is stated against); project: `Deformer.pair` + `chamfer` (what "
         "`train_deformation_space` runs) on the path the engine's timing guard chose"
         + ("" if engine else " (the engine is NOT AVAILABLE on this machine: the torch path ran)")
         + f"; project, torch path: the engine off (`SHAPEFLOW_FUSED=0`); project on each target this CPU runs "

@@ -18,16 +18,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from shapeflow_model import Deformer, FlowConfig, chamfer, fused  # noqa: E402
+from shapeflow_model import Deformer, FlowConfig, chamfer, fused
 
 # (TILE, PB, NB, RB, keep tape): TILE a multiple of PB; the dense blocks hold PB x NB accumulators
 CANDIDATES = [
