@@ -1,4 +1,4 @@
-"""Known-answer tests of the geometry steps (pipeline/geometry.py)."""
+"""Known-answer tests of the geometry steps (pipeline/geometry/)."""
 
 from __future__ import annotations
 
