@@ -25,10 +25,10 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from ._impl.collectives import SINGLE, setup, teardown, wants_cuda
 from ._impl.checkpoint import save_checkpoint
-from .config import FlowConfig, TrainConfig, check_world_size
+from ._impl.collectives import SINGLE, setup, teardown, wants_cuda
 from ._impl.errors import CheckpointError, ConfigError, ShapeFlowError, TrainingError
+from .config import FlowConfig, TrainConfig, check_world_size
 from .training import TrainResult, train_deformation_space
 
 PROGRESS = "shapeflow-progress "  # rank 0's progress lines on stdout (--progress)
