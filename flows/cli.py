@@ -143,7 +143,7 @@ def _quiet_console() -> None:
 def cmd_stage(args: argparse.Namespace) -> int:
     """One declared stage on one catalog (or, for a stage that needs none, on the one --catalog names)."""
     from flows.cluster import dask_cluster, dask_task_runner
-    from flows.registry import by_name, check, describe, flow_parameters, load_catalog, load_flow, prepare
+    from flows.registry import by_name, describe, flow_parameters, load_catalog, load_flow, prepare
     from flows.runtime import prefect_api
 
     stage = by_name()[args.command]
@@ -159,8 +159,7 @@ def cmd_stage(args: argparse.Namespace) -> int:
     catalog = load_catalog(args.catalog_file, args.catalog)
     home = _prefect_home(catalog)
     _quiet_console()
-    check(stage, catalog, options)  # before any server starts
-    params = prepare(stage, catalog, options)  # the options resolved once: the flow gets the result
+    params = prepare(stage, catalog, options)  # checked and resolved once, before any server starts
     run_flow = load_flow(stage)
     dask = (getattr(args, "dask_address", None), getattr(args, "workers", 1))
     with _writer(args, catalog), prefect_api(home), dask_cluster(*dask) as cluster:
@@ -174,7 +173,7 @@ def cmd_stage(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from flows.pipeline import pipeline_flow
-    from flows.registry import RUN_OPTIONS, by_name, check, describe, load_catalog, parse_stages
+    from flows.registry import RUN_OPTIONS, by_name, describe, load_catalog, parse_stages, prepare, run_options
     from flows.runtime import prefect_api
 
     catalog = load_catalog(args.catalog_file, args.catalog)
@@ -182,8 +181,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     _quiet_console()
     given = {option.param: getattr(args, option.param) for option in RUN_OPTIONS}
     declared = by_name()
-    for name in parse_stages(args.stages):
-        check(declared[name], catalog, given)
+    # each stage's parameters checked and resolved once, before any server starts; the flow runs with them
+    prepared = {
+        name: prepare(declared[name], catalog, run_options(declared[name], given)) for name in parse_stages(args.stages)
+    }
     with _writer(args, catalog), prefect_api(home):
         run = pipeline_flow(
             catalog_name=args.catalog,
@@ -193,6 +194,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             stages=args.stages,
             dask_address=args.dask_address,
             workers=args.workers,
+            prepared=prepared,
             **given,
         )
     print()

@@ -20,7 +20,7 @@ from prefect import flow, get_run_logger
 
 from flows.cluster import dask_cluster, dask_task_runner
 from flows.environment import QUIET_ENV
-from flows.registry import by_name, check, flow_parameters, load_catalog, load_flow, parse_stages, run_options
+from flows.registry import by_name, flow_parameters, load_catalog, load_flow, parse_stages, prepare, run_options
 from flows.runtime import catalog_slot, private_server
 from pipeline.errors import ConfigError, ShapeFlowError
 from pipeline.files import write_json
@@ -47,8 +47,11 @@ def pipeline_flow(
     queue: bool = True,
     world_size: int | None = None,
     gpus: int | None = None,
+    prepared: dict[str, dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """Run the chosen stages on one catalog. Returns {stage: summary} plus the run's timing."""
+    """Run the chosen stages on one catalog. Returns {stage: summary} plus the run's timing. `prepared`: each
+    stage's flow parameters as the caller resolved them from these options (the CLI, before its server
+    started); None (a deployment): resolved here, before anything starts."""
     started = time.perf_counter()
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
@@ -64,8 +67,10 @@ def pipeline_flow(
         "world_size": world_size,
         "gpus": gpus,
     }
-    for stage in chosen:
-        check(stage, catalog, options)
+    given = prepared or {}
+    prepared = {
+        s.name: given[s.name] if s.name in given else prepare(s, catalog, run_options(s, options)) for s in chosen
+    }
     summaries: dict[str, Any] = {}
     with contextlib.ExitStack() as holds:
         # A server of this command's own is no one else's: its store lock serialises the writers, and a slot
@@ -83,8 +88,9 @@ def pipeline_flow(
             run_flow = load_flow(stage)
             if stage.dask:
                 run_flow = run_flow.with_options(task_runner=dask_task_runner(cluster))
-            # each stage gets the run-wide options it declares (and the summaries so far, if it reads them)
-            params = run_options(stage, options) | ({"run": summaries} if stage.run_summary else {})
+            # each stage gets its prepared parameters: the run-wide options it declares, resolved (and the
+            # summaries so far, if it reads them)
+            params = prepared[stage.name] | ({"run": summaries} if stage.run_summary else {})
             RUNNING["stage"] = stage.name  # what a failure the command reports happened in (flows.cli)
             result = run_flow(**flow_parameters(stage, catalog_name, catalog_file, show_progress, params))
             result["stage_seconds"] = time.perf_counter() - t0

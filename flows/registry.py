@@ -124,7 +124,11 @@ def check(stage: Stage, catalog: Catalog, options: dict[str, Any]) -> None:
 
 
 def prepare(stage: Stage, catalog: Catalog | None, options: dict[str, Any]) -> dict[str, Any]:
-    """The flow's parameters from the command's options: resolved once by the stage's `prepare` (the
-    catalog's section with the overrides applied), else the options as they are."""
+    """The flow's parameters from the command's options, resolved once before any server starts: by the
+    stage's `prepare` (which checks them: the catalog's section with the overrides applied, train's and
+    reconstruct's configs), else its `check` and the options as they are."""
     own = getattr(hooks(stage), "prepare", None)
-    return own(catalog, options) if own is not None else options
+    if own is not None:
+        return own(catalog, options)
+    check(stage, catalog, options)
+    return options

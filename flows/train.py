@@ -25,12 +25,16 @@ from pipeline.errors import StoreError
 from pipeline.files import content_key
 from pipeline.records import ModelManifest, preprocessed
 from pipeline.stages import train
+from pipeline.stages.train import TrainRun
 from shapeflow_model import fused
 
 
-def check(catalog: Catalog, preset: str | None = None, steps: int | None = None, **options: Any) -> None:
-    settings = catalog.config("train")  # an unknown preset or a bad world size is refused before any server starts
-    settings.parallel(settings.configs(preset, steps)[0], options.get("world_size"), options.get("gpus"))
+def prepare(catalog: Catalog, options: dict[str, Any]) -> dict[str, Any]:
+    """The flow's parameters: the run's configs resolved once (an unknown preset, a bad step count or world
+    size refused here, before any server starts) in place of --preset, --steps, --world-size and --gpus."""
+    given = {k: options.get(k) for k in ("preset", "steps", "world_size", "gpus")}
+    rest = {k: v for k, v in options.items() if k not in given}
+    return rest | {"configs": catalog.config("train").resolve(**given)}
 
 
 @task(name="train-deformation-space", cache_policy=NO_CACHE)
@@ -76,19 +80,22 @@ def embed_task(catalog: Catalog, model: ModelManifest, latents: dict, refs: list
 def train_flow(
     catalog_name: str,
     catalog_file: str = "data_catalog.yaml",
-    preset: str | None = None,
-    steps: int | None = None,
+    configs: TrainRun | None = None,
     retrain: bool = False,
     show_progress: bool = True,
+    preset: str | None = None,
+    steps: int | None = None,
     world_size: int | None = None,
     gpus: int | None = None,
 ) -> dict[str, Any]:
-    """Train (or reuse, or extend by embedding) the catalog's deformation space. Returns a summary."""
+    """Train (or reuse, or extend by embedding) the catalog's deformation space with `configs` (resolved by
+    `prepare`; None: resolved here from the catalog and `preset`, `steps`, `world_size`, `gpus`). Returns
+    a summary."""
     started = time.perf_counter()
     catalog = load_catalog(catalog_file, catalog_name)
     settings: train.TrainSettings = catalog.config("train")
-    train_cfg, flow_cfg = settings.configs(preset, steps)
-    world_size, gpus = settings.parallel(train_cfg, world_size, gpus)
+    configs = configs or settings.resolve(preset, steps, world_size, gpus)
+    train_cfg, flow_cfg, world_size, gpus = configs.train, configs.flow, configs.world_size, configs.gpus
     shapes = preprocessed(catalog.store_path, catalog.name)
     if len(shapes.ready) < 2:
         raise StoreError(f"catalog {catalog.name!r}: training needs at least 2 preprocessed shapes")
@@ -143,8 +150,7 @@ def train_flow(
             latents.update(new)
             origins.update({sid: "embedded" for sid in new})
             summary["embedded"] = sorted(new)
-    preset = preset or settings.preset
-    model = train.record_model(catalog.layout, checkpoint, latents, origins, pkeys, key, preset, history)
+    model = train.record_model(catalog.layout, checkpoint, latents, origins, pkeys, key, configs.preset, history)
     observe.materialize(
         Path(model.checkpoint).parent,
         f"model {catalog.name}",

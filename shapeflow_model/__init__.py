@@ -17,7 +17,7 @@ from typing import Any
 PUBLIC: dict[str, tuple[str, ...]] = {
     "_impl.errors": ("ShapeFlowError", "ConfigError", "CheckpointError", "TrainingError"),
     # configs with presets "light" / "paper"
-    "config": ("FlowConfig", "TrainConfig", "check_world_size"),
+    "config": ("FlowConfig", "TrainConfig", "EmbedConfig", "check_world_size", "load_config", "config_dict"),
     # the deformer and chunked / batched inference
     "deformer": ("Deformer", "deform_points"),
     "_impl.inference": ("deform_many",),

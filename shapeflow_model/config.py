@@ -4,6 +4,13 @@ Both are frozen dataclasses with a JSON-able `to_dict` and a strict `from_dict` 
 refused with the list of valid ones), so that a checkpoint can carry its configuration as plain JSON
 and a resumed run can prove it trains the same model.
 
+`load_config(cls, data, where)` is the project's one strict loader of frozen configs (these, PoseConfig,
+ReconstructConfig, and every catalog section of the pipeline): it refuses unknown keys (listing the valid
+ones), checks every value against the field's type hint (an int is accepted for a float and becomes one,
+so that equal configs compare and hash equal; a list becomes a tuple), then lets the class check its own
+ranges. Every mistake raises one error, `ConfigError`, that names `where` (e.g. "data_catalog.yaml:
+catalog 'demo'.assets") and the key. `config_dict` is its inverse (tuples as lists).
+
 Presets by name: `FlowConfig.preset("light" | "paper")`, `TrainConfig.preset("light" | "paper")`.
 `light` is the CPU default (its recipe measured in experiments/results/train_ablation.md);
 `paper` holds the paper's ShapeNet sizes and is meant for a GPU.
@@ -13,8 +20,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
+import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 from ._impl.errors import ConfigError
 
@@ -31,19 +41,78 @@ EMBED_INITS: tuple[str, ...] = ("nearest", "random")
 LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")
 
 
-def _from_dict(cls: type, data: dict[str, Any]) -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(f"{cls.__name__}.from_dict expects a dict, got {type(data).__name__}")
-    valid = [f.name for f in fields(cls)]
-    unknown = sorted(set(data) - set(valid))
+C = TypeVar("C")
+
+_KIND_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+
+
+def _coerce(value: Any, hint: Any, name: str) -> Any:
+    """`value` checked against type hint `hint` (coerced where lossless); ConfigError naming `name`."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any or isinstance(hint, typing.TypeVar):
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        options = [a for a in args if a is not type(None)]
+        for option in options:
+            try:
+                return _coerce(value, option, name)
+            except ConfigError:
+                continue
+        words = " or ".join(_KIND_WORDS.get(a, getattr(a, "__name__", str(a))) for a in options)
+        raise ConfigError(f"{name} must be {words}{' or null' if type(None) in args else ''}, got {value!r}")
+    if hint in _KIND_WORDS:
+        ok = isinstance(value, hint) and (hint is bool or not isinstance(value, bool))
+        if hint is float and isinstance(value, int) and not isinstance(value, bool):
+            return float(value)
+        if not ok:
+            raise ConfigError(f"{name} must be {_KIND_WORDS[hint]}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{name} must be a list, got {value!r}")
+        item = args[0] if args else Any
+        return tuple(_coerce(v, item, f"{name}[{k}]") for k, v in enumerate(value))
+    if origin is dict or hint is dict:
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{name} must be a mapping, got {value!r}")
+        return dict(value)
+    return value
+
+
+def load_config(cls: type[C], data: Mapping[str, Any] | None, where: str | None = None) -> C:
+    """An instance of the frozen dataclass `cls` from `data` (None: the defaults). See the module doc."""
+    where = where or cls.__name__
+    data = {} if data is None else data
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+    names = [f.name for f in dataclasses.fields(cls) if f.init]
+    unknown = sorted(set(map(str, data)) - set(names))
     if unknown:
-        raise ConfigError(f"{cls.__name__}: unknown key(s) {unknown}; valid keys are {valid}")
-    kwargs = dict(data)
-    for f in fields(cls):
-        # JSON has no tuples: lists come back for tuple-typed fields.
-        if f.name in kwargs and isinstance(kwargs[f.name], list):
-            kwargs[f.name] = tuple(kwargs[f.name])
-    return cls(**kwargs)
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; valid keys are {names}")
+    hints = typing.get_type_hints(cls)
+    try:
+        kwargs = {key: _coerce(value, hints.get(key, Any), key) for key, value in data.items()}
+        return cls(**kwargs)
+    except ConfigError as exc:
+        message = str(exc)
+        raise ConfigError(message if message.startswith(where) else f"{where}: {message}") from None
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from exc
+
+
+def config_dict(config: Any) -> dict[str, Any]:
+    """The JSON form of a config dataclass (tuples as lists): what `load_config` reads back."""
+    return {
+        f.name: list(v) if isinstance(v := getattr(config, f.name), tuple) else v
+        for f in dataclasses.fields(config)
+        if f.init
+    }
+
+
+def _from_dict(cls: type, data: dict[str, Any]) -> Any:
+    return load_config(cls, data, cls.__name__)
 
 
 def _to_dict(obj: Any) -> dict[str, Any]:
@@ -180,6 +249,43 @@ class FlowConfig:
 
     def replace(self, **changes: Any) -> FlowConfig:
         return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class EmbedConfig:
+    """How new shapes are embedded into a trained space (`embed_shapes`: only their latents move, the network
+    frozen). Training's held-out validation and reconstruction each make theirs (`TrainConfig.embedding`,
+    `ReconstructConfig.embedding`); the pipeline's embedding of new catalog shapes uses it directly."""
+
+    iterations: int = 30  # Adam updates of the new latents
+    lr: float = 1e-2  # their learning rate
+    init_std: float = 1e-4  # the std of their N(0, std^2) start
+    refs: int = 4  # reference (training) shapes each new shape is compared with per iteration
+    ref_pool: int = 32  # at most this many references, drawn once
+    points_per_shape: int = 512  # points sampled per shape and iteration
+    chamfer: str = "squared"  # the Chamfer of the objective: "squared" or "l1"
+    seed: int = 0  # seed of the pool, the start and every sample
+    init: str = "random"  # "random" (the paper) or "nearest": start at the nearest reference's latent
+
+    def __post_init__(self) -> None:
+        for name in ("refs", "ref_pool", "points_per_shape"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"EmbedConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if int(self.iterations) < 0:
+            raise ConfigError(f"EmbedConfig.iterations must be >= 0, got {self.iterations}")
+        if not (float(self.lr) > 0 and float(self.init_std) > 0):
+            raise ConfigError(f"EmbedConfig.lr and init_std must be > 0, got {self.lr}, {self.init_std}")
+        if self.chamfer not in CHAMFER_KINDS:
+            raise ConfigError(f"EmbedConfig.chamfer: unknown kind {self.chamfer!r}; valid are {list(CHAMFER_KINDS)}")
+        if self.init not in EMBED_INITS:
+            raise ConfigError(f"EmbedConfig.init: unknown init {self.init!r}; valid are {list(EMBED_INITS)}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> EmbedConfig:
+        return _from_dict(cls, data)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_dict(self)
 
 
 def check_world_size(batch_pairs: int, world_size: int) -> None:
@@ -353,6 +459,19 @@ class TrainConfig:
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)
+
+    def embedding(self, seed: int) -> EmbedConfig:
+        """The embedding of the held-out validation shapes (every `val_every` steps)."""
+        return EmbedConfig(
+            iterations=self.val_fit_steps,
+            lr=self.embed_lr,
+            init_std=self.embed_init_std,
+            refs=self.val_refs,
+            points_per_shape=self.val_fit_points,
+            chamfer=self.chamfer,
+            seed=seed,
+            init=self.embed_init,
+        )
 
     def lr_factor(self, step: int) -> float:
         """Multiplier of the base learning rates for the update that makes step `step` + 1 (step from 0)."""

@@ -9,17 +9,19 @@ hub images Phi_i0(X_i) do not depend on z_n and are computed once.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from .config import EMBED_INITS, ConfigError
-from .deformer import Deformer
 from ._impl.errors import TrainingError
-from .losses import chamfer
 from ._impl.sampling import PointBank
+from .config import ConfigError, EmbedConfig
+from .deformer import Deformer
+from .losses import chamfer
 
 
 def _nearest_reference_latents(
@@ -65,24 +67,27 @@ class EmbedResult:
     final: dict[str, float] = field(default_factory=dict)
 
 
+def _embedding(cfg: EmbedConfig | None, changes: dict[str, Any]) -> EmbedConfig:
+    """`cfg` (default: EmbedConfig()) with `changes` to its fields; ConfigError naming an unknown one."""
+    cfg = cfg or EmbedConfig()
+    unknown = sorted(set(changes) - {f.name for f in fields(EmbedConfig)})
+    if unknown:
+        raise ConfigError(f"embed_shapes: unknown setting(s) {unknown}; EmbedConfig's are {list(cfg.to_dict())}")
+    return dataclasses.replace(cfg, **changes) if changes else cfg
+
+
 def embed_shapes(
     model: Deformer,
     train_latents: Mapping[str, Tensor],
     train_points: Mapping[str, object],
     new_points: Mapping[str, object],
+    cfg: EmbedConfig | None = None,
     *,
-    iterations: int = 30,
-    lr: float = 1e-2,
-    init_std: float = 1e-4,
-    refs: int = 4,
-    ref_pool: int = 32,
-    points_per_shape: int = 512,
-    chamfer_kind: str = "squared",
-    seed: int = 0,
     score: bool = True,
-    init: str = "random",
+    **changes: Any,
 ) -> EmbedResult:
-    """Fit latent codes for `new_points` {id: (N, 3)} against the training shapes (network frozen).
+    """Fit latent codes for `new_points` {id: (N, 3)} against the training shapes (network frozen), as
+    `cfg` (an `EmbedConfig`; default its defaults) with `changes` to its fields says.
 
     train_latents {id: (c,)} and train_points {id: (N, 3)}: the references (ids present in both);
     a pool of at most `ref_pool` of them is drawn once, and each iteration compares every new shape with
@@ -94,6 +99,7 @@ def embed_shapes(
     The objective is a sum over new shapes, so each shape's fit does not depend on the others in the batch
     (except through an adaptive solver's shared step sizes).
     """
+    cfg = _embedding(cfg, changes)
     if not new_points:
         return EmbedResult({})
     ref_ids = [sid for sid in train_latents if sid in train_points]
@@ -101,10 +107,10 @@ def embed_shapes(
         raise TrainingError("embed_shapes: no reference shape has both a latent code and points")
     dev = model.device
     dtype = next(model.parameters()).dtype
-    gen = torch.Generator().manual_seed(int(seed))
-    pool_idx = torch.randperm(len(ref_ids), generator=gen)[: max(1, min(ref_pool, len(ref_ids)))]
+    gen = torch.Generator().manual_seed(int(cfg.seed))
+    pool_idx = torch.randperm(len(ref_ids), generator=gen)[: max(1, min(cfg.ref_pool, len(ref_ids)))]
     pool = [ref_ids[int(k)] for k in pool_idx]
-    n_pts = int(points_per_shape)
+    n_pts = int(cfg.points_per_shape)
     c = model.cfg.latent_size
 
     ref_bank = PointBank(pool, train_points, dev)
@@ -112,21 +118,19 @@ def embed_shapes(
     new_ids = list(new_points)
     new_bank = PointBank(new_ids, new_points, dev)
     m, p = len(new_ids), len(pool)
-    k_refs = max(1, min(int(refs), p))
+    k_refs = max(1, min(int(cfg.refs), p))
 
     with torch.no_grad():
         x_ref = ref_bank.sample(torch.arange(p), n_pts, gen).to(dtype)
         h_ref = model.to_hub(x_ref, z_ref)  # Phi_i0(X_i): fixed during the fit
 
-    z = (torch.randn(m, c, generator=gen) * init_std).to(dev, dtype)
-    if init == "nearest":
+    z = (torch.randn(m, c, generator=gen) * cfg.init_std).to(dev, dtype)
+    if cfg.init == "nearest":
         z = z + _nearest_reference_latents(
-            new_bank, ref_ids, train_points, train_latents, n_pts, gen, dev, dtype, chamfer_kind
+            new_bank, ref_ids, train_points, train_latents, n_pts, gen, dev, dtype, cfg.chamfer
         )
-    elif init != "random":
-        raise ConfigError(f"embed_shapes: unknown init {init!r}; valid are {list(EMBED_INITS)}")
     z = z.requires_grad_(True)
-    opt = torch.optim.Adam([z], lr=lr)
+    opt = torch.optim.Adam([z], lr=cfg.lr)
 
     def objective(z: Tensor, x_new: Tensor, pick: Tensor) -> Tensor:
         """Per new shape: mean over its references of both Chamfer terms. pick (m, k) into the pool."""
@@ -139,11 +143,11 @@ def embed_shapes(
         lats = torch.cat((z_ref[flat], z_rep))
         out = model.from_hub(states, lats)
         targets = torch.cat((x_ref[flat], x_new.repeat_interleave(k, dim=0)))
-        per_row = chamfer(out, targets, chamfer_kind)
+        per_row = chamfer(out, targets, cfg.chamfer)
         return (per_row[: m * k] + per_row[m * k :]).reshape(m, k).mean(1)
 
     losses: list[float] = []
-    for _ in range(int(iterations)):
+    for _ in range(int(cfg.iterations)):
         x_new = new_bank.sample(torch.arange(m), n_pts, gen).to(dtype)
         pick = torch.argsort(torch.rand(m, p, generator=gen), dim=1)[:, :k_refs]
         per_shape = objective(z, x_new, pick)

@@ -28,10 +28,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .config import SMOOTH_ACTIVATIONS, ConfigError, FlowConfig
-from .deformer import Deformer, resolve_device
 from ._impl.errors import TrainingError
 from ._impl.geometry import enclosed_volume
+from .config import SMOOTH_ACTIVATIONS, ConfigError, FlowConfig, load_config
+from .deformer import Deformer, resolve_device
 from .losses import mesh_edges
 
 #: progress(step, loss): called after every training step.
@@ -127,13 +127,7 @@ class PoseConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PoseConfig:
-        if not isinstance(data, Mapping):
-            raise ConfigError(f"PoseConfig.from_dict expects a mapping, got {type(data).__name__}")
-        valid = [f.name for f in fields(cls)]
-        unknown = sorted(set(data) - set(valid))
-        if unknown:
-            raise ConfigError(f"PoseConfig: unknown key(s) {unknown}; valid keys are {valid}")
-        return cls(**dict(data))
+        return load_config(cls, data, cls.__name__)
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> PoseConfig:

@@ -30,13 +30,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .config import CHAMFER_KINDS, ConfigError
-from .deformer import Deformer
-from .embedding import embed_shapes
 from ._impl.errors import TrainingError
 from ._impl.latents import nearest_to_latent
-from .losses import chamfer
 from ._impl.sampling import PointBank, as_points
+from .config import CHAMFER_KINDS, ConfigError, EmbedConfig, load_config
+from .deformer import Deformer
+from .embedding import embed_shapes
+from .losses import chamfer
 
 #: retrieval modes of ReconstructConfig.retrieval.
 RETRIEVALS: tuple[str, ...] = ("latent", "fit")
@@ -107,13 +107,20 @@ class ReconstructConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> ReconstructConfig:
-        if not isinstance(data, Mapping):
-            raise ConfigError(f"ReconstructConfig.from_dict expects a mapping, got {type(data).__name__}")
-        valid = [f.name for f in fields(cls)]
-        unknown = sorted(set(data) - set(valid))
-        if unknown:
-            raise ConfigError(f"ReconstructConfig: unknown key(s) {unknown}; valid keys are {valid}")
-        return cls(**dict(data))
+        return load_config(cls, data, cls.__name__)
+
+    def embedding(self) -> EmbedConfig:
+        """The batched embedding of the observations (the network frozen)."""
+        return EmbedConfig(
+            iterations=self.embed_iterations,
+            lr=self.embed_lr,
+            init_std=self.embed_init_std,
+            refs=self.embed_refs,
+            ref_pool=self.ref_pool,
+            points_per_shape=self.points_per_shape,
+            chamfer=self.chamfer,
+            seed=self.seed,
+        )
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> ReconstructConfig:
@@ -304,14 +311,7 @@ def embed_observations(
         {sid: torch.as_tensor(train_latents[sid]).reshape(-1) for sid in ref_ids},
         {sid: train_points[sid] for sid in ref_ids},
         dict(observations),
-        iterations=cfg.embed_iterations,
-        lr=cfg.embed_lr,
-        init_std=cfg.embed_init_std,
-        refs=cfg.embed_refs,
-        ref_pool=cfg.ref_pool,
-        points_per_shape=cfg.points_per_shape,
-        chamfer_kind=cfg.chamfer,
-        seed=cfg.seed,
+        cfg.embedding(),
         score=False,
     )
     latents = {oid: v.detach().cpu().numpy().astype(np.float32) for oid, v in emb.latents.items()}

@@ -28,12 +28,12 @@ from torch import Tensor
 
 from ._impl import collectives
 from ._impl.checkpoint import build_deformer, read_checkpoint, save_checkpoint
+from ._impl.errors import CheckpointError, TrainingError
+from ._impl.sampling import PointBank, as_points, mirror_duplicate
 from .config import FlowConfig, TrainConfig
 from .deformer import Deformer
 from .embedding import embed_shapes
-from ._impl.errors import CheckpointError, TrainingError
 from .losses import chamfer, mesh_edges
-from ._impl.sampling import PointBank, as_points, mirror_duplicate
 
 #: progress(step, loss, val_ratio or None): called after every step.
 ProgressFn = Callable[[int, float, float | None], None]
@@ -312,15 +312,8 @@ class _Validator:
             train_lat,
             {s: self.points[s] for s in run.train_ids},
             {s: self.points[s] for s in run.val_ids},
-            iterations=cfg.val_fit_steps,
-            lr=cfg.embed_lr,
-            init_std=cfg.embed_init_std,
-            refs=cfg.val_refs,
-            points_per_shape=cfg.val_fit_points,
-            chamfer_kind=cfg.chamfer,
-            seed=int(cfg.seed) * 1000003 + run.step,
+            cfg.embedding(seed=int(cfg.seed) * 1000003 + run.step),
             score=False,
-            init=cfg.embed_init,
         )
         lat = {**train_lat, **{s: v.to(run.device) for s, v in emb.latents.items()}}
         c_flow, c_id = self._score(self.pairs, lat)

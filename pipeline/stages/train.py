@@ -67,6 +67,19 @@ class TrainSettings:
         # not after preprocessing.
         self.parallel(self.configs()[0])
 
+    def resolve(
+        self,
+        preset: str | None = None,
+        steps: int | None = None,
+        world_size: int | None = None,
+        gpus: int | None = None,
+    ) -> TrainRun:
+        """The run's configs, resolved once from the section and the command's options (checked here: an
+        unknown preset, a bad step count or world size is a ConfigError); the flow receives the result."""
+        train_cfg, flow_cfg = self.configs(preset, steps)
+        world, gpus = self.parallel(train_cfg, world_size, gpus)
+        return TrainRun(preset or self.preset, train_cfg, flow_cfg, world, gpus)
+
     def configs(self, preset: str | None = None, steps: int | None = None) -> tuple[TrainConfig, FlowConfig]:
         """(TrainConfig, FlowConfig) of `preset` (default: the section's) with the section's overrides."""
         preset = preset or self.preset
@@ -88,6 +101,18 @@ class TrainSettings:
             raise ConfigError(f"world_size {world} is more than gpus {gpus}: each rank trains on a GPU of its own")
         check_world_size(train_cfg.batch_pairs, world)
         return world, gpus
+
+
+@dataclass(frozen=True)
+class TrainRun:
+    """A train run's configs as `TrainSettings.resolve` made them: the preset's, with the catalog section's
+    overrides and the command's (--preset, --steps, --world-size, --gpus) applied once."""
+
+    preset: str
+    train: TrainConfig
+    flow: FlowConfig
+    world_size: int = 1
+    gpus: int = 0
 
 
 def config_key(train_cfg: TrainConfig, flow_cfg: FlowConfig) -> str:

@@ -80,3 +80,44 @@ def test_identity_dict_ignores_runtime_fields():
     b = TrainConfig(steps=99, device="auto", checkpoint_every=7, max_seconds=3.0)
     assert a.identity_dict() == b.identity_dict()
     assert a.identity_dict() != TrainConfig(lr_net=2e-3).identity_dict()
+
+
+def test_one_strict_loader_reads_every_config():
+    """Issue 21: FlowConfig, TrainConfig, EmbedConfig, PoseConfig, ReconstructConfig and every catalog section
+    are read by the one loader (unknown keys refused with the valid ones, types checked, ints made floats)."""
+    import pipeline.config
+    import shapeflow_model
+    from shapeflow_model import EmbedConfig, ReconstructConfig, load_config
+    from shapeflow_model.pose import PoseConfig
+
+    assert pipeline.config.load_config is load_config is shapeflow_model.config.load_config
+    for cls in (FlowConfig, TrainConfig, EmbedConfig, PoseConfig, ReconstructConfig):
+        with pytest.raises(ConfigError, match=rf"{cls.__name__}: unknown key\(s\) \['nope'\]; valid keys are"):
+            cls.from_dict({"nope": 1})
+    with pytest.raises(ConfigError, match="TrainConfig: steps must be an integer, got 'ten'"):
+        TrainConfig.from_dict({"steps": "ten"})
+    assert EmbedConfig.from_dict({"lr": 1}).lr == 1.0 and isinstance(EmbedConfig.from_dict({"lr": 1}).lr, float)
+    assert FlowConfig.from_dict({"widths": [8, 8]}).widths == (8, 8)
+
+
+def test_the_embedding_settings_travel_together():
+    from shapeflow_model import EmbedConfig, ReconstructConfig
+
+    train = TrainConfig.preset("light")
+    val = train.embedding(seed=7)
+    assert (val.iterations, val.lr, val.init_std, val.refs) == (
+        train.val_fit_steps,
+        train.embed_lr,
+        1e-4,
+        train.val_refs,
+    )
+    assert (val.points_per_shape, val.chamfer, val.seed, val.init) == (
+        train.val_fit_points,
+        train.chamfer,
+        7,
+        "nearest",
+    )
+    rec = ReconstructConfig(embed_iterations=5, embed_refs=3, ref_pool=9, seed=2).embedding()
+    assert rec == EmbedConfig(iterations=5, refs=3, ref_pool=9, points_per_shape=512, seed=2)
+    with pytest.raises(ConfigError, match="EmbedConfig.init: unknown init 'zeros'"):
+        EmbedConfig(init="zeros")

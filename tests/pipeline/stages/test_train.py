@@ -162,3 +162,18 @@ def test_the_latent_table_is_named_by_the_checkpoint_bytes_not_its_path(tiny_spa
         )
         names.append(Path(recorded.latent_table).name)
     assert names[0] == names[1]
+
+
+def test_a_run_s_configs_are_resolved_once():
+    """Issue 21: the section, the preset and the command's options become one TrainRun (checked there); the
+    flow receives it and resolves nothing again."""
+    run = train.TrainSettings(train={"steps": 7}, gpus=2).resolve(preset="paper", steps=9)
+    assert isinstance(run, train.TrainRun) and (run.preset, run.train.steps, run.world_size, run.gpus) == (
+        "paper",
+        9,
+        2,
+        2,
+    )
+    assert run.flow == train.TrainSettings().configs("paper")[1]
+    with pytest.raises(ConfigError, match="steps"):
+        train.TrainSettings().resolve(steps=0)
