@@ -40,9 +40,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from shapeflow_model._impl.deformer import default_device  # noqa: E402  # an internal: where the model trains
 
 from shapeflow_model import Deformer, FlowConfig, TrainConfig, chamfer, train_deformation_space  # noqa: E402
-from shapeflow_model.deformer import default_device  # noqa: E402  # an internal: where the model trains
 
 SOLVERS = {
     "dopri5": {"solver": "dopri5", "rtol": 1e-4, "atol": 1e-4},

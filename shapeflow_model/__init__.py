@@ -19,14 +19,14 @@ PUBLIC: dict[str, tuple[str, ...]] = {
     # configs with presets "light" / "paper"
     "config": ("FlowConfig", "TrainConfig", "EmbedConfig", "check_world_size", "load_config", "config_dict"),
     # the deformer and chunked / batched inference
-    "deformer": ("Deformer", "deform_points"),
+    "_impl.deformer": ("Deformer", "deform_points"),
     "_impl.inference": ("deform_many",),
     # training (checkpoints, resume, held-out validation); a trained model + latent table from a checkpoint
     "training": ("train_deformation_space", "TrainResult"),
     "_impl.checkpoint": ("load_model", "read_checkpoint", "ModelInfo"),
     # encoder-free embedding of new point clouds
     "embedding": ("embed_shapes", "EmbedResult"),
-    "losses": ("chamfer", "edge_length_loss", "mesh_edges"),
+    "_impl.losses": ("chamfer", "edge_length_loss", "mesh_edges"),
     # latent-table queries
     "_impl.latents": ("choose_templates", "nearest_in_latent", "nearest_to_latent"),
     "_impl.geometry": ("enclosed_volume",),

@@ -28,12 +28,12 @@ from torch import Tensor
 
 from ._impl import collectives
 from ._impl.checkpoint import build_deformer, read_checkpoint, save_checkpoint
+from ._impl.deformer import Deformer
 from ._impl.errors import CheckpointError, TrainingError
+from ._impl.losses import chamfer, mesh_edges
 from ._impl.sampling import PointBank, as_points, mirror_duplicate
 from .config import FlowConfig, TrainConfig
-from .deformer import Deformer
 from .embedding import embed_shapes
-from .losses import chamfer, mesh_edges
 
 #: progress(step, loss, val_ratio or None): called after every step.
 ProgressFn = Callable[[int, float, float | None], None]

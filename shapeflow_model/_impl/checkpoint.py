@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from ..config import ConfigError, FlowConfig, TrainConfig
-from ..deformer import Deformer, resolve_device
+from .deformer import Deformer, resolve_device
 from .errors import CheckpointError
 
 FORMAT = "shapeflow-checkpoint-v1"

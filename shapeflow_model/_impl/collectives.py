@@ -34,7 +34,7 @@ import torch.distributed as dist
 from torch import Tensor
 
 from ..config import TrainConfig, check_world_size
-from ..deformer import Deformer, resolve_device
+from .deformer import Deformer, resolve_device
 from .errors import ConfigError, TrainingError
 
 # A collective waits this long for the other ranks (rank 0's validation keeps them waiting).

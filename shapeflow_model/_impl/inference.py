@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from ..deformer import Deformer
+from .deformer import Deformer
 
 DIRECTIONS = ("to_hub", "from_hub")
 
