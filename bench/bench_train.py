@@ -19,7 +19,7 @@
         against), and a 2048^3 matmul for the ceiling. Prints medians, the ratio, GFLOP/s and % of the
         ceiling, and the s/step of train_deformation_space itself.
 
-    Training quality (held-out ratio, SMS gain, per recipe change): bench/ablate_train.py.
+    Training quality (held-out ratio, SMS gain, per recipe change): experiments/ablate_train.py (python -m experiments.ablate_train).
 
 Thread count: torch's default (all cores) unless --threads is given.
 """
