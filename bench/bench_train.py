@@ -19,7 +19,7 @@
         against), and a 2048^3 matmul for the ceiling. Prints medians, the ratio, GFLOP/s and % of the
         ceiling, and the s/step of train_deformation_space itself.
 
-    Training quality (held-out ratio, SMS gain, per recipe change): experiments/ablate_train.py (python -m experiments.ablate_train).
+    Training quality (held-out ratio, SMS gain, per recipe change): python -m experiments.ablate_train.
 
 Thread count: torch's default (all cores) unless --threads is given.
 """
@@ -40,9 +40,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from shapeflow_model._impl.deformer import default_device  # noqa: E402  # an internal: where the model trains
 
 from shapeflow_model import Deformer, FlowConfig, TrainConfig, chamfer, train_deformation_space  # noqa: E402
+from shapeflow_model._impl.deformer import default_device  # noqa: E402  # an internal: where the model trains
 
 SOLVERS = {
     "dopri5": {"solver": "dopri5", "rtol": 1e-4, "atol": 1e-4},
