@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 
 import pytest
-from shapeflow_model._impl.networks import activation
 
 from pipeline.errors import ShapeFlowError
+from shapeflow_model._impl.networks import activation
 from shapeflow_model.config import ACTIVATIONS, ConfigError, FlowConfig, TrainConfig
 
 

@@ -14,10 +14,10 @@ import sys
 
 import pytest
 import torch
-from shapeflow_model._impl.deformer import time_leg
-from shapeflow_model._impl.losses import nearest_indices
 
 from shapeflow_model import Deformer, FlowConfig, chamfer, fused
+from shapeflow_model._impl.deformer import time_leg
+from shapeflow_model._impl.losses import nearest_indices
 
 HERE = [t.name for t in fused.runnable_targets()]  # every target this CPU runs, best first
 
