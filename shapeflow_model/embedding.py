@@ -105,75 +105,100 @@ def embed_shapes(
     ref_ids = [sid for sid in train_latents if sid in train_points]
     if not ref_ids:
         raise TrainingError("embed_shapes: no reference shape has both a latent code and points")
-    dev = model.device
-    dtype = next(model.parameters()).dtype
-    gen = torch.Generator().manual_seed(int(cfg.seed))
-    pool_idx = torch.randperm(len(ref_ids), generator=gen)[: max(1, min(cfg.ref_pool, len(ref_ids)))]
-    pool = [ref_ids[int(k)] for k in pool_idx]
-    n_pts = int(cfg.points_per_shape)
-    c = model.cfg.latent_size
+    fit = _Fit(model, cfg, train_latents, train_points, new_points, ref_ids)
+    z = fit.start(ref_ids, train_points, train_latents).requires_grad_(True)
+    losses = fit.fit(z)
+    z_final = z.detach()
+    final = fit.score(z_final) if score else {}
+    return EmbedResult({sid: z_final[i].cpu().clone() for i, sid in enumerate(fit.new_ids)}, losses, final)
 
-    ref_bank = PointBank(pool, train_points, dev)
-    z_ref = torch.stack([torch.as_tensor(train_latents[sid]).reshape(-1) for sid in pool]).to(dev, dtype)
-    new_ids = list(new_points)
-    new_bank = PointBank(new_ids, new_points, dev)
-    m, p = len(new_ids), len(pool)
-    k_refs = max(1, min(int(cfg.refs), p))
 
-    with torch.no_grad():
-        x_ref = ref_bank.sample(torch.arange(p), n_pts, gen).to(dtype)
-        h_ref = model.to_hub(x_ref, z_ref)  # Phi_i0(X_i): fixed during the fit
+class _Fit:
+    """One batched embedding: the reference pool and its points at the hub (fixed during the fit), the new
+    shapes' points, the objective, the Adam loop and the final score. One generator draws everything, in
+    the order the fit asks (the pool, its points, the start, each iteration's points and references)."""
 
-    z = (torch.randn(m, c, generator=gen) * cfg.init_std).to(dev, dtype)
-    if cfg.init == "nearest":
-        z = z + _nearest_reference_latents(
-            new_bank, ref_ids, train_points, train_latents, n_pts, gen, dev, dtype, cfg.chamfer
-        )
-    z = z.requires_grad_(True)
-    opt = torch.optim.Adam([z], lr=cfg.lr)
+    def __init__(self, model: Deformer, cfg: EmbedConfig, train_latents, train_points, new_points, ref_ids):
+        self.model, self.cfg = model, cfg
+        self.dev, self.dtype = model.device, next(model.parameters()).dtype
+        self.gen = torch.Generator().manual_seed(int(cfg.seed))
+        pool_idx = torch.randperm(len(ref_ids), generator=self.gen)[: max(1, min(cfg.ref_pool, len(ref_ids)))]
+        pool = [ref_ids[int(k)] for k in pool_idx]
+        self.n_pts = int(cfg.points_per_shape)
+        ref_bank = PointBank(pool, train_points, self.dev)
+        latents = [torch.as_tensor(train_latents[sid]).reshape(-1) for sid in pool]
+        self.z_ref = torch.stack(latents).to(self.dev, self.dtype)
+        self.new_ids = list(new_points)
+        self.new_bank = PointBank(self.new_ids, new_points, self.dev)
+        self.m, self.p = len(self.new_ids), len(pool)
+        self.k_refs = max(1, min(int(cfg.refs), self.p))
+        with torch.no_grad():
+            self.x_ref = ref_bank.sample(torch.arange(self.p), self.n_pts, self.gen).to(self.dtype)
+            self.h_ref = model.to_hub(self.x_ref, self.z_ref)  # Phi_i0(X_i): fixed during the fit
 
-    def objective(z: Tensor, x_new: Tensor, pick: Tensor) -> Tensor:
+    def start(self, ref_ids, train_points, train_latents) -> Tensor:
+        """The new latents' start: N(0, init_std^2), plus the nearest reference's latent with init "nearest"."""
+        c = self.model.cfg.latent_size
+        z = (torch.randn(self.m, c, generator=self.gen) * self.cfg.init_std).to(self.dev, self.dtype)
+        if self.cfg.init == "nearest":
+            z = z + _nearest_reference_latents(
+                self.new_bank,
+                ref_ids,
+                train_points,
+                train_latents,
+                self.n_pts,
+                self.gen,
+                self.dev,
+                self.dtype,
+                self.cfg.chamfer,
+            )
+        return z
+
+    def sample_new(self) -> Tensor:
+        return self.new_bank.sample(torch.arange(self.m), self.n_pts, self.gen).to(self.dtype)
+
+    def objective(self, z: Tensor, x_new: Tensor, pick: Tensor) -> Tensor:
         """Per new shape: mean over its references of both Chamfer terms. pick (m, k) into the pool."""
-        k = pick.shape[1]
-        h_new = model.to_hub(x_new, z)  # (m, n, 3)
+        m, k = self.m, pick.shape[1]
+        h_new = self.model.to_hub(x_new, z)  # (m, n, 3)
         rows_new = h_new.repeat_interleave(k, dim=0)  # (m k, n, 3): to reference i
         z_rep = z.repeat_interleave(k, dim=0)
-        flat = pick.reshape(-1).to(dev)
-        states = torch.cat((rows_new, h_ref[flat]))
-        lats = torch.cat((z_ref[flat], z_rep))
-        out = model.from_hub(states, lats)
-        targets = torch.cat((x_ref[flat], x_new.repeat_interleave(k, dim=0)))
-        per_row = chamfer(out, targets, cfg.chamfer)
+        flat = pick.reshape(-1).to(self.dev)
+        states = torch.cat((rows_new, self.h_ref[flat]))
+        lats = torch.cat((self.z_ref[flat], z_rep))
+        out = self.model.from_hub(states, lats)
+        targets = torch.cat((self.x_ref[flat], x_new.repeat_interleave(k, dim=0)))
+        per_row = chamfer(out, targets, self.cfg.chamfer)
         return (per_row[: m * k] + per_row[m * k :]).reshape(m, k).mean(1)
 
-    losses: list[float] = []
-    for _ in range(int(cfg.iterations)):
-        x_new = new_bank.sample(torch.arange(m), n_pts, gen).to(dtype)
-        pick = torch.argsort(torch.rand(m, p, generator=gen), dim=1)[:, :k_refs]
-        per_shape = objective(z, x_new, pick)
-        loss = per_shape.sum()
-        if not bool(torch.isfinite(loss)):
-            bad = [new_ids[i] for i in torch.nonzero(~torch.isfinite(per_shape)).flatten().tolist()]
-            raise TrainingError(f"embed_shapes: non-finite objective for shape(s) {bad[:5]}")
-        losses.append(float(loss.detach()) / m)
-        # Gradient for z only: the network's .grad buffers are left untouched.
-        (grad,) = torch.autograd.grad(loss, [z])
-        z.grad = grad
-        opt.step()
+    def fit(self, z: Tensor) -> list[float]:
+        """`iterations` Adam updates of `z` (in place); the mean objective per iteration, before its update."""
+        opt = torch.optim.Adam([z], lr=self.cfg.lr)
+        losses: list[float] = []
+        for _ in range(int(self.cfg.iterations)):
+            x_new = self.sample_new()
+            pick = torch.argsort(torch.rand(self.m, self.p, generator=self.gen), dim=1)[:, : self.k_refs]
+            per_shape = self.objective(z, x_new, pick)
+            loss = per_shape.sum()
+            if not bool(torch.isfinite(loss)):
+                bad = [self.new_ids[i] for i in torch.nonzero(~torch.isfinite(per_shape)).flatten().tolist()]
+                raise TrainingError(f"embed_shapes: non-finite objective for shape(s) {bad[:5]}")
+            losses.append(float(loss.detach()) / self.m)
+            # Gradient for z only: the network's .grad buffers are left untouched.
+            (grad,) = torch.autograd.grad(loss, [z])
+            z.grad = grad
+            opt.step()
+        return losses
 
-    z_final = z.detach()
-    final: dict[str, float] = {}
-    if not score:
-        return EmbedResult({sid: z_final[i].cpu().clone() for i, sid in enumerate(new_ids)}, losses, final)
-    with torch.no_grad():
-        x_new = new_bank.sample(torch.arange(m), n_pts, gen).to(dtype)
-        # All pool references, in blocks of rows to bound memory.
-        scores = torch.zeros(m, device=dev, dtype=dtype)
-        block = max(1, 4096 // max(1, m))
-        for lo in range(0, p, block):
-            cols = torch.arange(lo, min(p, lo + block))
-            pick = cols.unsqueeze(0).expand(m, -1)
-            scores += objective(z_final, x_new, pick) * len(cols)
-        scores /= p
-        final = {sid: float(scores[i]) for i, sid in enumerate(new_ids)}
-    return EmbedResult({sid: z_final[i].cpu().clone() for i, sid in enumerate(new_ids)}, losses, final)
+    def score(self, z: Tensor) -> dict[str, float]:
+        """Each new shape's objective against every reference of the pool (in blocks of rows, to bound memory)."""
+        m, p = self.m, self.p
+        with torch.no_grad():
+            x_new = self.sample_new()
+            scores = torch.zeros(m, device=self.dev, dtype=self.dtype)
+            block = max(1, 4096 // max(1, m))
+            for lo in range(0, p, block):
+                cols = torch.arange(lo, min(p, lo + block))
+                scores += self.objective(z, x_new, cols.unsqueeze(0).expand(m, -1)) * len(cols)
+            scores /= p
+        return {sid: float(scores[i]) for i, sid in enumerate(self.new_ids)}
