@@ -366,105 +366,19 @@ def train_deformation_space(
     trains its share of every global batch, data-parallel (distributed.py); without one, one process.
     """
     t_start = time.perf_counter()
-    out_dir = Path(out_dir)
-    if len(shapes) < 2:
-        raise TrainingError(f"training needs at least 2 shapes, got {len(shapes)}")
-    points = {str(sid): as_points(str(sid), p) for sid, p in shapes.items()}
-    if cfg.symmetric_duplication and flow_cfg.symmetry_plane is None:
-        raise TrainingError("symmetric_duplication needs a FlowConfig.symmetry_plane to mirror about")
-    train_ids, val_ids = split_shapes(list(points), cfg.val_fraction, cfg.seed)
+    points, train_ids, val_ids = _training_inputs(shapes, cfg, flow_cfg)
     shard = collectives.shard_for(cfg)  # one process: SINGLE, and every hook below is the identity
-    device = shard.train_device(cfg.device)
-    run = _Run(cfg, flow_cfg, train_ids, val_ids, device)
-    last_path, best_path = out_dir / LAST, out_dir / BEST
-    resumed_from = None
-    if resume and last_path.exists():
-        data = read_checkpoint(last_path)
-        _check_resume(data, last_path, cfg, flow_cfg, train_ids, val_ids)
-        run.restore(data, last_path)
-        resumed_from = run.step
+    run = _Run(cfg, flow_cfg, train_ids, val_ids, shard.train_device(cfg.device))
+    out_dir = Path(out_dir)
+    resumed_from = _resume(run, out_dir / LAST) if resume else None
     run.shard, run.net = shard, shard.wrap(run.model)
-    save = shard.writer(save_checkpoint)  # rank 0 alone writes
-
-    bank = PointBank(train_ids, points, device)
-    edges = None
-    if cfg.edge_loss_weight > 0:
-        if meshes is None:
-            raise TrainingError("edge_loss_weight > 0 needs meshes (vertices and faces or edges per shape)")
-        edges = _EdgeBank(train_ids, meshes, device)
-    validator = _Validator(run, points) if val_ids else None
-    params = list(run.model.parameters()) + [run.latents]
-
-    saved_step = resumed_from
-
-    def checkpoint() -> None:
-        nonlocal saved_step
-        save(last_path, run.payload(run.val_latents))
-        saved_step = run.step
-
-    def validate() -> None:
-        rec, val_lat = shard.on_writer(validator)  # rank 0 validates, the others wait for its result
-        run.val_history.append(rec)
-        run.val_latents = val_lat
-        if run.best is None or rec["chamfer"] < run.best["chamfer"]:
-            run.best = dict(rec)
-            run.best_val_latents = val_lat
-            save(best_path, run.payload(val_lat))
-
-    stopped_early = False
-    while run.step < cfg.steps:
-        loss, objective = _step_loss(run, bank, edges)
-        step = run.step + 1
-        # The global batch's figures (every rank's): the data loss recorded, and the objective.
-        total, total_objective = shard.mean(torch.stack((loss.detach(), objective.detach())))
-        if not bool(torch.isfinite(total_objective)):
-            raise TrainingError(
-                f"non-finite loss {float(total_objective)} at step {step}; "
-                f"{last_path} keeps the last good state (step {saved_step})"
-            )
-        run.optimizer.zero_grad(set_to_none=True)
-        objective.backward()
-        shard.average_grads(run.latents)  # as DDP averaged the network's
-        gnorm = torch.nn.utils.clip_grad_norm_(params, float("inf"))
-        if not bool(torch.isfinite(gnorm)):
-            raise TrainingError(
-                f"non-finite gradient at step {step}; {last_path} keeps the last good state (step {saved_step})"
-            )
-        factor = cfg.lr_factor(run.step)
-        for group, base in zip(run.optimizer.param_groups, (cfg.lr_net, cfg.lr_latents), strict=True):
-            group["lr"] = base * factor
-        run.optimizer.step()
-        run.step = step
-        run.loss_history.append(float(total))
-        over_time = cfg.max_seconds is not None and shard.any(time.perf_counter() - t_start >= cfg.max_seconds)
-        final = step == cfg.steps or over_time
-        val_ratio = None
-        if validator is not None and ((cfg.val_every and step % cfg.val_every == 0) or final):
-            validate()
-            val_ratio = run.val_history[-1]["ratio"]
-        if step % cfg.checkpoint_every == 0 or final:
-            checkpoint()
-        if progress is not None:
-            progress(step, run.loss_history[-1], val_ratio)
-        if over_time:
-            stopped_early = True
-            break
-
-    if not last_path.exists() or resumed_from == run.step:
-        checkpoint()  # nothing to do (already trained that far): make sure last.pt is there
-    if validator is None:
-        # Nothing held out: the final state stands in as "best" (never chosen on training pairs).
-        save(best_path, run.payload(None))
-    elif run.best is None:
-        validate()
-    latents = {sid: run.latents[k].detach().cpu().numpy().astype(np.float32) for k, sid in enumerate(train_ids)}
-    best_val = run.best_val_latents if run.best_val_latents is not None else run.val_latents
-    if best_val is not None:
-        latents.update({sid: best_val[k].cpu().numpy().astype(np.float32) for k, sid in enumerate(val_ids)})
+    loop = _Loop(run, out_dir, points, meshes, resumed_from)
+    stopped_early = loop.train(t_start, progress)
+    loop.finish()
     return TrainResult(
-        best_checkpoint=best_path,
-        last_checkpoint=last_path,
-        latents=latents,
+        best_checkpoint=loop.best_path,
+        last_checkpoint=loop.last_path,
+        latents=_final_latents(run),
         train_ids=train_ids,
         val_ids=val_ids,
         loss_history=list(run.loss_history),
@@ -475,6 +389,132 @@ def train_deformation_space(
         resumed_from=resumed_from,
         extra={"stopped_early": stopped_early},
     )
+
+
+def _training_inputs(
+    shapes: Mapping[str, np.ndarray], cfg: TrainConfig, flow_cfg: FlowConfig
+) -> tuple[dict[str, Tensor], list[str], list[str]]:
+    """(every shape's points, the training ids, the held-out ids); TrainingError on input that cannot train."""
+    if len(shapes) < 2:
+        raise TrainingError(f"training needs at least 2 shapes, got {len(shapes)}")
+    points = {str(sid): as_points(str(sid), p) for sid, p in shapes.items()}
+    if cfg.symmetric_duplication and flow_cfg.symmetry_plane is None:
+        raise TrainingError("symmetric_duplication needs a FlowConfig.symmetry_plane to mirror about")
+    train_ids, val_ids = split_shapes(list(points), cfg.val_fraction, cfg.seed)
+    return points, train_ids, val_ids
+
+
+def _resume(run: _Run, last_path: Path) -> int | None:
+    """The run restored from `last_path` when it is there (its configuration and shapes checked against the
+    run's): the step it had reached; None when there is nothing to resume."""
+    if not last_path.exists():
+        return None
+    data = read_checkpoint(last_path)
+    _check_resume(data, last_path, run.cfg, run.flow_cfg, run.train_ids, run.val_ids)
+    run.restore(data, last_path)
+    return run.step
+
+
+class _Loop:
+    """The training loop of a run: its batches (points, and edges for the edge loss), its updates, its
+    held-out validation and its checkpoints (last.pt, best.pt; rank 0 alone writes)."""
+
+    def __init__(self, run: _Run, out_dir: Path, points, meshes, resumed_from: int | None):
+        cfg, device = run.cfg, run.device
+        self.run, self.shard = run, run.shard
+        self.last_path, self.best_path = out_dir / LAST, out_dir / BEST
+        self.save = self.shard.writer(save_checkpoint)  # rank 0 alone writes
+        self.bank = PointBank(run.train_ids, points, device)
+        self.edges = None
+        if cfg.edge_loss_weight > 0:
+            if meshes is None:
+                raise TrainingError("edge_loss_weight > 0 needs meshes (vertices and faces or edges per shape)")
+            self.edges = _EdgeBank(run.train_ids, meshes, device)
+        self.validator = _Validator(run, points) if run.val_ids else None
+        self.params = list(run.model.parameters()) + [run.latents]
+        self.resumed_from = self.saved_step = resumed_from
+
+    def checkpoint(self) -> None:
+        self.save(self.last_path, self.run.payload(self.run.val_latents))
+        self.saved_step = self.run.step
+
+    def validate(self) -> None:
+        run = self.run
+        rec, val_lat = self.shard.on_writer(self.validator)  # rank 0 validates, the others wait for its result
+        run.val_history.append(rec)
+        run.val_latents = val_lat
+        if run.best is None or rec["chamfer"] < run.best["chamfer"]:
+            run.best = dict(rec)
+            run.best_val_latents = val_lat
+            self.save(self.best_path, run.payload(val_lat))
+
+    def update(self) -> None:
+        """One step: the global batch's loss (recorded), its gradients (checked finite), the learning rates of
+        the schedule, the optimizer's step."""
+        run, cfg = self.run, self.run.cfg
+        loss, objective = _step_loss(run, self.bank, self.edges)
+        step = run.step + 1
+        # The global batch's figures (every rank's): the data loss recorded, and the objective.
+        total, total_objective = self.shard.mean(torch.stack((loss.detach(), objective.detach())))
+        if not bool(torch.isfinite(total_objective)):
+            raise TrainingError(
+                f"non-finite loss {float(total_objective)} at step {step}; "
+                f"{self.last_path} keeps the last good state (step {self.saved_step})"
+            )
+        run.optimizer.zero_grad(set_to_none=True)
+        objective.backward()
+        self.shard.average_grads(run.latents)  # as DDP averaged the network's
+        gnorm = torch.nn.utils.clip_grad_norm_(self.params, float("inf"))
+        if not bool(torch.isfinite(gnorm)):
+            raise TrainingError(
+                f"non-finite gradient at step {step}; {self.last_path} keeps the last good state "
+                f"(step {self.saved_step})"
+            )
+        factor = cfg.lr_factor(run.step)
+        for group, base in zip(run.optimizer.param_groups, (cfg.lr_net, cfg.lr_latents), strict=True):
+            group["lr"] = base * factor
+        run.optimizer.step()
+        run.step = step
+        run.loss_history.append(float(total))
+
+    def train(self, t_start: float, progress: ProgressFn | None) -> bool:
+        """Steps up to cfg.steps (or the time budget: then True), validating and checkpointing on schedule."""
+        run, cfg = self.run, self.run.cfg
+        while run.step < cfg.steps:
+            self.update()
+            step = run.step
+            over_time = cfg.max_seconds is not None and self.shard.any(time.perf_counter() - t_start >= cfg.max_seconds)
+            final = step == cfg.steps or over_time
+            val_ratio = None
+            if self.validator is not None and ((cfg.val_every and step % cfg.val_every == 0) or final):
+                self.validate()
+                val_ratio = run.val_history[-1]["ratio"]
+            if step % cfg.checkpoint_every == 0 or final:
+                self.checkpoint()
+            if progress is not None:
+                progress(step, run.loss_history[-1], val_ratio)
+            if over_time:
+                return True
+        return False
+
+    def finish(self) -> None:
+        """last.pt and best.pt both there, and a validation record, whatever the loop did."""
+        if not self.last_path.exists() or self.resumed_from == self.run.step:
+            self.checkpoint()  # nothing to do (already trained that far): make sure last.pt is there
+        if self.validator is None:
+            # Nothing held out: the final state stands in as "best" (never chosen on training pairs).
+            self.save(self.best_path, self.run.payload(None))
+        elif self.run.best is None:
+            self.validate()
+
+
+def _final_latents(run: _Run) -> dict[str, np.ndarray]:
+    """The training shapes' latents, and the held-out shapes' fitted at the best validation (else the last)."""
+    latents = {sid: run.latents[k].detach().cpu().numpy().astype(np.float32) for k, sid in enumerate(run.train_ids)}
+    best_val = run.best_val_latents if run.best_val_latents is not None else run.val_latents
+    if best_val is not None:
+        latents.update({sid: best_val[k].cpu().numpy().astype(np.float32) for k, sid in enumerate(run.val_ids)})
+    return latents
 
 
 def identity_chamfer(a: Tensor, b: Tensor, kind: str = "squared") -> float:
