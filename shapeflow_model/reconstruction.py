@@ -345,14 +345,6 @@ def reconstruct(
         raise TrainingError("reconstruct: no template has a latent code in the trained model")
     obs_ids = list(observations)
     obs_pts = {oid: as_points(oid, observations[oid]) for oid in obs_ids}
-    dev = model.device
-    dtype = next(model.parameters()).dtype
-    lat_np = {
-        sid: np.asarray(torch.as_tensor(train_latents[sid]).detach().cpu(), np.float32).reshape(-1) for sid in pool
-    }
-    z_table = {sid: torch.as_tensor(v) for sid, v in lat_np.items()}
-    k = min(cfg.top_k, len(pool))
-
     if embedding is None:
         embedding = embed_observations(model, train_latents, train_points, obs_pts, cfg)
         if progress is not None:
@@ -360,69 +352,88 @@ def reconstruct(
     missing = [oid for oid in obs_ids if oid not in embedding.latents]
     if missing:
         raise TrainingError(f"reconstruct: the given embedding has no latent for {missing[:5]}")
-    embed_share = embedding.seconds / max(1, len(embedding.latents))
-    embed_loss = embedding.loss
-
+    lat_np = {
+        sid: np.asarray(torch.as_tensor(train_latents[sid]).detach().cpu(), np.float32).reshape(-1) for sid in pool
+    }
     rng = np.random.default_rng(cfg.seed)
     tpl_points = {sid: _subsample(templates[sid].points, cfg.rank_points, rng) for sid in pool}
-    gen = torch.Generator().manual_seed(int(cfg.seed) + 7)
-
-    # Per observation: the retrieved ids, and the network and latents its candidates are deformed with.
-    plans = []
-    for oid in obs_ids:
-        z = np.asarray(embedding.latents[oid], dtype=np.float32).reshape(-1)
-        order = nearest_to_latent(lat_np, z, k if cfg.retrieval == "latent" else len(pool))
-        plans.append({"id": oid, "z": z, "retrieved": [str(s) for s in order]})
-    if cfg.retrieval == "fit":
-        # Every template deformed to each observation (one batched pass), the k best fits kept.
-        z_src = torch.stack([z_table[s] for p in plans for s in p["retrieved"]])
-        z_dst = torch.stack([torch.as_tensor(p["z"]) for p in plans for _ in p["retrieved"]])
-        ranked = _rank_many(model, plans, z_src, z_dst, templates, tpl_points, obs_pts, lat_np, cfg, embed_loss)
-        for plan, rec in zip(plans, ranked, strict=True):
-            plan["retrieved"] = [c.template_id for c in rec.candidates[:k]]
-
-    results: dict[str, Reconstruction] = {}
+    ranking = _Ranking(templates, tpl_points, obs_pts, lat_np, cfg, embedding.loss)
+    plans = ranking.retrieve(model, embedding, obs_ids)
+    embed_share = embedding.seconds / max(1, len(embedding.latents))
     if cfg.finetune_iterations > 0:
+        gen = torch.Generator().manual_seed(int(cfg.seed) + 7)
+        results = ranking.finetuned(model, plans, train_points, embed_share, gen, progress)
+    else:
+        results = ranking.deformed(model, plans, embed_share, progress)
+    return {oid: results[oid] for oid in obs_ids}
+
+
+@dataclass
+class _Ranking:
+    """What retrieving and ranking an observation's candidates needs: the templates and their sampled points,
+    the observations' points, the pool's latents, the config and the embedding's loss (recorded with each)."""
+
+    templates: Mapping[str, Template]
+    tpl_points: Mapping[str, np.ndarray]
+    obs_pts: Mapping[str, Tensor]
+    lat_np: Mapping[str, np.ndarray]
+    cfg: ReconstructConfig
+    embed_loss: float
+
+    def rank(self, net: Deformer, plans: list[dict[str, Any]], z_src: Tensor, z_dst: Tensor) -> list[Reconstruction]:
+        args = (self.templates, self.tpl_points, self.obs_pts, self.lat_np, self.cfg, self.embed_loss)
+        return _rank_many(net, plans, z_src, z_dst, *args)
+
+    def rank_as_embedded(self, model: Deformer, plans: list[dict[str, Any]]) -> list[Reconstruction]:
+        """Each plan's retrieved templates deformed to its embedded latent with the network as it is."""
+        z_src = torch.stack([torch.as_tensor(self.lat_np[s]) for p in plans for s in p["retrieved"]])
+        z_dst = torch.stack([torch.as_tensor(p["z"]) for p in plans for _ in p["retrieved"]])
+        return self.rank(model, plans, z_src, z_dst)
+
+    def retrieve(self, model: Deformer, embedding: Embedding, obs_ids: list[str]) -> list[dict[str, Any]]:
+        """Per observation: its latent and the templates retrieved for it (`cfg.retrieval`: the top_k nearest
+        in latent space, or every template deformed to it and the top_k best fits kept)."""
+        k = min(self.cfg.top_k, len(self.lat_np))
+        plans = []
+        for oid in obs_ids:
+            z = np.asarray(embedding.latents[oid], dtype=np.float32).reshape(-1)
+            order = nearest_to_latent(self.lat_np, z, k if self.cfg.retrieval == "latent" else len(self.lat_np))
+            plans.append({"id": oid, "z": z, "retrieved": [str(s) for s in order]})
+        if self.cfg.retrieval == "fit":  # one batched pass over every template
+            for plan, rec in zip(plans, self.rank_as_embedded(model, plans), strict=True):
+                plan["retrieved"] = [c.template_id for c in rec.candidates[:k]]
+        return plans
+
+    def finetuned(self, model, plans, train_points, embed_share: float, gen, progress) -> dict[str, Reconstruction]:
+        """Per observation: a copy of the network fine-tuned on its retrieved shapes, its candidates ranked."""
+        dev, dtype = model.device, next(model.parameters()).dtype
+        results = {}
         for n, plan in enumerate(plans):
             started = time.perf_counter()
             ref_bank = PointBank(plan["retrieved"], train_points, dev)
-            z_refs = torch.stack([z_table[s] for s in plan["retrieved"]]).to(dev, dtype)
+            z_refs = torch.stack([torch.as_tensor(self.lat_np[s]) for s in plan["retrieved"]]).to(dev, dtype)
             z_obs = torch.as_tensor(plan["z"]).to(dev, dtype)
-            net, zn, zr, losses = _finetune(model, z_obs, z_refs, ref_bank, obs_pts[plan["id"]].to(dev), cfg, gen)
-            rec = _rank(
-                net,
-                plan,
-                zr,
-                zn.unsqueeze(0).expand(len(zr), -1),
-                templates,
-                tpl_points,
-                obs_pts,
-                lat_np,
-                cfg,
-                embed_loss,
-            )
+            obs = self.obs_pts[plan["id"]].to(dev)
+            net, zn, zr, losses = _finetune(model, z_obs, z_refs, ref_bank, obs, self.cfg, gen)
+            (rec,) = self.rank(net, [plan], zr, zn.unsqueeze(0).expand(len(zr), -1))
             rec.fine_tuned, rec.finetune_losses = True, losses
             rec.latent_finetuned = zn.cpu().numpy().astype(np.float32)
             rec.seconds = embed_share + time.perf_counter() - started
             results[plan["id"]] = rec
             if progress is not None:
                 progress("finetune", n + 1, len(plans))
-    else:
+        return results
+
+    def deformed(self, model, plans, embed_share: float, progress) -> dict[str, Reconstruction]:
+        """Every observation's candidates deformed with the network as it is (one batched pass), ranked."""
         started = time.perf_counter()
-        z_src = torch.stack([z_table[s] for p in plans for s in p["retrieved"]])
-        z_dst = torch.stack([torch.as_tensor(p["z"]) for p in plans for _ in p["retrieved"]])
-        recs = _rank_many(model, plans, z_src, z_dst, templates, tpl_points, obs_pts, lat_np, cfg, embed_loss)
+        recs = self.rank_as_embedded(model, plans)
         share = (time.perf_counter() - started) / len(plans)
         for rec in recs:
             rec.seconds = embed_share + share
-            results[rec.observation_id] = rec
         if progress is not None:
             progress("deform", len(plans), len(plans))
-    return {oid: results[oid] for oid in obs_ids}
-
-
-def _rank(net, plan, z_src, z_dst, templates, tpl_points, obs_pts, lat_np, cfg, embed_loss) -> Reconstruction:
-    return _rank_many(net, [plan], z_src, z_dst, templates, tpl_points, obs_pts, lat_np, cfg, embed_loss)[0]
+        return {rec.observation_id: rec for rec in recs}
 
 
 def _rank_many(
