@@ -41,7 +41,7 @@ def _validator(model, cfg, train_ids, val_ids, points):
 
     import torch
 
-    from shapeflow_model.training import _Validator
+    from shapeflow_model._impl.training import _Validator
 
     run = SimpleNamespace(cfg=cfg, train_ids=train_ids, val_ids=val_ids, device=model.device, model=model)
     pts = {sid: torch.as_tensor(p) for sid, p in points.items()}
@@ -125,11 +125,11 @@ def reconstruction_eval(
     paper's (latent retrieval, no fine-tuning: the one that got worse with longer training) and the best
     one (fit retrieval + fine-tuning)."""
     from pipeline.metrics import chamfer_l1, sample_surface
-    from shapeflow_model import load_model
-    from shapeflow_model.reconstruction import (
+    from shapeflow_model import (
         ReconstructConfig,
         Template,
         embed_observations,
+        load_model,
         noisy_observation,
         reconstruct,
     )
@@ -363,7 +363,7 @@ def measure_cost(collection: str, names: list[str], rounds: int = 5, steps: int 
     import torch
 
     from shapeflow_model._impl.sampling import PointBank
-    from shapeflow_model.training import _Run, _step_loss, split_shapes
+    from shapeflow_model._impl.training import _Run, _step_loss, split_shapes
 
     torch.set_num_threads(1)
     shapes = load_collection(collection)

@@ -32,7 +32,7 @@ change: mean relative edge-length change against pose A."""
 
 
 def main(argv: list[str] | None = None) -> None:
-    from shapeflow_model.pose import volume_table
+    from shapeflow_model import volume_table
 
     parser = experiment_parser(__doc__, "pose.md")
     parser.add_argument("--steps", type=int, default=1000, help="training steps per variant (paper: 1000)")

@@ -17,21 +17,21 @@ from typing import Any
 PUBLIC: dict[str, tuple[str, ...]] = {
     "_impl.errors": ("ShapeFlowError", "ConfigError", "CheckpointError", "TrainingError"),
     # configs with presets "light" / "paper"
-    "config": ("FlowConfig", "TrainConfig", "EmbedConfig", "check_world_size", "load_config", "config_dict"),
+    "_impl.config": ("FlowConfig", "TrainConfig", "EmbedConfig", "check_world_size", "load_config", "config_dict"),
     # the deformer and chunked / batched inference
     "_impl.deformer": ("Deformer", "deform_points"),
     "_impl.inference": ("deform_many",),
     # training (checkpoints, resume, held-out validation); a trained model + latent table from a checkpoint
-    "training": ("train_deformation_space", "TrainResult"),
+    "_impl.training": ("train_deformation_space", "TrainResult"),
     "_impl.checkpoint": ("load_model", "read_checkpoint", "ModelInfo"),
     # encoder-free embedding of new point clouds
-    "embedding": ("embed_shapes", "EmbedResult"),
+    "_impl.embedding": ("embed_shapes", "EmbedResult"),
     "_impl.losses": ("chamfer", "edge_length_loss", "mesh_edges"),
     # latent-table queries
     "_impl.latents": ("choose_templates", "nearest_in_latent", "nearest_to_latent"),
     "_impl.geometry": ("enclosed_volume",),
     # reconstruction by retrieval and deformation
-    "reconstruction": (
+    "_impl.reconstruction": (
         "ReconstructConfig",
         "Template",
         "Reconstruction",
@@ -41,7 +41,7 @@ PUBLIC: dict[str, tuple[str, ...]] = {
         "noisy_observation",
     ),
     # pose interpolation between key frames
-    "pose": (
+    "_impl.pose": (
         "PoseConfig",
         "PoseResult",
         "PoseSequence",

@@ -27,9 +27,9 @@ import torch.distributed as dist
 
 from ._impl.checkpoint import save_checkpoint
 from ._impl.collectives import SINGLE, setup, teardown, wants_cuda
+from ._impl.config import FlowConfig, TrainConfig, check_world_size
 from ._impl.errors import CheckpointError, ConfigError, ShapeFlowError, TrainingError
-from .config import FlowConfig, TrainConfig, check_world_size
-from .training import TrainResult, train_deformation_space
+from ._impl.training import TrainResult, train_deformation_space
 
 PROGRESS = "shapeflow-progress "  # rank 0's progress lines on stdout (--progress)
 ERRORS = {cls.__name__: cls for cls in (ConfigError, CheckpointError, TrainingError, ShapeFlowError)}

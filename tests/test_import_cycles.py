@@ -2,7 +2,7 @@
 
 Imports are read with `ast`, not run. Every import counts, also one inside a function: a deferred import
 is still a dependency, and a circle that works only because one side defers its import is the tangle this
-test is about (both circles it was written for, flows.runtime <-> flows.server and shapeflow_model.training
+test is about (both circles it was written for, flows.runtime <-> flows.server and shapeflow_model._impl.training
 <-> shapeflow_model.distributed, ran through one). Only imports under `if TYPE_CHECKING:` are left out:
 they never run. `from package import name` depends on `package.name` when that is a module (a submodule),
 else on `package`; relative imports are resolved against the importing module.

@@ -3,7 +3,7 @@
 Key frames: two or more meshes of one body with the same connectivity (`load_pose_sequence` checks it),
 or the built-in articulated figure in two poses. Each flow variant of the paper (unconstrained,
 divergence-free, divergence-free + edge loss) is trained on the linearly interpolated frames
-(`train_variant`, shapeflow_model.pose), then the in-between frames are written as meshes, with the
+(`train_variant`, `shapeflow_model.train_pose_flow`), then the in-between frames are written as meshes, with the
 enclosed volume ratio along the interpolation parameter for linear interpolation and each variant
 (`pipeline.layout.PoseFiles`): frames per method, the plot, a bare table the HTML report embeds, notes and
 a JSON record. Catalog-independent: any folder, or a catalog's `reports/pose` to have its report show it.

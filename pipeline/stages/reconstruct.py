@@ -71,7 +71,7 @@ class ReconstructSettings:
     (`seed` sets both)."""
 
     observation: ObservationConfig = field(default_factory=ObservationConfig)
-    model: Any = None  # shapeflow_model.reconstruction.ReconstructConfig
+    model: Any = None  # shapeflow_model.ReconstructConfig
 
     @classmethod
     def from_section(cls, data: Mapping[str, Any], where: str = STAGE) -> ReconstructSettings:

@@ -41,7 +41,7 @@ class TrainSettings:
     preset: str = "light"
     """Model preset: light (the CPU default) or paper (the paper's sizes, for a GPU)."""
     flow: dict[str, Any] = field(default_factory=dict)
-    """FlowConfig overrides of the preset (shapeflow_model.config)."""
+    """FlowConfig overrides of the preset (shapeflow_model.FlowConfig)."""
     train: dict[str, Any] = field(default_factory=dict)
     """TrainConfig overrides of the preset."""
     retrain_share: float = 0.25

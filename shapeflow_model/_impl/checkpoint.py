@@ -22,7 +22,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..config import ConfigError, FlowConfig, TrainConfig
+from .config import ConfigError, FlowConfig, TrainConfig
 from .deformer import Deformer, resolve_device
 from .errors import CheckpointError
 

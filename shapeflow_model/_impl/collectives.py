@@ -33,7 +33,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
-from ..config import TrainConfig, check_world_size
+from .config import TrainConfig, check_world_size
 from .deformer import Deformer, resolve_device
 from .errors import ConfigError, TrainingError
 

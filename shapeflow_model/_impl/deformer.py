@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from torchdiffeq import odeint, odeint_adjoint
 
 from .. import fused
-from ..config import FlowConfig
+from .config import FlowConfig
 from .networks import SignNet, VelocityField
 
 

@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from .. import fused
-from ..config import CHAMFER_KINDS, ConfigError
+from .config import CHAMFER_KINDS, ConfigError
 
 # Largest (rows x N x M) distance block built at once (128 MiB of float32).
 _MAX_BLOCK = 1 << 25

@@ -34,7 +34,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
-from ..config import ACTIVATIONS, SMOOTH_ACTIVATIONS, ConfigError, FlowConfig
+from .config import ACTIVATIONS, SMOOTH_ACTIVATIONS, ConfigError, FlowConfig
 
 
 def _elu_grad(x: Tensor) -> Tensor:

@@ -7,8 +7,8 @@ import json
 import pytest
 
 from pipeline.errors import ShapeFlowError
+from shapeflow_model._impl.config import ACTIVATIONS, ConfigError, FlowConfig, TrainConfig
 from shapeflow_model._impl.networks import activation
-from shapeflow_model.config import ACTIVATIONS, ConfigError, FlowConfig, TrainConfig
 
 
 @pytest.mark.parametrize("cls", [FlowConfig, TrainConfig])
@@ -87,10 +87,9 @@ def test_one_strict_loader_reads_every_config():
     are read by the one loader (unknown keys refused with the valid ones, types checked, ints made floats)."""
     import pipeline.config
     import shapeflow_model
-    from shapeflow_model import EmbedConfig, ReconstructConfig, load_config
-    from shapeflow_model.pose import PoseConfig
+    from shapeflow_model import EmbedConfig, PoseConfig, ReconstructConfig, load_config
 
-    assert pipeline.config.load_config is load_config is shapeflow_model.config.load_config
+    assert pipeline.config.load_config is load_config is shapeflow_model._impl.config.load_config
     for cls in (FlowConfig, TrainConfig, EmbedConfig, PoseConfig, ReconstructConfig):
         with pytest.raises(ConfigError, match=rf"{cls.__name__}: unknown key\(s\) \['nope'\]; valid keys are"):
             cls.from_dict({"nope": 1})

@@ -18,7 +18,7 @@ from shapeflow_model import (
     train_pose_flow,
     volume_table,
 )
-from shapeflow_model.pose import check_frames, key_latents
+from shapeflow_model._impl.pose import check_frames, key_latents
 
 SHORT = dict(steps=8, vertices_per_step=128, edges_per_step=128, device="cpu")
 

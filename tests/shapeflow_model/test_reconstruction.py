@@ -23,7 +23,7 @@ from shapeflow_model import (
     reconstruct,
     train_deformation_space,
 )
-from shapeflow_model.reconstruction import Embedding
+from shapeflow_model._impl.reconstruction import Embedding
 from tests.shapeflow_model.conftest import small_train
 
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 import trimesh
 
-import shapeflow_model.training as training
+import shapeflow_model._impl.training as training
 from pipeline.errors import CheckpointError, TrainingError
 from shapeflow_model import (
     FlowConfig,

@@ -17,11 +17,11 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ._impl.deformer import Deformer
-from ._impl.errors import TrainingError
-from ._impl.losses import chamfer
-from ._impl.sampling import PointBank
 from .config import ConfigError, EmbedConfig
+from .deformer import Deformer
+from .errors import TrainingError
+from .losses import chamfer
+from .sampling import PointBank
 
 
 def _nearest_reference_latents(

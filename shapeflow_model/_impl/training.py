@@ -26,14 +26,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._impl import collectives
-from ._impl.checkpoint import build_deformer, read_checkpoint, save_checkpoint
-from ._impl.deformer import Deformer
-from ._impl.errors import CheckpointError, TrainingError
-from ._impl.losses import chamfer, mesh_edges
-from ._impl.sampling import PointBank, as_points, mirror_duplicate
+from . import collectives
+from .checkpoint import build_deformer, read_checkpoint, save_checkpoint
 from .config import FlowConfig, TrainConfig
+from .deformer import Deformer
 from .embedding import embed_shapes
+from .errors import CheckpointError, TrainingError
+from .losses import chamfer, mesh_edges
+from .sampling import PointBank, as_points, mirror_duplicate
 
 #: progress(step, loss, val_ratio or None): called after every step.
 ProgressFn = Callable[[int, float, float | None], None]

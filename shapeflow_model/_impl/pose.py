@@ -28,11 +28,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._impl.deformer import Deformer, resolve_device
-from ._impl.errors import TrainingError
-from ._impl.geometry import enclosed_volume
-from ._impl.losses import mesh_edges
 from .config import SMOOTH_ACTIVATIONS, ConfigError, FlowConfig, load_config
+from .deformer import Deformer, resolve_device
+from .errors import TrainingError
+from .geometry import enclosed_volume
+from .losses import mesh_edges
 
 #: progress(step, loss): called after every training step.
 ProgressFn = Callable[[int, float], None]

@@ -26,7 +26,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar, TypeVar
 
-from ._impl.errors import ConfigError
+from .errors import ConfigError
 
 #: activation names accepted by the flow network (case-insensitive).
 ACTIVATIONS: tuple[str, ...] = ("elu", "silu", "softplus", "relu", "leakyrelu")

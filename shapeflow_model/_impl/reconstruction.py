@@ -30,13 +30,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._impl.deformer import Deformer
-from ._impl.errors import TrainingError
-from ._impl.latents import nearest_to_latent
-from ._impl.losses import chamfer
-from ._impl.sampling import PointBank, as_points
 from .config import CHAMFER_KINDS, ConfigError, EmbedConfig, load_config
+from .deformer import Deformer
 from .embedding import embed_shapes
+from .errors import TrainingError
+from .latents import nearest_to_latent
+from .losses import chamfer
+from .sampling import PointBank, as_points
 
 #: retrieval modes of ReconstructConfig.retrieval.
 RETRIEVALS: tuple[str, ...] = ("latent", "fit")
