@@ -13,9 +13,9 @@ options and its Prefect flow (`flow`, "module:attribute"; the default is the one
   `clean_temporaries`, checked by `verify`) and the stage that recomputes a group's records (`owners`:
   `verify --repair` files a retried failure under it).
 
-A new per-shape stage is its module (the pure function, its config, `per_shape(...)`), one `declare(...)`
-line (here, in `BUILT_IN`'s order; or anywhere, with `after=`) and its test. `declared(stage)` is the same
-for the duration of a block (tests).
+A new per-shape stage is its module (the pure function, its config), one declaration line (`per_shape(...)`
+in `_built_in`'s list, at its place in the order; or `declare(per_shape(...), after=...)` anywhere) and
+its test. `declared(stage)` is the same for the duration of a block (tests).
 """
 
 from __future__ import annotations
