@@ -17,13 +17,8 @@ from pipeline.catalog import Catalog
 from pipeline.errors import CatalogError
 from pipeline.stages.limits import ItemLimits
 from pipeline.stages.registry import (
-    GPUS,
     ITEM_FLOW,
-    PRESET,
-    RETRY,
     RUN_OPTIONS,
-    WORLD,
-    Option,
     Stage,
     by_name,
     pipeline_stages,
@@ -33,12 +28,7 @@ from pipeline.stages.registry import (
 )
 
 __all__ = [
-    "GPUS",
-    "PRESET",
-    "RETRY",
     "RUN_OPTIONS",
-    "WORLD",
-    "Option",
     "Stage",
     "by_name",
     "catalog_sections",
