@@ -4,8 +4,9 @@ embedding, reconstruction and pose interpolation (torch + torchdiffeq; nothing f
 The public surface is `PUBLIC` below, listed once: every name in it is `shapeflow_model.<name>`, imported
 from its module on first use (PEP 562), so that importing the error classes or the numpy helpers does not
 load torch (about 4 s). `MODULES` are public as modules: `python -m shapeflow_model.distributed` is the
-torchrun entry of data-parallel training, `shapeflow_model.fused` the CPU engine's control (`prepare`,
-`forced`, `active_target`). Everything else (`shapeflow_model._impl`, the other modules) is internal.
+torchrun entry of data-parallel training, `shapeflow_model.fused` (the engine itself is `_impl/fused.py`)
+the CPU engine's control (`prepare`, `forced`, `active_target`, `describe`). Everything else
+(`shapeflow_model._impl`) is internal.
 """
 
 from __future__ import annotations
@@ -58,8 +59,8 @@ PUBLIC: dict[str, tuple[str, ...]] = {
     "distributed": ("save_points", "load_points", "check_ranks", "rank_arguments", "rank_progress", "read_result"),
 }
 
-#: The modules that are public as modules (see above).
-MODULES = ("distributed", "fused")
+#: The modules that are public as modules (see above): {public name: the module}.
+MODULES = {"distributed": "distributed", "fused": "_impl.fused"}
 
 _MODULE_OF = {name: module for module, names in PUBLIC.items() for name in names}
 __all__ = sorted(_MODULE_OF)
@@ -67,7 +68,9 @@ __all__ = sorted(_MODULE_OF)
 
 def __getattr__(name: str) -> Any:
     if name in MODULES:
-        return importlib.import_module(f".{name}", __name__)  # importing it sets the attribute
+        module = importlib.import_module(f".{MODULES[name]}", __name__)
+        globals()[name] = module
+        return module
     module = _MODULE_OF.get(name)
     if module is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

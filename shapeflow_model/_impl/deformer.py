@@ -23,7 +23,7 @@ import torch
 from torch import Tensor, nn
 from torchdiffeq import odeint, odeint_adjoint
 
-from .. import fused
+from . import fused
 from .config import FlowConfig
 from .networks import SignNet, VelocityField
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .. import fused
+from . import fused
 from .config import CHAMFER_KINDS, ConfigError
 
 # Largest (rows x N x M) distance block built at once (128 MiB of float32).

@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 import torch
 
-import shapeflow_model.fused as fused
 from pipeline.data_parallel import launch
 from shapeflow_model import (
     CheckpointError,
@@ -26,6 +25,7 @@ from shapeflow_model import (
     FlowConfig,
     TrainConfig,
     TrainingError,
+    fused,
     load_points,
     read_checkpoint,
     save_points,

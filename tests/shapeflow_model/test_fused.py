@@ -1,4 +1,4 @@
-"""The fused CPU engine (shapeflow_model/fused.py + _fused/fused_flow.c) against the torch path it replaces,
+"""The fused CPU engine (shapeflow_model/_impl/fused.py + _fused/fused_flow.c) against the torch path it replaces,
 on every target this CPU runs.
 
 The tests run with SHAPEFLOW_FUSED=require: where the engine cannot be built they fail instead of passing
