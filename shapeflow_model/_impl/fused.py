@@ -3,8 +3,8 @@
 The light flow network is too small for a framework: eager PyTorch runs each layer of each of the 32
 evaluations of a training step as a separate kernel over a (B N, 64) tensor that does not fit in the cache,
 so most of a step is memory traffic and per-call overhead. The C engine integrates tiles of points through
-a whole leg with their activations in registers, and computes the backward pass of the solve by hand
-(recomputing each tile's forward solve into a tile-local tape), the same gradients autograd would give
+a whole leg with their activations in registers, and computes the backward pass of the solve by hand (from
+the tape the forward keeps, or per tile by solving the leg again), the same gradients autograd would give
 through the solver. Tiles are split between `torch.get_num_threads()` threads (the ctypes calls release
 the GIL).
 
