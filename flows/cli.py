@@ -23,6 +23,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from flows.environment import apply_quiet_env
+from flows.interrupts import INTERRUPTED, interrupted, quiet, terminate
 
 # The command prints its own summaries and clean errors; Prefect's console tracebacks would bury them
 # (the Prefect API still stores every log). Set before Prefect is imported anywhere below.
@@ -121,9 +122,9 @@ def _reported(record: logging.LogRecord) -> bool:
     from pipeline.errors import ShapeFlowError
 
     exc = record.exc_info[1] if record.exc_info else sys.exc_info()[1]  # or the one being handled
-    if _interrupted(exc):  # Prefect's TerminationSignal on SIGTERM: quiet from now on
+    if interrupted(exc):  # Prefect's TerminationSignal on SIGTERM: quiet from now on
         INTERRUPTED.append(0)
-        logging.getLogger("distributed").setLevel(logging.CRITICAL)
+        quiet()
         return False
     ours = isinstance(exc, ShapeFlowError | KeyboardInterrupt) or diskspace.disk_full(exc) is not None
     home = os.environ.get("PREFECT_HOME")
@@ -290,17 +291,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-INTERRUPTED: list[int] = []  # the signal that interrupted this command, once it came
-
-
-def _terminate(signum, frame) -> None:
-    """SIGTERM and Ctrl-C: unwind, with the console quiet from now on (what is shut down logs nothing there:
-    Prefect's "Crash detected!", Dask's closed connections); the command says it was interrupted."""
-    INTERRUPTED.append(signum)
-    logging.getLogger("distributed").setLevel(logging.CRITICAL)
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
 def disk_full(args: argparse.Namespace, exc: BaseException):
     """A DiskFullError naming the stage for a full disk anywhere under `exc`: a write of ours (ENOSPC), or
     the Prefect server refusing a write because its database's disk is full (its log says so); else None."""
@@ -331,13 +321,13 @@ def main(argv: list[str] | None = None) -> int:
     INTERRUPTED.clear()
     # SIGTERM (a scheduler, `kill`) unwinds like Ctrl-C, so that the Prefect server this command started,
     # its Dask cluster and the store lock are released instead of being left behind.
-    signal.signal(signal.SIGTERM, _terminate)
-    signal.signal(signal.SIGINT, _terminate)
+    signal.signal(signal.SIGTERM, terminate)
+    signal.signal(signal.SIGINT, terminate)
     logging.raiseExceptions = False  # a log the Prefect API refuses (its disk full) is no traceback on stderr
     try:
-        return args.func(args)
+        code = args.func(args)
     except Exception as exc:
-        if _interrupted(exc):
+        if interrupted(exc):
             return _interrupted_message(args)
         if (full := disk_full(args, exc)) is not None:
             exc = full
@@ -348,16 +338,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return _interrupted_message(args)
-
-
-def _interrupted(exc: BaseException | None) -> bool:
-    """Whether an exception came of an interrupt: a signal came (INTERRUPTED), or Prefect's TerminationSignal
-    is in it (raised inside a library that wraps what it catches, pydantic's serializer)."""
-    while exc is not None:
-        if INTERRUPTED or not isinstance(exc, Exception) or "TerminationSignal" in str(exc):
-            return True
-        exc = exc.__cause__ or exc.__context__
-    return False
+    # a signal that something on the way swallowed still ends the command as interrupted, never as done
+    return _interrupted_message(args) if INTERRUPTED else code
 
 
 def _interrupted_message(args: argparse.Namespace) -> int:

@@ -18,6 +18,7 @@ from collections.abc import Iterator
 from prefect_dask import DaskTaskRunner
 
 from flows.environment import WORKER_ENV
+from flows.interrupts import suppressed
 from flows.runtime import kill_workers
 
 LOCAL_CLUSTER_KWARGS = {
@@ -61,7 +62,7 @@ class Cluster:
             return
         self.dashboard_link = dashboard_link
         print(f"Dask dashboard: {dashboard_link}", file=sys.stderr, flush=True)
-        with contextlib.suppress(Exception):  # outside a flow run there is no run logger
+        with suppressed():  # outside a flow run there is no run logger
             from prefect import get_run_logger
 
             get_run_logger().info(f"Dask dashboard: {dashboard_link}")

@@ -30,6 +30,8 @@ from prefect.cache_policies import NO_CACHE
 from prefect.context import FlowRunContext
 from prefect.tasks import MaterializingTask
 
+from flows.interrupts import suppressed
+
 MAX_TABLE_ROWS = 500  # an artifact is for reading in the UI; the full table lives in the files
 
 
@@ -89,7 +91,7 @@ def progress(what: str, catalog: str, total: int, every_s: float = 5.0) -> Itera
     def update(done: int, note: str = "") -> None:
         if time.monotonic() - last[0] >= every_s:
             last[0] = time.monotonic()
-            with contextlib.suppress(Exception):  # the UI's progress bar must never stop the work
+            with suppressed():  # the UI's progress bar must never stop the work
                 update_progress_artifact(artifact, min(100.0, 100.0 * done / total), description=note or None)
 
     yield update

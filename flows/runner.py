@@ -23,6 +23,7 @@ from prefect.futures import as_completed
 from tqdm import tqdm
 
 from flows import observe
+from flows.interrupts import reraise_if_interrupted
 from pipeline import diskspace
 from pipeline.catalog import Catalog
 from pipeline.errors import DiskFullError
@@ -93,7 +94,8 @@ def run_stage(
     for future in as_completed(list(futures)):
         try:
             done = future.result()
-        except Exception as exc:  # noqa: BLE001 - isolate the chunk, keep the run going
+        except Exception as exc:  # noqa: BLE001 - isolate the chunk, keep the run going (not an interrupt)
+            reraise_if_interrupted(exc)
             done = crashed(futures[future], stage.name, exc)
         _stop_when_disk_full(stage, catalog, done, needed)
         for outcome in done:

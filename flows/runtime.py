@@ -20,6 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from flows.environment import apply_quiet_env
+from flows.interrupts import suppressed
 
 
 def kill_workers(cluster) -> None:
@@ -100,7 +101,7 @@ def _drain_prefect_clients(timeout_s: float = 15.0) -> None:
     from prefect.logging.handlers import APILogWorker
 
     for service in (APILogWorker, EventsWorker):
-        with contextlib.suppress(Exception):
+        with suppressed():
             service.drain_all(timeout=timeout_s)
 
 
