@@ -16,7 +16,27 @@ from pipeline.catalog import Catalog
 from pipeline.records import ModelManifest
 from pipeline.stages.base import StageRun
 
-COLUMNS = ("asset_id", "template", "target", "chamfer_l1", "volume_ratio", "degenerate_faces", "self_intersects")
+COLUMNS = (
+    "asset_id",
+    "template",
+    "target",
+    "chamfer_l1",
+    "volume_ratio",
+    "degenerate_faces",
+    "self_intersects",
+    "clean",
+    "closed",
+    "template_self_intersects",
+    "smallest_local_squeeze",
+    "flaws",
+)
+
+
+def clean_line(summary: dict[str, Any]) -> str:
+    """The share of the library's assets that are clean (the index's "clean" column), in words."""
+    if not summary.get("indexed"):
+        return "no assets in the library"
+    return f"{summary['clean']} of {summary['indexed']} assets clean ({summary['clean_share']:.0%})"
 
 
 def published(catalog: Catalog, run: StageRun, summary: dict[str, Any]) -> None:
@@ -25,19 +45,20 @@ def published(catalog: Catalog, run: StageRun, summary: dict[str, Any]) -> None:
     observe.table(
         "asset-quality",
         catalog.name,
-        [{k: r[k] for k in COLUMNS} for r in rows],
+        [{k: r.get(k) for k in COLUMNS} for r in rows],
         f"{len(rows)} assets; mean Chamfer-L1 {summary['mean_chamfer_l1']}, "
-        f"{summary['self_intersecting']} self-intersecting",
+        f"{summary['self_intersecting']} self-intersecting; {clean_line(summary)}",
     )
     observe.materialize(
         catalog.layout.assets,
         f"assets {catalog.name}",
         "the deformed asset library (PLY/GLB + index)",
         [catalog.store_path / "canonical", Path(model.checkpoint).parent],
-        {"assets": len(rows), "mean_chamfer_l1": summary["mean_chamfer_l1"]},
+        {"assets": len(rows), "mean_chamfer_l1": summary["mean_chamfer_l1"], "clean_share": summary["clean_share"]},
     )
 
 
 def describe(summary: dict[str, Any]) -> str:
     lines = describe_counts("assets", summary, summary["assets"])
-    return "\n".join([*lines, f"  library: {summary['folder']} (index {', '.join(summary['index'])})"])
+    library = f"  library: {summary['folder']} (index {', '.join(summary['index'])}); {clean_line(summary)}"
+    return "\n".join([*lines, library])

@@ -216,6 +216,7 @@ class AssetsManifest(Manifest):
     index: tuple[str, ...] = ()
     mean_chamfer_l1: float | None = None
     self_intersecting: int = 0
+    clean: int = 0  # assets not self-intersecting and closed where their template is (the index's "clean")
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,16 @@ from pipeline.assets.files import (
     write_asset_ply,
 )
 from pipeline.assets.library import LIBRARY_COLUMNS, read_library_index, write_library_index
-from pipeline.assets.quality import asset_quality, self_intersecting_pairs, triangles_intersect, weld_ids
+from pipeline.assets.quality import (
+    asset_quality,
+    closed_surface,
+    self_intersecting_pairs,
+    smallest_local_squeeze,
+    template_state,
+    triangles_intersect,
+    verdict,
+    weld_ids,
+)
 
 __all__ = [
     "COLOR_HI",
@@ -22,12 +31,16 @@ __all__ = [
     "AnnotatedMesh",
     "asset_quality",
     "canonical_colors",
+    "closed_surface",
     "load_asset_trimesh",
     "read_asset_glb",
     "read_asset_ply",
     "read_library_index",
     "self_intersecting_pairs",
+    "smallest_local_squeeze",
+    "template_state",
     "triangles_intersect",
+    "verdict",
     "weld_ids",
     "write_asset_glb",
     "write_asset_ply",

@@ -10,9 +10,15 @@ label transferred from the target, and the index of its corresponding vertex on 
   red, green, blue, alpha (uchar), canonical_x, canonical_y, canonical_z (float32), label (int32),
   quality (float32: the label again, as the per-vertex scalar MeshLab and pymeshlab read:
   ``vertex_scalar_array()``, "Colorize by vertex quality"), target_vertex (int32) and optionally
-  target_distance (float32); faces as ``list uchar int``. The header carries the asset's metadata as one
-  ``comment shapeflow {JSON}`` line (template, target, frame, the 4x4 transforms to the target's original
-  and normalised frames, label names) and one ``comment label <id> <name>`` line per part label.
+  target_distance (float32); faces as ``list uchar int``. The header carries the asset's metadata (template,
+  target, frame, the 4x4 transforms to the target's original and normalised frames, label names) as compact
+  JSON cut over ``comment shapeflow <k>/<n> <part>`` lines, and one ``comment label <id> <name>`` line per
+  part label. No header line is longer than PLY_LINE_LIMIT (200) characters, whatever the catalog's names
+  and frames: MeshLab's PLY reader refuses a header line of 510 characters or more ("Syntax error on
+  header"). The JSON is ASCII (json's escapes) and no part begins or ends with a space (a space there is
+  written as its JSON escape), so a reader that trims lines still reads it back equal; a label line too
+  long is shortened with "..." (the full name is in the metadata), a long free comment continues on the
+  next comment lines. Files written with the older single ``comment shapeflow {JSON}`` line read back.
 - GLB (glTF 2.0 binary), written here from the spec: POSITION, COLOR_0 (normalised RGBA bytes) and the
   application-specific attributes _CANONICAL (VEC3 float), _LABEL and _TARGET_VERTEX (SCALAR float: the
   spec forbids unsigned ints for custom attributes and has no 32-bit signed type; float32 holds every
@@ -135,7 +141,53 @@ _PLY_TYPES = {
 }
 
 
-METADATA_COMMENT = "shapeflow "  # the PLY comment line that holds the asset's metadata as JSON
+METADATA_COMMENT = "shapeflow "  # the PLY comment lines that hold the asset's metadata as JSON
+PLY_LINE_LIMIT = 200  # the longest header line written (MeshLab refuses lines of 510 characters and more)
+_METADATA_PART = 160  # JSON characters per metadata line: "comment shapeflow k/n " + part <= PLY_LINE_LIMIT
+
+
+def _header_text(text: Any) -> str:
+    """`text` as one header line's ASCII words: whitespace (a newline would end the line early and corrupt
+    the file) collapsed to single spaces, other characters outside ASCII as backslash escapes."""
+    return " ".join(str(text).split()).encode("ascii", "backslashreplace").decode("ascii")
+
+
+def _comment_lines(text: Any) -> list[str]:
+    """A free comment as ``comment`` lines of at most PLY_LINE_LIMIT characters (cut between words in a
+    line's second half, else at the limit)."""
+    width = PLY_LINE_LIMIT - len("comment ")
+    lines, rest = [], _header_text(text)
+    while len(rest) > width:
+        cut = rest.rfind(" ", width // 2, width + 1)
+        cut = cut if cut > 0 else width
+        lines.append(rest[:cut])
+        rest = rest[cut:].lstrip(" ")
+    return [f"comment {line}" for line in [*lines, rest]]
+
+
+def _metadata_lines(metadata: Mapping[str, Any]) -> list[str]:
+    """The metadata as ``comment shapeflow <k>/<n> <part>`` lines (module docstring): compact ASCII JSON
+    cut into parts of at most _METADATA_PART characters, the spaces a part begins or ends with escaped."""
+    text = json.dumps(dict(metadata), separators=(",", ":"))
+    parts, start = [], 0
+    while start < len(text):
+        stop = min(start + _METADATA_PART, len(text))
+        # Compact JSON has spaces only inside strings, where the escape \\u0020 means the same character.
+        while len(part := _edge_spaces_escaped(text[start:stop])) > _METADATA_PART:
+            stop -= 1  # an escaped space is longer: take fewer characters
+        parts.append(part)
+        start = stop
+    lines = [f"comment {METADATA_COMMENT}{k}/{len(parts)} {part}" for k, part in enumerate(parts, 1)]
+    assert max(map(len, lines)) <= PLY_LINE_LIMIT, "metadata header line over the limit"
+    return lines
+
+
+def _edge_spaces_escaped(part: str) -> str:
+    head = len(part) - len(part.lstrip(" "))
+    tail = len(part) - len(part.rstrip(" "))
+    if head == len(part):
+        return "\\u0020" * len(part)
+    return "\\u0020" * head + part[head : len(part) - tail] + "\\u0020" * tail
 
 
 def write_asset_ply(
@@ -148,7 +200,8 @@ def write_asset_ply(
 
     Vertices and canonical coordinates are stored as float32, labels and target vertices as int32, target
     distances as float32 when given. ``comments`` (e.g. template and target ids) go into the header, and
-    ``metadata`` (plain JSON) as a ``shapeflow`` comment, with a ``label`` comment per ``label_names`` entry.
+    ``metadata`` (plain JSON) as ``shapeflow k/n`` comments, with a ``label`` comment per ``label_names``
+    entry; no header line is longer than PLY_LINE_LIMIT characters (module docstring).
     """
     path = Path(path)
     v, f, c, lab, idx, rgba = _check_asset(mesh, str(path))
@@ -188,12 +241,13 @@ def write_asset_ply(
     face["v"] = f
     ply_type = {"<f4": "float", "u1": "uchar", "<i4": "int"}
     header = ["ply", "format binary_little_endian 1.0"]
-    # A newline inside a comment would end the header line early and corrupt the file.
-    header += [f"comment {' '.join(str(line).split())}" for line in comments]
+    for line in comments:
+        header += _comment_lines(line)
     if metadata:
-        header.append(f"comment {METADATA_COMMENT}{json.dumps(dict(metadata), separators=(',', ':'))}")
-        names = metadata.get("label_names", ())
-        header += [f"comment label {k} {' '.join(str(n).split())}" for k, n in enumerate(names)]
+        header += _metadata_lines(metadata)
+        for k, n in enumerate(metadata.get("label_names", ())):
+            line = f"comment label {k} {_header_text(n)}"
+            header.append(line if len(line) <= PLY_LINE_LIMIT else line[: PLY_LINE_LIMIT - 3] + "...")
     header.append(f"element vertex {len(v)}")
     header += [f"property {ply_type[t]} {name}" for name, t in fields]
     header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
@@ -239,8 +293,8 @@ def read_asset_ply(path: str | os.PathLike) -> dict[str, Any]:
     properties) back exactly.
 
     Returns "vertices" (V, 3) and "faces" (F, 3) int64, "properties" (every vertex property by name, in
-    its stored dtype), "comments" (header comment lines), "metadata" (the ``shapeflow`` comment's JSON,
-    {} without one), and when present "colors" (V, 4) uint8
+    its stored dtype), "comments" (header comment lines), "metadata" (the JSON of the ``shapeflow``
+    comments, {} without them), and when present "colors" (V, 4) uint8
     (alpha 255 if absent), "canonical" (V, 3), "label" (V,) int64, "target_vertex" (V,) int64,
     "target_distance" (V,).
     """
@@ -291,13 +345,31 @@ def read_asset_ply(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def _ply_metadata(comments: list[str], source: str) -> dict[str, Any]:
+    """The asset's metadata from its ``shapeflow k/n`` comment lines (or the older single JSON line)."""
+    parts: dict[int, str] = {}
+    counts = set()
     for line in comments:
-        if line.startswith(METADATA_COMMENT):
-            try:
-                return json.loads(line[len(METADATA_COMMENT) :])
-            except json.JSONDecodeError as exc:
-                raise InvalidMeshError(source, f"unreadable shapeflow metadata comment: {exc}") from exc
-    return {}
+        if not line.startswith(METADATA_COMMENT):
+            continue
+        rest = line[len(METADATA_COMMENT) :].strip()
+        if rest.startswith("{"):  # written before the metadata was cut over lines
+            parts, counts = {1: rest}, {1}
+            break
+        number, _, part = rest.partition(" ")
+        k, _, n = number.partition("/")
+        if not (k.isdigit() and n.isdigit() and 1 <= int(k) <= int(n)) or int(k) in parts:
+            raise InvalidMeshError(source, f"unreadable shapeflow metadata comment {line[:60]!r}")
+        parts[int(k)] = part.strip()
+        counts.add(int(n))
+    if not parts:
+        return {}
+    if len(counts) != 1 or len(parts) != max(counts):
+        missing = sorted(set(range(1, max(counts) + 1)) - set(parts))
+        raise InvalidMeshError(source, f"shapeflow metadata comment lines {missing} missing (of {max(counts)})")
+    try:
+        return json.loads("".join(parts[k] for k in sorted(parts)))
+    except json.JSONDecodeError as exc:
+        raise InvalidMeshError(source, f"unreadable shapeflow metadata comment: {exc}") from exc
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -1,5 +1,8 @@
 """The asset library's index: one row per asset with its quality figures, as CSV and Parquet.
 
+Its "clean" column says which assets can be shipped as they are: not self-intersecting, and closed where
+their template is closed; an asset that is not carries its flaws (the assets stage's "flaws" column).
+
 The file columns name each asset file relative to the index's own folder, so that the library folder can
 be moved or copied whole; `read_library_index(path, resolve=True)` turns them into paths from wherever the
 index is now."""
@@ -25,6 +28,7 @@ LIBRARY_COLUMNS = {
     "volume_ratio": float,
     "degenerate_faces": int,
     "self_intersects": bool,
+    "clean": bool,  # not self-intersecting, closed where its template is (pipeline.assets.quality.verdict)
     "n_vertices": int,
     "file_ply": str,
     "file_glb": str,

@@ -1,10 +1,12 @@
-"""Quality checks of a deformed asset: Chamfer to the target, volume, collapsed and flipped faces, and
-self-intersection (a uniform-grid broad phase, then Moller's (1997) triangle-triangle test, vectorised)."""
+"""Quality checks of a deformed asset: Chamfer to the target, volume, collapsed and flipped faces,
+self-intersection (a uniform-grid broad phase, then Moller's (1997) triangle-triangle test, vectorised),
+whether the surface is closed, the template's own state before deformation (closed, self-intersecting),
+the map's smallest local squeeze, and the verdict the library index carries: clean or not, and why."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -342,6 +344,80 @@ def weld_ids(vertices: np.ndarray) -> np.ndarray:
     return inverse.reshape(-1)
 
 
+def closed_surface(faces: np.ndarray, vertex_ids: np.ndarray | None = None) -> bool:
+    """Whether triangles (F, 3) make a closed (watertight), consistently oriented surface: with vertices
+    welded by ``vertex_ids`` (V,) (default: the vertex index), every directed edge occurs exactly once and
+    its reverse exactly once (each edge shared by two faces that wind it opposite ways). A face that uses
+    one welded vertex twice, a border, a non-manifold edge or a flipped face makes it open. Topology only:
+    collapsed faces and self-intersections are checked apart (``asset_quality``)."""
+    f = np.asarray(faces, dtype=np.int64)
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        return False
+    ids = f if vertex_ids is None else np.asarray(vertex_ids, dtype=np.int64)[f]
+    a, b = ids.reshape(-1), ids[:, [1, 2, 0]].reshape(-1)
+    if np.any(a == b):
+        return False
+    n = int(ids.max()) + 1
+    edges, counts = np.unique(a * n + b, return_counts=True)
+    if np.any(counts != 1):
+        return False
+    reverse = np.sort((edges % n) * n + edges // n)
+    return bool(np.array_equal(reverse, edges))
+
+
+def template_state(
+    rest_vertices: np.ndarray, faces: np.ndarray, area_eps: float = 1e-6, name: str = "template"
+) -> dict[str, bool]:
+    """The template's own state before any deformation: "template_closed" (``closed_surface`` with its
+    vertices welded by position, and no face of area below ``area_eps`` x the mean face area) and
+    "template_self_intersects" (``self_intersecting_pairs``, those faces skipped). Computed once per
+    template; ``asset_quality`` takes it to tell the flaws the deformation made from the template's own."""
+    r = np.asarray(rest_vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if r.ndim != 2 or r.shape[1] != 3 or not np.isfinite(r).all():
+        raise InvalidMeshError(name, f"template vertices must be finite (V, 3), got {r.shape}")
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or f.min() < 0 or f.max() >= len(r):
+        raise InvalidMeshError(name, f"faces must be (F, 3) indices into {len(r)} vertices, got {f.shape}")
+    area, _ = _face_geometry(r, f)
+    flat = area < area_eps * area.mean()
+    welded = weld_ids(r)
+    pairs = self_intersecting_pairs(r, f, vertex_ids=welded, skip_faces=flat, stop_at_first=True)
+    return {
+        "template_closed": bool(closed_surface(f, welded) and not flat.any()),
+        "template_self_intersects": bool(len(pairs)),
+    }
+
+
+def smallest_local_squeeze(move: Callable[[np.ndarray], np.ndarray], points: np.ndarray, h: float = 1e-4) -> float:
+    """The smallest singular value of a map's Jacobian over ``points`` (N, 3): how far the map squeezes
+    the most squeezed direction at any of them (1: nothing squeezed; 0.1: a region pressed to a tenth of
+    its size). ``move`` maps (M, 3) points to (M, 3); it is called once, on the 6 N points offset by +-h
+    along each axis (central differences, divided by the offsets as stored in float32)."""
+    p = np.asarray(points, dtype=np.float32)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
+        raise ValueError(f"points: expected (N, 3) with N > 0, got {p.shape}")
+    offsets = np.concatenate([np.eye(3, dtype=np.float32) * h, -np.eye(3, dtype=np.float32) * h])  # (6, 3)
+    probes = (p[None] + offsets[:, None]).astype(np.float32)  # (6, N, 3)
+    moved = np.asarray(move(probes.reshape(-1, 3)), dtype=np.float64).reshape(6, len(p), 3)
+    step = probes[:3].astype(np.float64) - probes[3:].astype(np.float64)  # (3, N, 3): the actual 2h per axis
+    jac = np.stack([(moved[k] - moved[k + 3]) / step[k, :, k : k + 1] for k in range(3)], axis=2)  # (N, 3, 3)
+    return float(np.linalg.svd(jac, compute_uv=False)[:, -1].min())
+
+
+def verdict(q: Mapping[str, Any]) -> tuple[bool, str]:
+    """(clean, flaws) of an asset's quality figures (``asset_quality``'s keys): clean when it does not
+    self-intersect and is closed wherever its template is closed; flaws names each defect and whose it is
+    (the template's own or the deformation's), "" for none."""
+    flaws = []
+    if q["self_intersects"]:
+        own = q["template_self_intersects"]
+        flaws.append("self-intersects (so does its template)" if own else "self-intersects (the deformation)")
+    if not q["closed"]:
+        flaws.append("open (collapsed faces)" if q["template_closed"] else "open (its template is open)")
+    clean = not q["self_intersects"] and (q["closed"] or not q["template_closed"])
+    return clean, "; ".join(flaws)
+
+
 def asset_quality(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -352,7 +428,7 @@ def asset_quality(
     n_samples: int = 30_000,
     seed: int = 0,
     area_eps: float = 1e-6,
-    check_rest: bool = False,
+    template: Mapping[str, bool] | None = None,
     name: str = "asset",
 ) -> dict[str, Any]:
     """Quality of a deformed mesh (vertices (V, 3), faces (F, 3); rest_vertices (V, 3): the template
@@ -368,8 +444,12 @@ def asset_quality(
       the best global rotation (a fold, not a rigid motion); degenerate_faces: faces either collapsed
       or flipped (a face can be both only in the count of collapsed ones: collapsed faces have no normal).
     - self_intersecting_pairs, self_intersects: pairs of intersecting triangles sharing no vertex
-      (adjacency from welded REST positions; collapsed faces skipped); with ``check_rest`` also
-      rest_self_intersects, to tell intersections the deformation made from the template's own.
+      (adjacency from welded REST positions; collapsed faces skipped).
+    - closed: the deformed surface is watertight: ``closed_surface`` (vertices welded at their rest
+      positions) and no collapsed face.
+    - template_closed, template_self_intersects: the template before deformation (``template_state``;
+      computed here unless ``template`` gives them), to tell the deformation's flaws from its own.
+    - clean, flaws: ``verdict`` (not self-intersecting, closed where the template is closed; what is not).
     - n_vertices, n_faces.
     Raises InvalidMeshError naming ``name`` for non-finite or mismatched input.
     """
@@ -408,11 +488,11 @@ def asset_quality(
     pairs = self_intersecting_pairs(v, f, vertex_ids=welded, skip_faces=collapsed)
     out["self_intersecting_pairs"] = int(len(pairs))
     out["self_intersects"] = bool(len(pairs))
-    if check_rest:
-        rest_collapsed = rest_area <= 0
-        out["rest_self_intersects"] = bool(
-            len(self_intersecting_pairs(r, f, vertex_ids=welded, skip_faces=rest_collapsed, stop_at_first=True))
-        )
+    out["closed"] = bool(closed_surface(f, welded) and not collapsed.any())
+    own = template_state(r, f, area_eps, name) if template is None else template
+    out["template_closed"] = bool(own["template_closed"])
+    out["template_self_intersects"] = bool(own["template_self_intersects"])
+    out["clean"], out["flaws"] = verdict(out)
     out["n_vertices"] = int(len(v))
     out["n_faces"] = int(len(f))
     return out

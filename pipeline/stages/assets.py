@@ -12,6 +12,14 @@ store (`assets/<asset_id>`), and an index of the library (CSV + Parquet) lists e
 is its (template, target, model) and the options that change its files (formats, quality samples, frame,
 full resolution), so that raising `top_k` builds only the new assets.
 
+Each asset's QA row (`ROW_QUALITY`, from `pipeline.assets.asset_quality`): Chamfer-L1, volume ratio,
+degenerate faces, self-intersection, closed or not, the template's own state before deformation (closed,
+self-intersecting: computed once per template and chunk; a template that already self-intersects is named
+as the cause), the map's smallest local squeeze at the template's vertices (its Jacobian's smallest
+singular value, central differences: one more solve of 6 V points), and the verdict: `clean` (not
+self-intersecting, closed where the template is closed) with its `flaws`. The index's `clean` column and
+the summary's share of clean assets flag an unclean asset; none is shipped as if clean.
+
 The library is portable: the index names each file relative to the index's own folder, and each file
 carries what it needs to be read alone (template, target, label names, its frame and the 4x4 transforms
 to the target's original and normalised frames). Files are written in the target's normalised frame (the
@@ -30,7 +38,15 @@ from typing import Any
 import numpy as np
 
 from pipeline import outputs, store
-from pipeline.assets import AnnotatedMesh, asset_quality, write_asset_glb, write_asset_ply, write_library_index
+from pipeline.assets import (
+    AnnotatedMesh,
+    asset_quality,
+    smallest_local_squeeze,
+    template_state,
+    write_asset_glb,
+    write_asset_ply,
+    write_library_index,
+)
 from pipeline.catalog import Catalog
 from pipeline.correspondence import nearest_correspondence, transfer_labels
 from pipeline.errors import ConfigError, StoreError
@@ -43,6 +59,22 @@ from pipeline.stages.correspond import CanonicalShape, load_canonical_shape
 STAGE = "assets"
 FORMATS = ("ply", "glb")
 FRAMES = ("normalised", "original")
+# What an asset's QA row holds, in its key: raised when the row gains columns, so that a library built
+# before is measured again (2: closed, the template's own state, the smallest local squeeze, clean).
+QUALITY_ROW = 2
+ROW_QUALITY = (
+    "chamfer_l1",
+    "volume_ratio",
+    "degenerate_faces",
+    "self_intersects",
+    "clean",
+    "n_vertices",
+    "closed",
+    "template_closed",
+    "template_self_intersects",
+    "smallest_local_squeeze",
+    "flaws",
+)
 
 
 @dataclass(frozen=True)
@@ -92,12 +124,19 @@ def build_asset(
     target_id: str,
     target: CanonicalShape,
     quality_samples: int = 30_000,
+    template_quality: dict[str, bool] | None = None,
 ) -> Asset:
-    """Deform the template's mesh into the target and annotate it (see the module docstring)."""
+    """Deform the template's mesh into the target and annotate it (see the module docstring). Its quality
+    (`asset_quality`) with the template's own state (`template_quality`: `template_state`, computed when
+    not given) and the map's smallest local squeeze at the template's vertices."""
     from shapeflow_model import deform_points
 
     name = asset_id(template_id, target_id)
-    deformed = deform_points(model, latents, template.vertices, template_id, target_id)
+
+    def move(points: np.ndarray) -> np.ndarray:
+        return deform_points(model, latents, points, template_id, target_id)
+
+    deformed = move(template.vertices)
     canonical = template.vertices_canonical  # Phi_t0(v): shared by the template and its deformation
     index, distance = nearest_correspondence(canonical, target.vertices_canonical, name=name)
     labels = transfer_labels(index, target.vertex_labels).astype(np.int32)
@@ -108,8 +147,10 @@ def build_asset(
         target.surface_points,
         target.surface_normals,
         n_samples=quality_samples,
+        template=template_quality,
         name=name,
     )
+    quality["smallest_local_squeeze"] = smallest_local_squeeze(move, template.vertices)
     mesh = AnnotatedMesh(deformed, template.faces, canonical, labels, index, distance)
     return Asset(mesh, quality, float((labels == template.vertex_labels).mean()))
 
@@ -143,7 +184,7 @@ def index_row(aid: str, template: str, target: str, asset: Asset, files: dict[st
         "asset_id": aid,
         "template": template,
         "target": target,
-        **{k: q[k] for k in ("chamfer_l1", "volume_ratio", "degenerate_faces", "self_intersects", "n_vertices")},
+        **{k: q[k] for k in ROW_QUALITY},
         "file_ply": files.get("ply", ""),
         "file_glb": files.get("glb", ""),
         "file_full_ply": files.get("full.ply", ""),
@@ -227,6 +268,7 @@ def plan(catalog: Catalog, model: ModelManifest) -> tuple[list[Item], Context]:
         "quality_samples": cfg.quality_samples,
         "frame": cfg.frame,
         "full_resolution": cfg.full_resolution,
+        "quality_row": QUALITY_ROW,
     }
     items = []
     for target in shape_ids:
@@ -250,6 +292,7 @@ def _prepare(ctx: Context) -> dict[str, Any]:
         "latents": load_latent_table(Path(ctx.latent_table)),
         "shapes": {},
         "frames": {},
+        "templates": {},  # each template's own state (template_state), computed once per chunk
     }
 
 
@@ -260,6 +303,10 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
     for sid in item.data:
         if sid not in shapes:
             shapes[sid] = load_canonical_shape(ctx.layout.store, sid)
+    own = state["templates"]
+    if template_id not in own:
+        template = shapes[template_id]
+        own[template_id] = template_state(template.vertices, template.faces, name=template_id)
     asset = build_asset(
         state["model"],
         state["latents"],
@@ -268,6 +315,7 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
         target_id,
         shapes[target_id],
         ctx.cfg.quality_samples,
+        own[template_id],
     )
     if target_id not in state["frames"]:
         state["frames"][target_id] = store.read_record(ctx.layout.store, "shapes", target_id, [])[1]
@@ -352,6 +400,9 @@ def finish(catalog: Catalog, run: StageRun, seconds: float) -> dict[str, Any]:
         "folder": str(layout.assets),
         "removed": removed,
         "self_intersecting": sum(bool(r["self_intersects"]) for r in rows),
+        "indexed": len(rows),
+        "clean": sum(bool(r.get("clean")) for r in rows),
+        "clean_share": sum(bool(r.get("clean")) for r in rows) / len(rows) if rows else None,
         "mean_chamfer_l1": float(np.mean([r["chamfer_l1"] for r in rows])) if rows else None,
         "seconds": seconds,
     }
@@ -361,6 +412,7 @@ def finish(catalog: Catalog, run: StageRun, seconds: float) -> dict[str, Any]:
         index=tuple(summary["index"]),
         mean_chamfer_l1=summary["mean_chamfer_l1"],
         self_intersecting=summary["self_intersecting"],
+        clean=summary["clean"],
         last_run=now(),
         processed=summary["processed"],
         seconds=seconds,

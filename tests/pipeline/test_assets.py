@@ -346,11 +346,12 @@ def test_split_vertices_are_welded_for_adjacency(sphere):
 def test_unmoved_closed_mesh_is_perfect(sphere):
     v, f = sphere
     target = sample_surface(v, f, 3000, 7).points
-    q = A.asset_quality(v, f, v, target, n_samples=3000, seed=7, check_rest=True)
+    q = A.asset_quality(v, f, v, target, n_samples=3000, seed=7)
     assert q["chamfer_l1"] == 0.0  # the same samples as the target's
     assert q["volume_ratio"] == 1.0
     assert q["degenerate_faces"] == 0 and q["collapsed_faces"] == 0 and q["flipped_faces"] == 0
-    assert q["self_intersects"] is False and q["rest_self_intersects"] is False
+    assert q["self_intersects"] is False and q["template_self_intersects"] is False
+    assert q["closed"] is True and q["template_closed"] is True and q["clean"] is True and q["flaws"] == ""
     assert (q["n_vertices"], q["n_faces"]) == (len(v), len(f))
     assert "normal_consistency" not in q  # only with target normals
 
@@ -418,6 +419,9 @@ def test_cap_pushed_through_the_mesh_self_intersects(sphere):
     through[v[:, 2] > 0.2, 2] -= 0.9  # the cap goes through the bottom
     q = A.asset_quality(through, f, v, v, n_samples=500)
     assert q["self_intersects"] and q["self_intersecting_pairs"] > 0
+    # the template was clean: the deformation's fault, and the asset is not clean though still closed
+    assert not q["template_self_intersects"] and q["closed"] and not q["clean"]
+    assert q["flaws"] == "self-intersects (the deformation)"
 
 
 def test_quality_rejects_bad_input(sphere):
@@ -428,6 +432,86 @@ def test_quality_rejects_bad_input(sphere):
         A.asset_quality(bad, f, v, v, name="chair_3")
     with pytest.raises(InvalidMeshError, match="rest vertices"):
         A.asset_quality(v, f, v[:-1], v)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Closed or not, the template's own state, the local squeeze, the verdict
+
+
+def test_closed_cube_deformed_by_identity_is_closed_and_clean():
+    v, f = _box([0.0, 0.0, 0.0])
+    assert A.closed_surface(f)
+    q = A.asset_quality(v, f, v, v, n_samples=500)
+    assert q["closed"] and q["template_closed"] and not q["self_intersects"] and not q["template_self_intersects"]
+    assert q["clean"] and q["flaws"] == ""
+    # bent smoothly (a shear and a squash), still closed and clean
+    bent = v @ np.array([[1.0, 0.4, 0.0], [0.0, 0.5, 0.0], [0.0, 0.0, 1.2]]).T
+    q = A.asset_quality(bent, f, v, v, n_samples=500)
+    assert q["closed"] and q["clean"]
+
+
+def test_two_interpenetrating_boxes_self_intersect_before_deformation():
+    v, f = _concat(_box([0.0, 0.0, 0.0]), _box([0.5, 0.3, 0.2]))
+    own = A.template_state(v, f)
+    assert own == {"template_closed": True, "template_self_intersects": True}
+    q = A.asset_quality(v, f, v, v, n_samples=500)
+    assert q["self_intersects"] and q["template_self_intersects"] and q["closed"]
+    assert not q["clean"] and q["flaws"] == "self-intersects (so does its template)"
+    # moved apart by the deformation, the asset no longer intersects: clean, whatever its template was
+    apart = v.copy()
+    apart[8:] += [2.0, 0.0, 0.0]
+    q = A.asset_quality(apart, f, v, v, n_samples=500, template=own)
+    assert not q["self_intersects"] and q["template_self_intersects"] and q["clean"]
+    # boxes apart from the start are a clean template
+    assert A.template_state(apart, f) == {"template_closed": True, "template_self_intersects": False}
+
+
+def test_an_open_template_is_not_the_deformations_fault(sphere):
+    v, f = sphere
+    holed = f[1:]  # one face removed: a hole, two ends of three edges unpaired
+    assert not A.closed_surface(holed)
+    q = A.asset_quality(v * 1.1, holed, v, v, n_samples=500)
+    assert not q["closed"] and not q["template_closed"] and q["clean"]
+    assert q["flaws"] == "open (its template is open)"
+
+
+def test_a_collapsed_face_opens_a_closed_asset(sphere):
+    v, f = sphere
+    moved = v.copy()
+    a, b, c = f[10]
+    moved[c] = 0.5 * (v[a] + v[b])
+    q = A.asset_quality(moved, f, v, v, n_samples=500)
+    assert q["template_closed"] and not q["closed"] and not q["clean"]
+    assert "open (collapsed faces)" in q["flaws"].split("; ")  # (its vertex on the edge touches the neighbour)
+
+
+def test_closed_surface_needs_every_edge_twice_and_consistent_winding(sphere):
+    v, f = sphere
+    assert A.closed_surface(f)
+    flipped = f.copy()
+    flipped[0] = flipped[0, ::-1]  # one face wound the other way
+    assert not A.closed_surface(flipped)
+    assert not A.closed_surface(np.vstack([f, f[:1]]))  # a face twice: its edges used three times
+    soup_v = v[f].reshape(-1, 3)  # split vertices: open as stored, closed once welded by position
+    soup_f = np.arange(len(soup_v)).reshape(-1, 3)
+    assert not A.closed_surface(soup_f) and A.closed_surface(soup_f, A.weld_ids(soup_v))
+    two = _concat(_box([0.0, 0.0, 0.0]), _box([3.0, 0.0, 0.0]))[1]  # two closed parts are closed
+    assert A.closed_surface(two)
+
+
+def test_smallest_local_squeeze_of_known_maps():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.5, 0.5, (50, 3))
+    rot = trimesh.transformations.rotation_matrix(0.7, [1, 1, 0])[:3, :3]
+    linear = rot @ np.diag([1.5, 0.25, 2.0])
+    assert A.smallest_local_squeeze(lambda x: x @ linear.T + 0.1, points) == pytest.approx(0.25, rel=1e-3)
+    assert A.smallest_local_squeeze(lambda x: x, points) == pytest.approx(1.0, rel=1e-3)
+
+    def pinch(x):  # y scaled by 0.1 + x^2: squeezed most (0.1) where x = 0
+        return np.stack([x[:, 0], x[:, 1] * (0.1 + x[:, 0] ** 2), x[:, 2]], axis=1)
+
+    got = A.smallest_local_squeeze(pinch, np.array([[0.0, 0.0, 0.0], [0.4, 0.0, 0.0]]))
+    assert got == pytest.approx(0.1, rel=1e-2)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -443,6 +527,7 @@ def _row(k, **extra):
         "volume_ratio": float("nan") if k == 2 else 1.0 + k,
         "degenerate_faces": np.int64(k),
         "self_intersects": bool(k % 2),
+        "clean": not k % 2,
         "n_vertices": 100 + k,
         "file_ply": f"assets/t{k}__g.ply",
         "file_glb": f"assets/t{k}__g.glb",
