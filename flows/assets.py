@@ -29,6 +29,8 @@ COLUMNS = (
     "template_self_intersects",
     "smallest_local_squeeze",
     "flaws",
+    "full_clean",
+    "full_flaws",
 )
 
 
@@ -36,7 +38,10 @@ def clean_line(summary: dict[str, Any]) -> str:
     """The share of the library's assets that are clean (the index's "clean" column), in words."""
     if not summary.get("indexed"):
         return "no assets in the library"
-    return f"{summary['clean']} of {summary['indexed']} assets clean ({summary['clean_share']:.0%})"
+    line = f"{summary['clean']} of {summary['indexed']} assets clean ({summary['clean_share']:.0%})"
+    if summary.get("full_indexed"):
+        line += f", {summary['full_clean']} of {summary['full_indexed']} at full resolution"
+    return line
 
 
 def published(catalog: Catalog, run: StageRun, summary: dict[str, Any]) -> None:

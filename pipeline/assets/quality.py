@@ -434,9 +434,45 @@ def asset_quality(
     """Quality of a deformed mesh (vertices (V, 3), faces (F, 3); rest_vertices (V, 3): the template
     before deformation) against its target's surface samples (M, 3) (and normals (M, 3)).
 
-    Returns (plain Python types):
+    Returns (plain Python types) ``surface_quality``'s figures and:
     - chamfer_l1: OccNet Chamfer-L1 (``pipeline.metrics.chamfer_l1``) of ``n_samples`` area-uniform
       samples of the deformed mesh (seeded) against target_points; normal_consistency when normals given.
+    Raises InvalidMeshError naming ``name`` for non-finite or mismatched input.
+    """
+    v, f, r = _checked(vertices, faces, rest_vertices, name)
+    samples = sample_surface(v, f, n_samples, seed, source=name)
+    out: dict[str, Any] = {"chamfer_l1": chamfer_l1(samples.points, target_points)["chamfer_l1"]}
+    if target_normals is not None:
+        out["normal_consistency"] = normal_consistency(samples.points, samples.normals, target_points, target_normals)
+    out.update(surface_quality(v, f, r, area_eps=area_eps, template=template, name=name))
+    return out
+
+
+def _checked(vertices: np.ndarray, faces: np.ndarray, rest_vertices: np.ndarray, name: str) -> tuple[np.ndarray, ...]:
+    v = np.asarray(vertices, dtype=np.float64)
+    r = np.asarray(rest_vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or r.shape != v.shape:
+        raise InvalidMeshError(name, f"deformed vertices {v.shape} and rest vertices {r.shape} must be (V, 3)")
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or f.min() < 0 or f.max() >= len(v):
+        raise InvalidMeshError(name, f"faces must be (F, 3) indices into {len(v)} vertices, got {f.shape}")
+    if not (np.isfinite(v).all() and np.isfinite(r).all()):
+        raise InvalidMeshError(name, "non-finite vertex coordinates (did the deformation diverge?)")
+    return v, f, r
+
+
+def surface_quality(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    rest_vertices: np.ndarray,
+    *,
+    area_eps: float = 1e-6,
+    template: Mapping[str, bool] | None = None,
+    name: str = "asset",
+) -> dict[str, Any]:
+    """The figures of a deformed mesh (vertices (V, 3), faces (F, 3); rest_vertices (V, 3): the template
+    before deformation) that need no target (plain Python types):
+
     - volume, rest_volume, volume_ratio: signed enclosed volumes (divergence theorem) and deformed/rest
       (NaN when the rest volume is ~0, i.e. an open or flat template).
     - collapsed_faces: faces whose area fell below ``area_eps`` x the mean rest face area;
@@ -453,19 +489,7 @@ def asset_quality(
     - n_vertices, n_faces.
     Raises InvalidMeshError naming ``name`` for non-finite or mismatched input.
     """
-    v = np.asarray(vertices, dtype=np.float64)
-    r = np.asarray(rest_vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    if v.ndim != 2 or v.shape[1] != 3 or r.shape != v.shape:
-        raise InvalidMeshError(name, f"deformed vertices {v.shape} and rest vertices {r.shape} must be (V, 3)")
-    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or f.min() < 0 or f.max() >= len(v):
-        raise InvalidMeshError(name, f"faces must be (F, 3) indices into {len(v)} vertices, got {f.shape}")
-    if not (np.isfinite(v).all() and np.isfinite(r).all()):
-        raise InvalidMeshError(name, "non-finite vertex coordinates (did the deformation diverge?)")
-    samples = sample_surface(v, f, n_samples, seed, source=name)
-    out: dict[str, Any] = {"chamfer_l1": chamfer_l1(samples.points, target_points)["chamfer_l1"]}
-    if target_normals is not None:
-        out["normal_consistency"] = normal_consistency(samples.points, samples.normals, target_points, target_normals)
+    v, f, r = _checked(vertices, faces, rest_vertices, name)
     vol, rest_vol = float(enclosed_volume(v, f)), float(enclosed_volume(r, f))
     rest_area, rest_cross = _face_geometry(r, f)
     area, cross = _face_geometry(v, f)
@@ -473,17 +497,15 @@ def asset_quality(
     rot = _best_rotation(r, v)
     flipped = ~collapsed & (np.einsum("ij,ij->i", cross, rest_cross @ rot.T) < 0)
     scale = float(np.abs(r).max()) or 1.0
-    out.update(
-        {
-            "volume": vol,
-            "rest_volume": rest_vol,
-            # |rest volume| below 1e-12 x scale^3: nothing enclosed, the ratio would mean nothing.
-            "volume_ratio": vol / rest_vol if abs(rest_vol) > 1e-12 * scale**3 else math.nan,
-            "collapsed_faces": int(collapsed.sum()),
-            "flipped_faces": int(flipped.sum()),
-            "degenerate_faces": int((collapsed | flipped).sum()),
-        }
-    )
+    out: dict[str, Any] = {
+        "volume": vol,
+        "rest_volume": rest_vol,
+        # |rest volume| below 1e-12 x scale^3: nothing enclosed, the ratio would mean nothing.
+        "volume_ratio": vol / rest_vol if abs(rest_vol) > 1e-12 * scale**3 else math.nan,
+        "collapsed_faces": int(collapsed.sum()),
+        "flipped_faces": int(flipped.sum()),
+        "degenerate_faces": int((collapsed | flipped).sum()),
+    }
     welded = weld_ids(r)
     pairs = self_intersecting_pairs(v, f, vertex_ids=welded, skip_faces=collapsed)
     out["self_intersecting_pairs"] = int(len(pairs))

@@ -17,8 +17,10 @@ degenerate faces, self-intersection, closed or not, the template's own state bef
 self-intersecting: computed once per template and chunk; a template that already self-intersects is named
 as the cause), the map's smallest local squeeze at the template's vertices (its Jacobian's smallest
 singular value, central differences: one more solve of 6 V points), and the verdict: `clean` (not
-self-intersecting, closed where the template is closed) with its `flaws`. The index's `clean` column and
-the summary's share of clean assets flag an unclean asset; none is shipped as if clean.
+self-intersecting, closed where the template is closed) with its `flaws`; the full-resolution asset's
+own (`full_quality`: the same figures but the Chamfer and the squeeze, against the template's input mesh)
+as `full_*` columns. The index's `clean` and `full_clean` columns and the summary's share of clean assets
+flag an unclean asset; none is shipped as if clean.
 
 The library is portable: the index names each file relative to the index's own folder, and each file
 carries what it needs to be read alone (template, target, label names, its frame and the 4x4 transforms
@@ -42,6 +44,7 @@ from pipeline.assets import (
     AnnotatedMesh,
     asset_quality,
     smallest_local_squeeze,
+    surface_quality,
     template_state,
     write_asset_glb,
     write_asset_ply,
@@ -75,6 +78,8 @@ ROW_QUALITY = (
     "smallest_local_squeeze",
     "flaws",
 )
+# The full-resolution asset's own figures (`surface_quality`), as "full_<name>" columns (empty without one).
+FULL_QUALITY = ("clean", "closed", "self_intersects", "template_closed", "template_self_intersects", "flaws")
 
 
 @dataclass(frozen=True)
@@ -177,8 +182,11 @@ def build_full_asset(
     return AnnotatedMesh(deformed, template.original_faces, template.original_canonical, labels, index, distance)
 
 
-def index_row(aid: str, template: str, target: str, asset: Asset, files: dict[str, str]) -> dict[str, Any]:
-    """The asset's row of the library index (LIBRARY_COLUMNS, then extras); `files` relative to the index."""
+def index_row(
+    aid: str, template: str, target: str, asset: Asset, files: dict[str, str], full: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The asset's row of the library index (LIBRARY_COLUMNS, then extras); `files` relative to the index;
+    `full`: the full-resolution asset's `surface_quality` (its FULL_QUALITY columns, None without one)."""
     q = asset.quality
     return {
         "asset_id": aid,
@@ -191,7 +199,17 @@ def index_row(aid: str, template: str, target: str, asset: Asset, files: dict[st
         "file_full_glb": files.get("full.glb", ""),
         "normal_consistency": q.get("normal_consistency"),
         "label_agreement_with_template": asset.label_agreement_with_template,
+        **{f"full_{k}": None if full is None else full[k] for k in FULL_QUALITY},
     }
+
+
+def full_quality(
+    template_id: str, template: CanonicalShape, full: AnnotatedMesh, own: dict[str, bool] | None = None
+) -> dict[str, Any]:
+    """The full-resolution asset's figures (`surface_quality`: closed, self-intersecting, the template's
+    input mesh's own state `own` (computed when not given), the verdict) against the template's input mesh."""
+    name = f"{template_id} (full resolution)"
+    return surface_quality(full.vertices, full.faces, template.original_vertices, template=own, name=name)
 
 
 def file_metadata(
@@ -292,7 +310,7 @@ def _prepare(ctx: Context) -> dict[str, Any]:
         "latents": load_latent_table(Path(ctx.latent_table)),
         "shapes": {},
         "frames": {},
-        "templates": {},  # each template's own state (template_state), computed once per chunk
+        "templates": {},  # each template's own state (template_state) by id, and by (id, "full") its input mesh's
     }
 
 
@@ -327,12 +345,20 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
         full = build_full_asset(
             state["model"], state["latents"], template_id, shapes[template_id], target_id, shapes[target_id]
         )
+    full_q = None
+    if full is not None:
+        template = shapes[template_id]
+        if (template_id, "full") not in own:
+            own[(template_id, "full")] = template_state(
+                template.original_vertices, template.original_faces, name=f"{template_id} (full resolution)"
+            )
+        full_q = full_quality(template_id, template, full, own[(template_id, "full")])
     simplified = {**meta, "resolution": "simplified"}
     files = _write_files(ctx, item.id, target_id, transformed(asset.mesh, to_file), simplified)
     if full is not None:
         own = {**meta, "resolution": "full"}
         files |= _write_files(ctx, item.id, target_id, transformed(full, to_file), own, "full.")
-    row = index_row(item.id, template_id, target_id, asset, files)
+    row = index_row(item.id, template_id, target_id, asset, files, full_q)
     record_dir = ctx.layout.store / "assets" / item.id
     written = outputs.ledger(record_dir, [ctx.layout.library_index.parent / f for f in files.values()])
     m = asset.mesh
@@ -403,6 +429,8 @@ def finish(catalog: Catalog, run: StageRun, seconds: float) -> dict[str, Any]:
         "indexed": len(rows),
         "clean": sum(bool(r.get("clean")) for r in rows),
         "clean_share": sum(bool(r.get("clean")) for r in rows) / len(rows) if rows else None,
+        "full_indexed": sum(r.get("full_clean") is not None for r in rows),
+        "full_clean": sum(bool(r.get("full_clean")) for r in rows),
         "mean_chamfer_l1": float(np.mean([r["chamfer_l1"] for r in rows])) if rows else None,
         "seconds": seconds,
     }
@@ -413,6 +441,8 @@ def finish(catalog: Catalog, run: StageRun, seconds: float) -> dict[str, Any]:
         mean_chamfer_l1=summary["mean_chamfer_l1"],
         self_intersecting=summary["self_intersecting"],
         clean=summary["clean"],
+        full_assets=summary["full_indexed"],
+        full_clean=summary["full_clean"],
         last_run=now(),
         processed=summary["processed"],
         seconds=seconds,

@@ -106,11 +106,13 @@ def test_a_missing_metadata_line_is_named(tmp_path):
 @pytest.mark.usefixtures("torch_one_thread")
 def test_a_library_with_long_label_names_opens_in_meshlab_and_trimesh(copy_space):
     """The stage's own files, simplified and full resolution, in the target's original frame (its
-    transforms in full precision), for a catalog whose label names are long; their QA rows say clean."""
+    transforms in full precision), for a catalog whose label names are long; their QA rows carry the
+    verdict of their own figures, at both resolutions."""
     from pipeline import store
     from pipeline.records import ModelManifest
     from pipeline.stages import assets
     from pipeline.stages.base import run_items
+    from pipeline.stages.correspond import load_canonical_shape
 
     names = tuple(f"{name} " + "very long part name " * 12 for name in copy_space.label_names)
     cfg = dataclasses.replace(copy_space.config("assets"), top_k=1, formats=("ply", "glb"), frame="original")
@@ -134,4 +136,10 @@ def test_a_library_with_long_label_names_opens_in_meshlab_and_trimesh(copy_space
         # the QA row: the verdict from its own figures, the squeeze a positive number
         assert row["clean"] == A.verdict(row)[0] and row["flaws"] == A.verdict(row)[1]
         assert 0 < row["smallest_local_squeeze"] < 10
+        # the full-resolution asset's own figures, against the template's input mesh
+        moved, _ = store.read_record(catalog.store_path, "assets", aid, ["original_vertices"])
+        template = load_canonical_shape(catalog.store_path, row["template"])
+        full = A.surface_quality(moved["original_vertices"], template.original_faces, template.original_vertices)
+        assert {k: row[f"full_{k}"] for k in assets.FULL_QUALITY} == {k: full[k] for k in assets.FULL_QUALITY}
+        assert row["full_clean"] == A.verdict(full)[0]
     assert summary["clean"] == sum(run.records[aid]["row"]["clean"] for aid in run.ready)
