@@ -49,6 +49,12 @@ ASSET_COLUMNS = (
     "volume_ratio",
     "degenerate_faces",
     "self_intersects",
+    "clean",
+    "closed",
+    "template_self_intersects",
+    "smallest_local_squeeze",
+    "flaws",
+    "full_clean",
     "n_vertices",
     "label_agreement_with_template",
 )
@@ -277,6 +283,14 @@ def build_report_data(
     model = manifests.get("train")
     if isinstance(model, ModelManifest):
         info["model"] = _model_section(data, model)
+    assets = manifests.get("assets")
+    if isinstance(assets, AssetsManifest) and assets.ready:
+        n = len(assets.ready)
+        info["asset library"] = (
+            f"{assets.clean} of {n} assets clean ({assets.clean / n:.0%}: not self-intersecting, closed where "
+            f"the template is); {assets.self_intersecting} self-intersecting"
+            + (f"; at full resolution {assets.full_clean} of {assets.full_assets} clean" if assets.full_assets else "")
+        )
     canonical = manifests.get("canonicalize")
     if isinstance(canonical, CanonicalManifest) and canonical.ready:
         trip = {"mean": canonical.round_trip_mean, "max": canonical.round_trip_max}

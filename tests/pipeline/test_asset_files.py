@@ -109,8 +109,8 @@ def test_a_library_with_long_label_names_opens_in_meshlab_and_trimesh(copy_space
     transforms in full precision), for a catalog whose label names are long; their QA rows carry the
     verdict of their own figures, at both resolutions."""
     from pipeline import store
-    from pipeline.records import ModelManifest
-    from pipeline.stages import assets
+    from pipeline.records import ModelManifest, read_manifest
+    from pipeline.stages import assets, report
     from pipeline.stages.base import run_items
     from pipeline.stages.correspond import load_canonical_shape
 
@@ -143,3 +143,11 @@ def test_a_library_with_long_label_names_opens_in_meshlab_and_trimesh(copy_space
         assert {k: row[f"full_{k}"] for k in assets.FULL_QUALITY} == {k: full[k] for k in assets.FULL_QUALITY}
         assert row["full_clean"] == A.verdict(full)[0]
     assert summary["clean"] == sum(run.records[aid]["row"]["clean"] for aid in run.ready)
+    # the report says the share of clean assets, and its table has the verdict
+    data = report.build_report_data(catalog, {"assets": read_manifest(catalog.store_path, "assets")})
+    share = f"{summary['clean']} of 2 assets clean ({summary['clean'] / 2:.0%}"
+    assert data.run_info["asset library"].startswith(share)
+    assert f"at full resolution {summary['full_clean']} of 2 clean" in data.run_info["asset library"]
+    assert [r["clean"] for r in data.asset_table] == [
+        run.records[r["asset_id"]]["row"]["clean"] for r in data.asset_table
+    ]
