@@ -1,4 +1,4 @@
-"""Prefect flow `report`: one self-contained HTML page about a catalog's outputs, next to them.
+"""Prefect flow `report`: one HTML page about a catalog's outputs, next to them (its data files beside it).
 
 The stage is `pipeline.stages.report` (what the page shows, its cache key); the page is rewritten only when
 a stage manifest, a failure or an embedded table changed.

@@ -18,10 +18,11 @@ from pipeline.files import atomic_write
 
 @dataclass(frozen=True)
 class ReportLimits:
-    """Caps that keep report.html small enough to open quickly (a few MB at the defaults)."""
+    """Caps that keep the report quick to open: report.html itself holds no mesh and no table row (its size
+    does not grow with the catalog); these bound the data files beside it and the charts in it."""
 
     max_assets: int = 2000
-    """Meshes given by file (`assets`) embedded in the 3D viewer; the rest are listed by name only."""
+    """Meshes given by file (`assets`) shown in the 3D viewer; the rest are listed by name only."""
     max_faces: int = 20_000
     """Faces per embedded mesh; larger meshes are simplified (fast-simplification) to about this many."""
     max_points: int = 50_000
@@ -30,6 +31,9 @@ class ReportLimits:
     """Points drawn per loss curve; longer curves show every k-th point (the last one always)."""
     max_scatter_points: int = 5_000
     """Shapes drawn in the latent scatter; a larger table shows a seeded random subset."""
+    bundle_bytes: int = 512 * 1024
+    """Text per mesh bundle of the viewer (meshes_NNNN.js, closed once it holds about this much): what
+    showing one view loads at least (a view's meshes are in one to three bundles)."""
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> ReportLimits:

@@ -1,22 +1,31 @@
-"""The HTML report page: one self-contained file with an interactive 3D viewer of the assets.
+"""The HTML report page, with an interactive 3D viewer of the assets, and its data files beside it.
 
-`write_report(path, data)` turns a plain `ReportData` into one HTML file. Everything the page
-needs is inlined (CSS, the three.js bundle from `report_assets/`, images as base64, meshes as JSON), so it
-opens from file:// and loads nothing from the network; its only links are to the output files beside it
-(relative hrefs). Every section is optional: a section without data says so instead of breaking the page,
-and an unreadable image or mesh is named in the page, not raised.
+`write_report(path, data)` turns a plain `ReportData` into `report.html` and, beside it, the folder
+`report_data/` (`data_folder`). The page inlines what it always shows (CSS, the three.js bundle from
+`report_assets/`, the summary, metrics, charts, images as base64), so its size does not grow with the
+catalog; the asset table (`rows_NNNN.js`, a page of rows each) and the 3D viewer's meshes and views
+(`meshes_NNNN.js`, `views_NNNN.js`) are data files the page loads when the user opens that page or view.
+They are classic scripts calling `ShapeFlowData.put`, which a page opened from file:// may load (Chromium
+refuses file:// pages a fetch() or XHR of their siblings); the page's CSP allows scripts from file: and
+from its own origin only, and nothing is fetched from the network. Its only links are to the output files
+beside it (relative hrefs). Every section is optional: a section without data says so instead of breaking
+the page, and an unreadable image or mesh is named in the page, not raised.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
 import html
+import json
 import math
+import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.files import atomic_write
+from pipeline.outputs import sweep
 from pipeline.report.charts import svg_lines, svg_scatter
 from pipeline.report.data import ReportData, ReportLimits, explained_share_2d, pca_2d
 from pipeline.report.tables import (
@@ -30,23 +39,63 @@ from pipeline.report.tables import (
     read_script,
     table_any,
 )
-from pipeline.report.viewer import section_viewer
+from pipeline.report.viewer import ViewerData, section_viewer
 
 ASSETS_DIR = Path(__file__).parents[1] / "report_assets"
 THREE_BUNDLE = ASSETS_DIR / "three_bundle.min.js"
 VIEWER_JS = ASSETS_DIR / "report_viewer.js"
 TABLES_JS = ASSETS_DIR / "report_tables.js"
+LOADER_JS = ASSETS_DIR / "report_loader.js"
 REPORT_CSS = ASSETS_DIR / "report.css"
+DATA_FOLDER = "{stem}_data"  # beside the page: report.html -> report_data/
+
+
+@dataclass(frozen=True)
+class RenderedReport:
+    """The page's HTML and its data files: {name inside the data folder: the file's text}."""
+
+    page: str
+    files: dict[str, str] = field(default_factory=dict)
+
+
+def data_folder(page: Path | str) -> Path:
+    """The folder of the page's data files, beside it (report.html -> report_data/)."""
+    page = Path(page)
+    return page.with_name(DATA_FOLDER.format(stem=page.stem))
 
 
 def write_report(path: Path | str, data: ReportData, limits: ReportLimits | None = None) -> Path:
-    """Write the page for `data` to `path` (self-contained, atomically); returns the path."""
-    return atomic_write(path, render_report_html(data, limits or ReportLimits()))
+    """Write the page for `data` to `path` and its data files to `data_folder(path)`, each atomically (the
+    data first, the page last); files of an earlier page that this one does not use are removed, and the
+    folder with them when it is left empty. Returns the path of the page."""
+    path = Path(path)
+    folder = data_folder(path)
+    rendered = render_report(data, limits, folder.name)
+    written = {Path(os.path.abspath(atomic_write(folder / name, text))) for name, text in rendered.files.items()}
+    sweep(folder, written)
+    if folder.is_dir() and not any(folder.iterdir()):
+        folder.rmdir()
+    return atomic_write(path, rendered.page)
+
+
+def report_files(path: Path | str) -> list[Path]:
+    """The files of the page at `path`: the page and its data files (what `write_report` left there)."""
+    folder = data_folder(path)
+    return [Path(path), *sorted(p for p in folder.rglob("*") if p.is_file())] if folder.is_dir() else [Path(path)]
 
 
 def render_report_html(data: ReportData, limits: ReportLimits | None = None) -> str:
-    """The report page as one HTML string (what `write_report` writes)."""
+    """The report page's HTML (its data files: `render_report`)."""
+    return render_report(data, limits).page
+
+
+def render_report(data: ReportData, limits: ReportLimits | None = None, folder: str = "report_data") -> RenderedReport:
+    """The report page and its data files (what `write_report` writes; `folder`: the data folder's name,
+    relative to the page)."""
     limits = limits or ReportLimits()
+    viewer = section_viewer(data, limits)
+    table_html, table_config, files = _section_asset_table(data, viewer)
+    files = {**files, **viewer.files}
     sections = [
         ("run", "Run", _section_run_info(data)),
         ("latent", "Latent space", _section_latents(data, limits)),
@@ -54,11 +103,10 @@ def render_report_html(data: ReportData, limits: ReportLimits | None = None) -> 
         ("volume", "Volume ratio", _section_volume(data)),
         ("correspondence", "Correspondence", _section_images(data) + _section_correspondence_error(data)),
         ("metrics", "Metrics", _section_tables(data)),
-        ("library", "Asset library", _section_asset_table(data)),
+        ("library", "Asset library", table_html),
         ("failures", "Failures", _section_failures(data)),
+        ("viewer", "3D viewer", viewer.html),
     ]
-    viewer_html, asset_json, has_assets = section_viewer(data, limits)
-    sections.append(("viewer", "3D viewer", viewer_html))
 
     e = html.escape
     nav = "".join(f'<a href="#sec-{sid}">{e(name)}</a>' for sid, name, _ in sections)
@@ -68,14 +116,19 @@ def render_report_html(data: ReportData, limits: ReportLimits | None = None) -> 
     generated = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
     sub = [f"catalog <b>{e(str(data.catalog))}</b>"] if data.catalog else []
     sub.append(f"generated {generated}")
-    scripts = f"<script>{read_script(TABLES_JS)}</script>\n"
-    if has_assets:
+    config = {"data": f"{folder}/", "rows": table_config, "viewer": viewer.config or None}
+    config_json = json.dumps(config, separators=(",", ":")).replace("<", "\\u003c")
+    scripts = ""
+    if files:
         scripts += (
-            f'<script type="application/json" id="report-assets">{asset_json}</script>\n'
-            f"<script>{read_script(THREE_BUNDLE)}</script>\n"
-            f"<script>{read_script(VIEWER_JS)}</script>"
+            f'<script type="application/json" id="report-config">{config_json}</script>\n'
+            f"<script>{read_script(LOADER_JS)}</script>\n"
         )
-    return f"""<!DOCTYPE html>
+    if table_config:
+        scripts += f"<script>{read_script(TABLES_JS)}</script>\n"
+    if viewer.config:
+        scripts += f"<script>{read_script(THREE_BUNDLE)}</script>\n<script>{read_script(VIEWER_JS)}</script>\n"
+    page = f"""<!DOCTYPE html>
 <html lang="en">
 <head>
 <meta charset="utf-8">
@@ -93,14 +146,18 @@ def render_report_html(data: ReportData, limits: ReportLimits | None = None) -> 
 <main>
 {body}
 </main>
-{scripts}
-</body>
+{scripts}</body>
 </html>
 """
+    return RenderedReport(page, files)
 
 
-# The page may use only what it carries inline: no request can leave it, even by a bug.
-_CSP = "default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; img-src data:; connect-src 'none'"
+# The page may use only what it carries inline and the scripts of its data folder (file:, or its own origin
+# when it is served): no request can leave the machine, even by a bug.
+_CSP = (
+    "default-src 'none'; script-src 'unsafe-inline' 'self' file:; style-src 'unsafe-inline'; img-src data:; "
+    "connect-src 'none'"
+)
 
 # First script of the page: records errors for anyone checking the page (the browser test reads
 # window.reportErrors) and still passes them on to the console.
@@ -130,10 +187,10 @@ def _section_run_info(data: ReportData) -> str:
     return kv_table(data.run_info) + files
 
 
-def _section_asset_table(data: ReportData) -> str:
+def _section_asset_table(data: ReportData, viewer: ViewerData) -> tuple[str, dict | None, dict[str, str]]:
     if not data.asset_table:
-        return empty("No asset library yet (the asset stage has not run).")
-    return asset_table(data.asset_table)
+        return empty("No asset library yet (the asset stage has not run)."), None, {}
+    return asset_table(list(data.asset_table), viewer.view_of)
 
 
 def _section_correspondence_error(data: ReportData) -> str:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import datetime as _dt
 import html
+import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -148,30 +149,57 @@ def link_list(links: Sequence[tuple[str, str]]) -> str:
     return f'<ul class="files">{items}</ul>'
 
 
-def asset_table(rows: Sequence[Mapping[str, Any]]) -> str:
-    """Every asset as one sortable, filterable table (report_tables.js): its figures, links to its files
-    (a row's "files": {format: href}) and a button that shows it in the 3D viewer."""
+ROWS_PER_PAGE = 100  # asset-table rows per data file (rows_NNNN.js), one page of the table
+
+
+def data_script(key: str, payload: Any) -> str:
+    """A data file beside the page: a classic script that hands `payload` to `ShapeFlowData.put(key, ...)`
+    (a page opened from file:// may load a sibling script; Chromium refuses it a fetch())."""
+    return f"ShapeFlowData.put({json.dumps(key)},{json.dumps(payload, separators=(',', ':'), allow_nan=False)});\n"
+
+
+def read_data_script(text: str, name: str = "data file") -> tuple[str, Any]:
+    """(key, payload) of a data file `data_script` wrote; a file of another form is refused, named."""
+    head, tail = "ShapeFlowData.put(", ");\n"
+    if not (text.startswith(head) and text.endswith(tail)):
+        raise ShapeFlowError(f"{name}: not a report data file (ShapeFlowData.put(key, data);)")
+    key, payload = json.loads(f"[{text[len(head) : -len(tail)]}]")
+    return key, payload
+
+
+def _cell(v: Any) -> list[Any]:
+    """[text, sort key]: a number sorts by its value (a finite one), anything else by its text."""
+    number = isinstance(v, int | float | np.number) and not isinstance(v, bool)
+    return [fmt(v), float(v) if number and math.isfinite(float(v)) else None]
+
+
+def asset_table(rows: Sequence[Mapping[str, Any]], view_of: Mapping[str, int]) -> tuple[str, dict[str, Any], dict]:
+    """Every asset in one sortable, filterable, paged table (report_tables.js): its figures, links to its
+    files (a row's "files": {format: href}) and a button that shows it in the 3D viewer (`view_of`: its
+    view's index). Returns the table's HTML (the header only), its settings for the page, and its data
+    files (`ROWS_PER_PAGE` rows each, name -> text), which the page loads a page at a time."""
     columns = [c for c in dict.fromkeys(k for r in rows for k in r) if c != "files"]
     head = "".join(f'<th data-column="{k}" title="sort">{html.escape(c)}</th>' for k, c in enumerate(columns))
-    body = []
-    for r in rows:
-        cells = []
-        for c in columns:
-            v = r.get(c)
-            number = isinstance(v, int | float | np.number) and not isinstance(v, bool)
-            sort = f' data-sort="{float(v)!r}"' if number and math.isfinite(float(v)) else ""
-            cells.append(f"<td{sort}{' class=num' if number else ''}>{html.escape(fmt(v))}</td>")
-        files = " ".join(
-            f'<a href="{html.escape(href, quote=True)}">{html.escape(kind)}</a>'
-            for kind, href in (r.get("files") or {}).items()
-        )
-        name = html.escape(str(r.get("asset_id", "")), quote=True)
-        view = f'<button type="button" class="view-asset" data-view="{name}">view</button>'
-        body.append(f"<tr>{''.join(cells)}<td>{files}</td><td>{view}</td></tr>")
-    return (
+    files = {}
+    for first in range(0, len(rows), ROWS_PER_PAGE):
+        page = [
+            {
+                "cells": [_cell(r.get(c)) for c in columns],
+                "files": [[str(kind), str(href)] for kind, href in (r.get("files") or {}).items()],
+                "name": str(r.get("asset_id", "")),
+                "view": view_of.get(str(r.get("asset_id", ""))),
+            }
+            for r in rows[first : first + ROWS_PER_PAGE]
+        ]
+        name = f"rows_{first // ROWS_PER_PAGE:04d}"
+        files[f"{name}.js"] = data_script(name, {"rows": page})
+    markup = (
         '<div class="table-tools"><input type="search" class="table-filter" data-table="asset-table" '
         'placeholder="filter rows (any column)"> <span class="table-count"></span> '
-        '<span class="note">click a column title to sort</span></div>'
-        f'<table id="asset-table" class="sortable"><thead><tr>{head}<th>files</th><th></th></tr></thead>'
-        f"<tbody>{''.join(body)}</tbody></table>"
+        '<button type="button" class="table-prev" title="the previous rows">&lsaquo;</button>'
+        '<button type="button" class="table-next" title="the next rows">&rsaquo;</button> '
+        '<span class="note">click a column title to sort; rows are loaded a page at a time</span></div>'
+        f'<table id="asset-table" class="sortable paged"><thead><tr>{head}<th>files</th><th></th></tr></thead>'
+        "<tbody></tbody></table>"
     )
+    return markup, {"count": len(rows), "per_page": ROWS_PER_PAGE, "columns": columns}, files

@@ -1,4 +1,4 @@
-"""The report's 3D viewer: the data it embeds (meshes as base64 typed arrays in JSON) and its controls.
+"""The report's 3D viewer: its data as files beside the page, loaded on demand, and its controls.
 
 The viewer shows *views*, each a few *layers* over shared *meshes*:
 - an asset: the template's mesh deformed into the target (its faces and canonical colours are the
@@ -10,13 +10,19 @@ The viewer shows *views*, each a few *layers* over shared *meshes*:
 Colour by canonical coordinates or by part label, overlay on or off, flat shading: the bar above the
 canvas. Meshes over `ReportLimits.max_faces` faces are simplified for the page, and every per-vertex
 array of the views that share them follows through the nearest original vertex.
+
+Nothing of this is inside report.html, so that the page keeps its size at any catalog size: the meshes
+(typed arrays in base64) are packed in order into bundles of about `ReportLimits.bundle_bytes` (`meshes_NNNN.js`) and
+the views listed `VIEWS_PER_PAGE` to an index page (`views_NNNN.js`, each view naming the bundles it
+needs), classic scripts that hand their data to `ShapeFlowData.put` (a page opened from file:// may load a
+sibling script, not fetch() it); the viewer loads a view's page and bundles when it is shown.
 """
 
 from __future__ import annotations
 
 import html
-import json
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,19 +31,68 @@ import numpy as np
 from pipeline.errors import InvalidMeshError
 from pipeline.readers import read_geometry
 from pipeline.report.data import ReportData, ReportLimits
-from pipeline.report.tables import b64, empty
+from pipeline.report.tables import b64, data_script, empty
 
 _DEFAULT_RGB = (150, 156, 166)  # shown for meshes that carry no colours
 SIDE_GAP = 0.15  # unit-cube lengths between a shape and the template beside it
+VIEWS_PER_PAGE = 200  # views per index page (views_NNNN.js): the viewer's list shows one page at a time
+MAX_NAMED_PROBLEMS = 50  # assets that could not be shown, named in the page (the rest counted)
 
 
-def section_viewer(data: ReportData, limits: ReportLimits) -> tuple[str, str, bool]:
-    """The viewer's HTML, the embedded JSON, and whether anything made it in."""
-    meshes: list[dict[str, Any]] = []
+@dataclass
+class ViewerData:
+    """The viewer's HTML, its settings for the page (a small JSON document: counts, names of the data
+    files), and the data files (name in the data folder -> its text); `html` alone when nothing is shown."""
+
+    html: str
+    config: dict[str, Any] = field(default_factory=dict)
+    files: dict[str, str] = field(default_factory=dict)
+    view_of: dict[str, int] = field(default_factory=dict)
+    """{view name: its index} of the asset views, for the asset table's "view" buttons."""
+
+
+class _Bundles:
+    """Meshes appended in order and packed into bundles of about `limit` bytes of text each."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.meshes: list[dict[str, Any]] = []  # every mesh's counts (what views read of a shared mesh)
+        self.bundle_of: list[int] = []
+        self.files: dict[str, str] = {}
+        self._open: dict[str, Any] = {}
+        self._bytes = 0
+
+    def add(self, mesh: dict[str, Any]) -> int:
+        index = len(self.meshes)
+        self.meshes.append({"n_vertices": mesh["n_vertices"], "n_faces": mesh["n_faces"]})
+        self.bundle_of.append(len(self.files))
+        self._open[str(index)] = mesh
+        self._bytes += sum(len(v) for v in mesh.values() if isinstance(v, str))
+        if self._bytes >= self.limit:
+            self.close()
+        return index
+
+    def close(self) -> None:
+        if self._open:
+            name = f"meshes_{len(self.files):04d}"
+            self.files[f"{name}.js"] = data_script(name, {"meshes": self._open})
+            self._open, self._bytes = {}, 0
+
+    def needed(self, view: dict[str, Any], shared: dict[int, list[int]]) -> list[int]:
+        """The bundles a view's layers need (their meshes and the meshes those share arrays with)."""
+        ids = {layer["mesh"] for layer in view["layers"]}
+        ids |= {d for i in list(ids) for d in shared.get(i, [])}
+        return sorted({self.bundle_of[i] for i in ids})
+
+
+def section_viewer(data: ReportData, limits: ReportLimits) -> ViewerData:
+    """The viewer's HTML, its settings and data files; `html` alone (an empty note) when nothing is shown."""
+    bundles = _Bundles(limits.bundle_bytes)
+    shared: dict[int, list[int]] = {}  # mesh -> the meshes whose arrays it shares
     views: list[dict[str, Any]] = []
     notes, problems = [], []
     if data.library:
-        _library(data.library, limits, meshes, views)
+        _library(data.library, limits, bundles, shared, views)
     entries = list(data.assets)
     for entry in entries[: limits.max_assets]:
         name = str(entry.get("name") or Path(str(entry.get("path", "asset"))).stem)
@@ -46,8 +101,9 @@ def section_viewer(data: ReportData, limits: ReportLimits) -> tuple[str, str, bo
         except Exception as exc:  # one bad asset must not cost the whole report; the page names it
             problems.append(f"{name}: {exc}")
             continue
-        meshes.append(mesh)
-        views.append({"name": name, "kind": "file", "layers": [{"mesh": len(meshes) - 1}], "note": mesh.pop("note")})
+        note = mesh.pop("note")
+        views.append({"name": name, "kind": "file", "layers": [{"mesh": bundles.add(mesh)}], "note": note})
+    bundles.close()
     skipped = [str(a.get("name") or a.get("path")) for a in entries[limits.max_assets :]]
     if skipped:
         notes.append(
@@ -62,46 +118,59 @@ def section_viewer(data: ReportData, limits: ReportLimits) -> tuple[str, str, bo
     note_html = "".join(f'<p class="note">{html.escape(n)}</p>' for n in notes)
     problem_html = ""
     if problems:
-        items = "".join(f"<li>{html.escape(p)}</li>" for p in problems)
-        problem_html = f"<p>Assets that could not be embedded:</p><ul>{items}</ul>"
+        items = "".join(f"<li>{html.escape(p)}</li>" for p in problems[:MAX_NAMED_PROBLEMS])
+        more = len(problems) - MAX_NAMED_PROBLEMS
+        items += f"<li>and {more} more</li>" if more > 0 else ""
+        problem_html = f"<p>Assets that could not be embedded ({len(problems)}):</p><ul>{items}</ul>"
     if not views:
         if not entries and not data.library:
-            return empty("No assets for this run (the asset stage has not run)."), "", False
-        return empty("None of the assets could be embedded.") + problem_html + note_html, "", False
-    payload = {"meshes": meshes, "views": views, "label_names": list((data.library or {}).get("label_names", []))}
-    return (
-        _controls(views) + problem_html + note_html,
-        json.dumps(payload, separators=(",", ":")).replace("<", "\\u003c"),
-        True,
-    )
-
-
-def _controls(views: list[dict[str, Any]]) -> str:
-    groups = {
-        "asset": "Assets (template deformed into target)",
-        "shape": "Shapes beside a template (correspondence)",
-        "file": "Files",
+            return ViewerData(empty("No assets for this run (the asset stage has not run)."))
+        return ViewerData(empty("None of the assets could be embedded.") + problem_html + note_html)
+    files = dict(bundles.files)
+    for first in range(0, len(views), VIEWS_PER_PAGE):
+        name = f"views_{first // VIEWS_PER_PAGE:04d}"
+        page = [{**v, "files": bundles.needed(v, shared)} for v in views[first : first + VIEWS_PER_PAGE]]
+        files[f"{name}.js"] = data_script(name, {"views": page})
+    groups = {kind: sum(v["kind"] == kind for v in views) for kind in ("asset", "shape", "file")}
+    config = {
+        "count": len(views),
+        "per_page": VIEWS_PER_PAGE,
+        "groups": groups,
+        "label_names": list((data.library or {}).get("label_names", [])),
     }
-    options = []
-    for kind, title in groups.items():
-        members = [(k, v) for k, v in enumerate(views) if v["kind"] == kind]
-        if members:
-            inner = "".join(f'<option value="{k}">{html.escape(v["name"])}</option>' for k, v in members)
-            options.append(f'<optgroup label="{html.escape(title)} ({len(members)})">{inner}</optgroup>')
+    view_of = {v["name"]: k for k, v in enumerate(views) if v["kind"] == "asset"}
+    return ViewerData(_controls(groups) + problem_html + note_html, config, files, view_of)
+
+
+def _controls(groups: Mapping[str, int]) -> str:
+    titles = {
+        "asset": "assets (template deformed into target)",
+        "shape": "shapes beside a template (correspondence)",
+        "file": "files",
+    }
+    counts = ", ".join(f"{n} {titles[kind]}" for kind, n in groups.items() if n)
     return (
         '<div id="viewer"><div class="viewer-bar">'
-        f'<label>View <select class="viewer-select">{"".join(options)}</select></label>'
+        '<label>View <select class="viewer-select"></select></label>'
+        '<button type="button" class="viewer-prev" title="the previous views">&lsaquo;</button>'
+        '<span class="viewer-page"></span>'
+        '<button type="button" class="viewer-next" title="the next views">&rsaquo;</button> '
         '<label>Colour <select class="viewer-colour"><option value="canonical">canonical coordinates</option>'
         '<option value="labels">part labels</option></select></label>'
         '<label><input type="checkbox" class="viewer-overlay" checked> overlay the target</label>'
         '<label><input type="checkbox" class="viewer-flat"> flat shading</label>'
         '<span class="viewer-status">Loading the viewer...</span></div>'
+        f'<p class="note viewer-counts">{html.escape(counts)}; each view is loaded when it is shown.</p>'
         '<div class="viewer-info"></div><div class="viewer-legend"></div>'
         '<div class="viewer-canvas"></div></div>'
     )
 
 
-def _library(library: Mapping[str, Any], limits: ReportLimits, meshes: list, views: list) -> None:
+def _library(
+    library: Mapping[str, Any], limits: ReportLimits, bundles: _Bundles, shared: dict[int, list[int]], views: list
+) -> None:
+    """Every shape's mesh, then each view's own arrays as a mesh sharing the rest with its shape's: an
+    asset's deformed vertices and labels (the template's faces and colours), a shape's transferred labels."""
     index: dict[str, int] = {}
     nearest: dict[str, np.ndarray | None] = {}
     for sid, shape in library["shapes"].items():
@@ -112,33 +181,26 @@ def _library(library: Mapping[str, Any], limits: ReportLimits, meshes: list, vie
             verts, faces, keep = _simplify(verts, faces, limits.max_faces)
             note = f"simplified from {len(shape['faces'])} faces for the page"
         pick = (lambda a: a) if keep is None else (lambda a, k=keep: np.asarray(a)[k])
-        meshes.append(_encode(verts, faces, pick(np.asarray(shape["colors"]))[:, :3], pick(shape["labels"]), note))
-        index[sid], nearest[sid] = len(meshes) - 1, keep
+        mesh = _encode(verts, faces, pick(np.asarray(shape["colors"]))[:, :3], pick(shape["labels"]), note)
+        index[sid], nearest[sid] = bundles.add(mesh), keep
     for view in library["views"]:
         template = view["template"]
-        keep = nearest[template] if view["kind"] == "asset" else nearest[view["name"]]
+        own = template if view["kind"] == "asset" else view["name"]
+        keep, base = nearest[own], index[own]
         pick = (lambda a: np.asarray(a)) if keep is None else (lambda a, k=keep: np.asarray(a)[k])
+        counts = bundles.meshes[base]
+        mesh = {"faces_of": base, "colors_of": base, "labels": b64(pick(view["labels"]).astype("<i2")), **counts}
         if view["kind"] == "asset":
-            shared = index[template]
-            mesh = {
-                "positions": b64(pick(view["vertices"]).astype("<f4")),
-                "faces_of": shared,
-                "colors_of": shared,
-                "labels": b64(pick(view["labels"]).astype("<i2")),
-                "n_vertices": meshes[shared]["n_vertices"],
-                "n_faces": meshes[shared]["n_faces"],
-            }
-            meshes.append(mesh)
-            layers = [{"mesh": len(meshes) - 1}, {"mesh": index[view["target"]], "role": "overlay"}]
+            mesh["positions"] = b64(pick(view["vertices"]).astype("<f4"))
+            layers = [{"mesh": bundles.add(mesh)}, {"mesh": index[view["target"]], "role": "overlay"}]
             info = f"{template} deformed into {view['target']}"
         else:
             shape, ref = library["shapes"][view["name"]], library["shapes"][template]
             dx = float(np.max(shape["vertices"][:, 0]) - np.min(ref["vertices"][:, 0])) + SIDE_GAP
-            layers = [
-                {"mesh": index[view["name"]], "labels": b64(pick(view["labels"]).astype("<i2"))},
-                {"mesh": index[template], "offset": [dx, 0.0, 0.0]},
-            ]
+            mesh["positions_of"] = base
+            layers = [{"mesh": bundles.add(mesh)}, {"mesh": index[template], "offset": [dx, 0.0, 0.0]}]
             info = f"{view['name']} (left) beside the template {template} (right); same colour, corresponding point"
+        shared[layers[0]["mesh"]] = [base]
         views.append({"name": view["name"], "kind": view["kind"], "layers": layers, "info": info, "note": ""})
 
 

@@ -1,14 +1,17 @@
 // The report's interactive 3D viewer. A classic script (works from file://), run after
-// three_bundle.min.js has defined globalThis.ShapeFlowThree. Reads what pipeline/report/viewer.py embeds
-// as JSON from <script id="report-assets">: meshes (typed arrays in base64; an asset shares its template's
-// faces and canonical colours) and views (layers over meshes: an asset over its target, a shape beside a
-// template, a file).
+// three_bundle.min.js has defined globalThis.ShapeFlowThree and report_loader.js ShapeFlowData. What
+// pipeline/report/viewer.py writes is in the data folder beside the page, loaded when a view is shown:
+// the views, VIEWS_PER_PAGE to an index page (views_NNNN.js: layers over meshes, an asset over its target,
+// a shape beside a template, a file; each naming the mesh bundles it needs) and the meshes (meshes_NNNN.js:
+// typed arrays in base64; an asset shares its template's faces and canonical colours). The view list shows
+// one index page at a time (the arrows page through it).
 //
 // For tests and debugging it exposes:
 //   window.viewerReady            true once the first frame of the first view has been drawn
 //   window.viewerStats()          {nonBackground, total, width, height, view, colour, overlay} via gl.readPixels
-//   window.reportViewer           {count, names, show(i), showByName(name), setColour("canonical"|"labels"),
-//                                  setOverlay(bool)}: the same paths as the controls
+//   window.reportViewer           {count, current(), show(i), showByName(name), setColour("canonical"|"labels"),
+//                                  setOverlay(bool), listPage(k)}: the same paths as the controls; each
+//                                  action a Promise that resolves once the view is drawn
 (function () {
   "use strict";
   window.viewerReady = false;
@@ -19,13 +22,17 @@
   const UNLABELLED = [205, 208, 214];
 
   const root = document.getElementById("viewer");
-  const dataEl = document.getElementById("report-assets");
-  if (!root || !dataEl) return;  // the page has no viewer
+  const source = window.ShapeFlowData;
+  const config = source && source.config.viewer;
+  if (!root || !config) return;  // the page has no viewer
   const status = root.querySelector(".viewer-status");
   const select = root.querySelector(".viewer-select");
   const colourSelect = root.querySelector(".viewer-colour");
   const overlayBox = root.querySelector(".viewer-overlay");
   const flat = root.querySelector(".viewer-flat");
+  const prevPage = root.querySelector(".viewer-prev");
+  const nextPage = root.querySelector(".viewer-next");
+  const pageLabel = root.querySelector(".viewer-page");
   const holder = root.querySelector(".viewer-canvas");
   const info = root.querySelector(".viewer-info");
   const legend = root.querySelector(".viewer-legend");
@@ -46,11 +53,26 @@
     SRGB_TO_LINEAR[i] = c <= 0.04045 ? c / 12.92 : Math.pow((c + 0.055) / 1.055, 2.4);
   }
 
-  const data = JSON.parse(dataEl.textContent);
-  const meshes = data.meshes || [];
-  const views = data.views || [];
-  const labelNames = data.label_names || [];
-  if (views.length === 0) { setStatus("Nothing to show."); return; }
+  const meshes = new Map();  // mesh index -> its arrays in base64, from the bundles loaded so far
+  const count = config.count;
+  const perPage = config.per_page;
+  const listPages = Math.ceil(count / perPage);
+  const labelNames = config.label_names || [];
+  if (count === 0) { setStatus("Nothing to show."); return; }
+
+  function viewPage(k) { return source.load("views_" + source.pad(k)).then((d) => d.views); }
+  function bundle(k) {
+    return source.load("meshes_" + source.pad(k)).then((d) => {
+      Object.keys(d.meshes).forEach((i) => { if (!meshes.has(+i)) meshes.set(+i, d.meshes[i]); });
+    });
+  }
+  function loadView(i) {  // a Promise of view i, once every mesh it draws is loaded
+    if (!(i >= 0 && i < count)) return Promise.reject(new RangeError("no view " + i));
+    return viewPage(Math.floor(i / perPage)).then((page) => {
+      const view = page[i % perPage];
+      return Promise.all(view.files.map(bundle)).then(() => view);
+    });
+  }
 
   const T = globalThis.ShapeFlowThree;
   if (!T) { console.error("report viewer: the bundled three.js did not load"); return; }
@@ -84,9 +106,9 @@
   const cache = new Map();
   function arrays(i) {  // the decoded arrays of mesh i (shared faces and colours resolved)
     if (cache.has(i)) return cache.get(i);
-    const m = meshes[i];
+    const m = meshes.get(i);
     const out = {
-      positions: decode(m.positions, Float32Array),
+      positions: m.positions_of !== undefined ? arrays(m.positions_of).positions : decode(m.positions, Float32Array),
       faces: m.faces_of !== undefined ? arrays(m.faces_of).faces : (m.faces ? decode(m.faces, Uint32Array) : null),
       colors: m.colors_of !== undefined ? arrays(m.colors_of).colors : decode(m.colors, Uint8Array),
       labels: m.labels ? decode(m.labels, Int16Array) : null,
@@ -119,7 +141,7 @@
     const geometry = new T.BufferGeometry();
     geometry.setAttribute("position", new T.BufferAttribute(a.positions, 3));
     const isOverlay = layer.role === "overlay";
-    const labels = layer.labels ? decode(layer.labels, Int16Array) : a.labels;
+    const labels = a.labels;
     geometry.setAttribute("color", new T.BufferAttribute(vertexColours(a, labels, isOverlay ? "canonical" : mode), 3));
     let object;
     if (a.faces) {
@@ -189,7 +211,7 @@
     const used = new Set();
     view.layers.forEach((layer) => {
       const a = arrays(layer.mesh);
-      const labels = layer.labels ? decode(layer.labels, Int16Array) : a.labels;
+      const labels = a.labels;
       if (labels && layer.role !== "overlay") labels.forEach((l) => used.add(l));
     });
     Array.from(used).sort((x, y) => x - y).forEach((l) => {
@@ -202,10 +224,47 @@
     });
   }
 
+  let shownPage = -1;
+  function listPage(k) {  // the view list shows index page k (the views it names)
+    k = Math.min(Math.max(0, k), listPages - 1);
+    return viewPage(k).then((page) => {
+      if (select) {
+        select.textContent = "";
+        page.forEach((v, j) => {
+          const option = document.createElement("option");
+          option.value = String(k * perPage + j);
+          option.textContent = v.name + " [" + v.kind + "]";
+          select.appendChild(option);
+        });
+        select.value = String(currentIndex);
+      }
+      shownPage = k;
+      if (pageLabel) {
+        pageLabel.textContent = " views " + (k * perPage + 1) + "-" + (k * perPage + page.length) + " of " + count + " ";
+      }
+      if (prevPage) prevPage.disabled = k === 0;
+      if (nextPage) nextPage.disabled = k >= listPages - 1;
+    });
+  }
+
+  let wanted = 0;  // the last view asked for: a slower load of an earlier one does not replace it
   function show(index, keepCamera) {
-    if (index < 0 || index >= views.length) throw new RangeError("no view " + index);
+    const ticket = ++wanted;
+    setStatus("Loading view " + (index + 1) + " of " + count + "...");
+    return loadView(index).then((view) => {
+      if (ticket !== wanted) return;
+      draw(index, view, keepCamera);
+      const k = Math.floor(index / perPage);
+      setStatus("Drag to rotate, scroll to zoom, right-drag to pan.");
+      return k === shownPage ? undefined : listPage(k);
+    }).catch((err) => {
+      setStatus("This view could not be loaded: " + err.message);
+      console.error("report viewer: " + err.message);
+    });
+  }
+
+  function draw(index, view, keepCamera) {
     objects.forEach((o) => { scene.remove(o); o.geometry.dispose(); o.material.dispose(); });
-    const view = views[index];
     objects = view.layers.map((layer) => buildLayer(layer, state.colour, state.overlay));
     objects.forEach((o) => scene.add(o));
     currentIndex = index;
@@ -241,38 +300,45 @@
   function setColour(mode) {
     state.colour = mode;
     if (colourSelect) colourSelect.value = mode;
-    show(currentIndex, true);
+    return show(currentIndex, true);
   }
 
   function setOverlay(on) {
     state.overlay = Boolean(on);
     if (overlayBox) overlayBox.checked = state.overlay;
-    show(currentIndex, true);
+    return show(currentIndex, true);
+  }
+
+  function showByName(name) {  // looks through the index pages in order, loading those not yet loaded
+    function look(k) {
+      if (k >= listPages) return Promise.reject(new RangeError("no view named " + name));
+      return viewPage(k).then((page) => {
+        const j = page.findIndex((v) => v.name === name);
+        return j < 0 ? look(k + 1) : show(k * perPage + j);
+      });
+    }
+    return look(0);
   }
 
   if (select) select.addEventListener("change", () => show(parseInt(select.value, 10)));
+  if (prevPage) prevPage.addEventListener("click", () => listPage(shownPage - 1));
+  if (nextPage) nextPage.addEventListener("click", () => listPage(shownPage + 1));
   if (colourSelect) colourSelect.addEventListener("change", () => setColour(colourSelect.value));
   if (overlayBox) overlayBox.addEventListener("change", () => setOverlay(overlayBox.checked));
   if (flat) flat.addEventListener("change", () => show(currentIndex, true));
   controls.addEventListener("change", render);
   if (window.ResizeObserver) new ResizeObserver(() => { resize(); render(); }).observe(holder);
 
-  const names = views.map((v) => v.name + " [" + v.kind + "]");
   window.viewerStats = stats;
   window.reportViewer = {
-    count: views.length,
-    names: names,
+    count: count,
+    current: () => currentIndex,
     show: (i) => show(i),
-    showByName: (name) => {
-      const i = views.findIndex((v) => v.name === name);
-      if (i < 0) throw new RangeError("no view named " + name);
-      show(i);
-    },
+    showByName: showByName,
     setColour: setColour,
     setOverlay: setOverlay,
+    listPage: listPage,
   };
-  show(0);
-  setStatus("Drag to rotate, scroll to zoom, right-drag to pan.");
-  // show() drew the first frame synchronously, and preserveDrawingBuffer keeps it readable.
-  window.viewerReady = true;
+  // The first view's frame is drawn once its files have loaded; preserveDrawingBuffer keeps it readable.
+  show(0).then(() => { window.viewerReady = currentIndex >= 0; });
 })();

@@ -1,4 +1,4 @@
-"""Stage `report`: one self-contained HTML page about a catalog's outputs, next to them.
+"""Stage `report`: one HTML page about a catalog's outputs, next to them, with its data files beside it.
 
 `build_report_data` (pure apart from reading the store) gathers the latent space in 2D (PCA, the hub at
 the origin), the training and validation curves, correspondence renderings (shapes coloured by canonical
@@ -6,8 +6,9 @@ coordinates), the SMS, reconstruction and pose-interpolation tables and plot whe
 correspondence error against ground truth when `correspondence.json` exists, the failures, links to the
 files (relative to the page), the whole asset library as a table, and for the 3D viewer every asset (with
 its target, for the overlay) and every shape beside a reference template (the per-shape correspondence
-view); `pipeline.report.write_report` writes the page. The page is keyed by the stage manifests, the
-failures and the embedded files: an unchanged catalog rewrites nothing.
+view); `pipeline.report.write_report` writes the page and, in `report_data/`, the table's rows and the
+viewer's meshes, which the page loads on demand (its size does not grow with the catalog). The page is keyed
+by the stage manifests, the failures and the embedded files: an unchanged catalog rewrites nothing.
 """
 
 from __future__ import annotations
@@ -35,7 +36,14 @@ from pipeline.records import (
     ReportManifest,
     load_latent_table,
 )
-from pipeline.report import ReportData, explained_share_2d, pca_2d, render_colored_points_png, write_report
+from pipeline.report import (
+    ReportData,
+    explained_share_2d,
+    pca_2d,
+    render_colored_points_png,
+    report_files,
+    write_report,
+)
 from pipeline.stages.base import now
 from pipeline.stages.correspond import vertex_labels_from_faces
 
@@ -103,12 +111,13 @@ def page_problem(catalog: Catalog, previous: ReportManifest | None, key: str) ->
 def write_page(
     catalog: Catalog, manifests: dict[str, Manifest | None], key: str, run: dict[str, dict] | None = None
 ) -> ReportManifest:
-    """Write the page (and its renderings) and return its manifest: the key and the ledger of its files.
-    Renderings of shapes it no longer shows are removed."""
+    """Write the page (its data files beside it, and its renderings) and return its manifest: the key and
+    the ledger of its files. Data files of an earlier page and renderings of shapes it no longer shows are
+    removed."""
     layout = catalog.layout
     data = build_report_data(catalog, manifests, run)
     write_report(layout.report_page, data)
-    files = [layout.report_page, *(path for _, path in data.images)]
+    files = [*report_files(layout.report_page), *(path for _, path in data.images)]
     outputs.sweep(layout.rendering("x").parent, {Path(os.path.abspath(path)) for _, path in data.images})
     ledger = outputs.ledger(layout.reports, files)
     return ReportManifest(key=key, report=str(layout.report_page), last_run=now(), files=ledger)

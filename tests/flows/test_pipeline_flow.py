@@ -23,6 +23,8 @@ from flows.registry import load_catalog
 from pipeline import store
 from pipeline.assets import read_asset_glb, read_asset_ply, read_library_index
 from pipeline.records import ModelManifest
+from pipeline.report import data_folder
+from pipeline.report.tables import read_data_script
 from tests.flows.catalogs import TINY_TRAIN, write_chair, write_folder_catalog
 
 pytestmark = [pytest.mark.server, pytest.mark.slow]
@@ -180,8 +182,14 @@ def test_the_prefect_server_holds_logs_artifacts_and_asset_lineage(first_run):
 def test_the_report_shows_every_asset_and_every_file_is_readable_by_others(first_run):
     catalog = first_run["catalog"]
     page = catalog.layout.report_page.read_text()
-    assert len(re.findall(r'class="view-asset" data-view=', page)) == N_CHAIRS * TOP_K
-    assert "Shapes beside a template (correspondence) (" in page
+    rows = [
+        row
+        for path in sorted(data_folder(catalog.layout.report_page).glob("rows_*.js"))
+        for row in read_data_script(path.read_text(), str(path))[1]["rows"]
+    ]
+    assert len(rows) == N_CHAIRS * TOP_K and all(row["view"] is not None for row in rows)  # each with its view
+    assert f"{N_CHAIRS * TOP_K} assets (template deformed into target), " in page
+    assert re.search(r"\d+ shapes beside a template \(correspondence\)", page)
     data_root = catalog.layout.store.parents[1]
     modes = {p: stat.S_IMODE(p.stat().st_mode) for p in data_root.rglob("*") if p.is_file()}
     unreadable = sorted(str(p.relative_to(data_root)) for p, mode in modes.items() if mode & 0o044 != 0o044)

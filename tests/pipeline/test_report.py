@@ -1,4 +1,4 @@
-"""The HTML run report: helpers with known answers, the page's sections and embedded data, and the page
+"""The HTML run report: helpers with known answers, the page's sections and its data files, and the page
 opened from file:// in a real headless Chromium (no console errors, nothing fetched from the network,
 the 3D canvas not blank). Chromium comes from scripts/install_browser.sh; without it the browser tests
 skip and say why."""
@@ -6,7 +6,6 @@ skip and say why."""
 from __future__ import annotations
 
 import base64
-import json
 import re
 import time
 from pathlib import Path
@@ -20,11 +19,14 @@ from pipeline.errors import ShapeFlowError
 from pipeline.report import (
     ReportData,
     ReportLimits,
+    data_folder,
     pca_2d,
     render_colored_points_png,
+    render_report,
     render_report_html,
     write_report,
 )
+from pipeline.report.tables import read_data_script
 from tests.pipeline.browser import canvas_screenshot, open_page, page_problems
 
 # ----------------------------------------------------------------------------------------------------
@@ -112,21 +114,30 @@ def _full_data(tmp: Path) -> ReportData:
     )
 
 
-def _payload(page: str) -> dict:
-    m = re.search(r'<script type="application/json" id="report-assets">(.*?)</script>', page, re.S)
-    assert m, "no embedded asset data"
-    return json.loads(m.group(1))
-
-
-def _embedded_assets(page: str) -> list[dict]:
-    """The file views' meshes, each with its view's name and note."""
-    payload = _payload(page)
-    out = []
-    for view in payload["views"]:
-        if view["kind"] == "file":
-            mesh = payload["meshes"][view["layers"][0]["mesh"]]
-            out.append({**mesh, "name": view["name"], "note": view["note"]})
+def data_files(files: dict[str, str]) -> dict[str, dict]:
+    """The page's data files ({name: text}, as `render_report` gives them) read back: {key: payload}, each
+    file a classic script `ShapeFlowData.put(key, payload);` whose key is its name."""
+    out = {}
+    for name, text in files.items():
+        key, out[key] = read_data_script(text, name)
+        assert key + ".js" == name
     return out
+
+
+def viewer_data(files: dict[str, str]) -> tuple[dict[int, dict], list[dict]]:
+    """(every mesh by index, every view in order) of the viewer's data files."""
+    found = data_files(files)
+    meshes = {int(i): m for key, v in found.items() if key.startswith("meshes_") for i, m in v["meshes"].items()}
+    views = [v for key in sorted(found) if key.startswith("views_") for v in found[key]["views"]]
+    return meshes, views
+
+
+def _embedded_assets(data: ReportData, limits: ReportLimits | None = None) -> list[dict]:
+    """The file views' meshes, each with its view's name and note."""
+    meshes, views = viewer_data(render_report(data, limits).files)
+    return [
+        {**meshes[v["layers"][0]["mesh"]], "name": v["name"], "note": v["note"]} for v in views if v["kind"] == "file"
+    ]
 
 
 def _decode(b64: str, dtype: str) -> np.ndarray:
@@ -180,6 +191,17 @@ def test_render_colored_points_png_draws_the_given_colours(tmp_path):
         render_colored_points_png(pts, colors[:10], tmp_path / "bad.png")
 
 
+def test_a_data_file_reads_back_and_another_file_is_refused():
+    from pipeline.report.tables import data_script
+
+    text = data_script("rows_0001", {"rows": [{"cells": [["a </script> b", 1.5]]}]})
+    assert read_data_script(text) == ("rows_0001", {"rows": [{"cells": [["a </script> b", 1.5]]}]})
+    with pytest.raises(ShapeFlowError, match="x.js: not a report data file"):
+        read_data_script("alert(1);\n", "x.js")
+    with pytest.raises(ValueError, match="Out of range float"):  # NaN would be no JSON for a reader
+        data_script("rows_0002", {"v": float("nan")})
+
+
 def test_report_limits_from_dict_rejects_unknown_keys():
     assert ReportLimits.from_dict({"max_faces": 10}).max_faces == 10
     with pytest.raises(ShapeFlowError, match="max_assets"):
@@ -193,6 +215,7 @@ def test_report_limits_from_dict_rejects_unknown_keys():
 def test_empty_report_says_so_for_every_section(tmp_path):
     path = write_report(tmp_path / "out" / "report.html", ReportData())
     page = path.read_text()
+    assert not data_folder(path).exists()  # nothing to load: no data folder
     for text in [
         "No run information",
         "No latent table",
@@ -204,13 +227,12 @@ def test_empty_report_says_so_for_every_section(tmp_path):
         "No assets",
     ]:
         assert text in page
-    assert "report-assets" not in page and "ShapeFlowThree" not in page  # no viewer without assets
+    assert "report-config" not in page and "ShapeFlowThree" not in page  # no viewer without assets
 
 
 def test_assets_round_trip_exactly_and_big_ones_are_capped(tmp_path):
     data = _full_data(tmp_path)
-    page = render_report_html(data)
-    embedded = {a["name"]: a for a in _embedded_assets(page)}
+    embedded = {a["name"]: a for a in _embedded_assets(data)}
     assert list(embedded) == ["tetra", "box", "sphere", "box (glb)", "cloud", "arrays"]
     for name in ["tetra", "box", "box (glb)"]:
         src = trimesh.load(tmp_path / f"{name.split()[0]}.ply", process=False)
@@ -220,7 +242,7 @@ def test_assets_round_trip_exactly_and_big_ones_are_capped(tmp_path):
         np.testing.assert_array_equal(_decode(a["colors"], "u1").reshape(-1, 3), src.visual.vertex_colors[:, :3])
 
     # The icosphere has 1280 faces: cap at 300 and at 2 assets.
-    capped = _embedded_assets(render_report_html(data, ReportLimits(max_assets=3, max_faces=300)))
+    capped = _embedded_assets(data, ReportLimits(max_assets=3, max_faces=300))
     assert [a["name"] for a in capped] == ["tetra", "box", "sphere"]
     sphere = capped[2]
     faces = _decode(sphere["faces"], "<u4").reshape(-1, 3)
@@ -249,7 +271,7 @@ def test_point_clouds_and_unreadable_assets(tmp_path):
         ]
     )
     page = render_report_html(data, ReportLimits(max_points=100))
-    (cloud,) = _embedded_assets(page)
+    (cloud,) = _embedded_assets(data, ReportLimits(max_points=100))
     assert cloud["faces"] is None and cloud["n_vertices"] == 100 and "100 of 500 points" in cloud["note"]
     assert "bad: " in page and "missing.glb: file not found" in page
 
@@ -290,6 +312,7 @@ def test_report_renders_in_headless_chromium(browser, tmp_path):
             f"(() => {{ const s = document.querySelector('#viewer select.viewer-select'); s.selectedIndex = "
             f"{i}; s.dispatchEvent(new Event('change')); }})()",
         )
+        browser.wait_for(session, f"window.reportViewer.current() === {i}")  # its files loaded, then drawn
         stats.append(browser.evaluate(session, "window.viewerStats()"))
     for i, s in enumerate(stats):
         assert s["view"] == i and s["width"] > 300 and s["height"] > 300

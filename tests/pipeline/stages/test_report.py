@@ -9,7 +9,7 @@ import pytest
 
 from flows.registry import pipeline_stages
 from pipeline.records import ModelManifest, ReportManifest, read_manifest
-from pipeline.report import render_report_html
+from pipeline.report import data_folder, render_report_html
 from pipeline.stages import assets, report
 from pipeline.stages.base import run_items
 from pipeline.verify import verify_catalog
@@ -108,7 +108,15 @@ def test_the_page_never_links_an_asset_file_that_is_not_there(copy_space):
     assert _page(catalog) is not None
     gone = catalog.layout.asset_file(items[0].data[1], items[0].id, "ply")
     href = os.path.relpath(gone, catalog.layout.report_page.parent)
-    assert href in catalog.layout.report_page.read_text()
+    rows = data_folder(catalog.layout.report_page) / "rows_0000.js"  # the asset table's rows, beside the page
+    assert href in rows.read_text()
     gone.unlink()
     assert _page(catalog) == "what it shows changed"
-    assert href not in catalog.layout.report_page.read_text()
+    assert href not in rows.read_text() and items[0].id in rows.read_text()  # its row stays, its link goes
+    # the data files are the page's files: in its ledger, checked with it, rewritten when damaged
+    ledger = ReportManifest.read(catalog.store_path).files
+    assert os.path.relpath(rows, catalog.layout.reports) in ledger and any(k.endswith(".js") for k in ledger)
+    rows.write_text(rows.read_text().replace(items[0].id, "X" * len(items[0].id)))
+    changed = f"{rows}: checksum mismatch (the file's bytes changed)"
+    assert verify_catalog(catalog).damaged["(report)"] == changed  # (the asset whose file went is damage too)
+    assert _page(catalog) == changed and "(report)" not in verify_catalog(catalog).damaged
