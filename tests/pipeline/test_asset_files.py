@@ -143,6 +143,11 @@ def test_a_library_with_long_label_names_opens_in_meshlab_and_trimesh(copy_space
         assert {k: row[f"full_{k}"] for k in assets.FULL_QUALITY} == {k: full[k] for k in assets.FULL_QUALITY}
         assert row["full_clean"] == A.verdict(full)[0]
     assert summary["clean"] == sum(run.records[aid]["row"]["clean"] for aid in run.ready)
+    # the command's summary line and the Prefect artifact's description say the share of clean assets
+    from flows.assets import clean_line, describe
+
+    line = f"{summary['clean']} of 2 assets clean ({summary['clean'] / 2:.0%}), {summary['full_clean']} of 2 at full"
+    assert clean_line(summary).startswith(line) and line in describe(summary)
     # the report says the share of clean assets, and its table has the verdict
     data = report.build_report_data(catalog, {"assets": read_manifest(catalog.store_path, "assets")})
     share = f"{summary['clean']} of 2 assets clean ({summary['clean'] / 2:.0%}"
