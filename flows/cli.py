@@ -141,6 +141,15 @@ def _quiet_console() -> None:
         handler.addFilter(_reported)
 
 
+def _announced(args: argparse.Namespace):
+    """flows.observe, its lines (stage started / finished, progress: stderr) prefixed `shapeflow <command>`
+    (import it after `_prefect_home`: it imports Prefect)."""
+    from flows import observe
+
+    observe.announce_as(f"shapeflow {args.command}")
+    return observe
+
+
 def cmd_stage(args: argparse.Namespace) -> int:
     """One declared stage on one catalog (or, for a stage that needs none, on the one --catalog names)."""
     from flows.cluster import dask_cluster, dask_task_runner
@@ -166,7 +175,9 @@ def cmd_stage(args: argparse.Namespace) -> int:
     with _writer(args, catalog), prefect_api(home), dask_cluster(*dask) as cluster:
         if stage.dask:
             run_flow = run_flow.with_options(task_runner=dask_task_runner(cluster))
+        began = _announced(args).stage_started(stage.name, catalog.name)
         summary = run_flow(**flow_parameters(stage, args.catalog, args.catalog_file, not args.no_progress, params))
+        _announced(args).stage_finished(stage.name, catalog.name, began, describe(stage, summary))
     print(describe(stage, summary))
     _write_summary(args, summary)
     return 0
@@ -186,6 +197,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     prepared = {
         name: prepare(declared[name], catalog, run_options(declared[name], given)) for name in parse_stages(args.stages)
     }
+    _announced(args)
     with _writer(args, catalog), prefect_api(home):
         run = pipeline_flow(
             catalog_name=args.catalog,

@@ -6,12 +6,20 @@ each catalog has one current version of each and its history. Asset keys are `fi
 the model run folder, the asset library and the report page: a stage's flow "materializes" them, with the
 assets it read as upstream dependencies. Nothing here raises for a run: without a run context (a stage
 function called from a test) there is nothing to publish to.
+
+A long run is also readable without a terminal (`say`, `Progress`, `stage_started`/`stage_finished`): when
+no progress bar shows (`--no-progress`, or stderr not a terminal) each stage's start and end and, every
+`progress_every_s()` seconds (default 180; SHAPEFLOW_PROGRESS_EVERY_S), its progress are lines on stderr,
+each `shapeflow <command> <catalog>: ...` (greppable: `started`, `done,`, `left`, `finished in`); the run
+log gets the same lines.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 import re
+import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -33,6 +41,9 @@ from prefect.tasks import MaterializingTask
 from flows.interrupts import suppressed
 
 MAX_TABLE_ROWS = 500  # an artifact is for reading in the UI; the full table lives in the files
+PROGRESS_EVERY_S = 180.0  # a progress line at most this often (SHAPEFLOW_PROGRESS_EVERY_S overrides it)
+LOG_EVERY_S = 10.0  # the run log's progress lines, at most this often
+COMMAND = ["shapeflow"]  # what the lines start with: the CLI sets `shapeflow <command>` (`announce_as`)
 
 
 def in_run() -> bool:
@@ -125,3 +136,89 @@ def materialize(
         retry_delay_seconds=1,
     )
     task(asset.key, metadata or {})
+
+
+def announce_as(command: str) -> None:
+    """The lines' prefix for this process (the CLI: `shapeflow run`, `shapeflow train`, ...)."""
+    COMMAND[:] = [command]
+
+
+def progress_every_s() -> float:
+    """Seconds between two progress lines: SHAPEFLOW_PROGRESS_EVERY_S, else PROGRESS_EVERY_S."""
+    try:
+        return max(0.0, float(os.environ.get("SHAPEFLOW_PROGRESS_EVERY_S", PROGRESS_EVERY_S)))
+    except ValueError:
+        return PROGRESS_EVERY_S
+
+
+def lines_wanted(show_progress: bool) -> bool:
+    """Whether progress goes out as lines: when no bar shows (turned off, or stderr is not a terminal)."""
+    return not show_progress or not sys.stderr.isatty()
+
+
+def say(catalog: str, text: str, stderr: bool = True, log: bool = True) -> None:
+    """One line, `shapeflow <command> <catalog>: text`, on stderr and in the run log (when in one)."""
+    line = f"{COMMAND[0]} {catalog}: {text}"
+    if stderr:
+        with suppressed():  # a closed stderr must not stop the work
+            print(line, file=sys.stderr, flush=True)
+    if log and in_run():
+        get_run_logger().info(line)
+
+
+def duration(seconds: float) -> str:
+    """`8 s`, `20 min`, `2.5 h`: a duration as a person reads it in a log."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 90 * 60:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+class Progress:
+    """A long step's progress as lines: `<what>: 6/12 done, 0 failed, 0.8 shapes/s, about 8 s left` on
+    stderr every `progress_every_s()` (when `lines`; a bar shows it otherwise) and in the run log every
+    LOG_EVERY_S; the rate is of this process's work (a resumed run counts from where it resumed)."""
+
+    def __init__(self, catalog: str, what: str, total: int, unit: str = "item", lines: bool = True, start: int = 0):
+        self.catalog, self.what, self.total, self.unit, self.lines = catalog, what, total, unit, lines
+        self.started = self.printed = self.logged = time.monotonic()
+        self.start = start
+        self.every = progress_every_s()
+
+    def text(self, done: int, counts: str) -> str:
+        rate = (done - self.start) / max(time.monotonic() - self.started, 1e-9)
+        left = f", about {duration((self.total - done) / rate)} left" if rate > 0 and done < self.total else ""
+        return f"{self.what}: {counts}, {rate:.2g} {self.unit}s/s{left}"
+
+    def update(self, done: int, counts: str) -> None:
+        """`counts` (`6/12 done, 0 failed`, `step 500/3000, loss 0.0123`) with the rate and the time left, when
+        one is due."""
+        now = time.monotonic()
+        due_line = self.lines and now - self.printed >= self.every
+        due_log = in_run() and now - self.logged >= LOG_EVERY_S
+        if not (due_line or due_log) or done >= self.total:
+            return
+        self.printed = now if due_line else self.printed
+        self.logged = now if due_log else self.logged
+        say(self.catalog, self.text(done, counts), stderr=due_line, log=due_log)
+
+    def end(self, done: int, counts: str) -> None:
+        """The step's last line (always): `<what>: 12/12 done, 0 failed in 15 s`."""
+        say(self.catalog, f"{self.what}: {counts} in {duration(time.monotonic() - self.started)}", self.lines)
+
+
+def stage_started(stage: str, catalog: str, detail: str = "") -> float:
+    """`<stage> started` on stderr and in the run log; returns the time to pass to `stage_finished`."""
+    say(catalog, f"{stage} started" + (f" ({detail})" if detail else ""))
+    return time.perf_counter()
+
+
+def stage_finished(stage: str, catalog: str, began: float, summary: str) -> None:
+    """`<stage> finished in 15 s: <the first line of its summary>`; the summary's own lines follow it,
+    indented, when they say something went wrong (DAMAGED, FAILED, warning)."""
+    first, *rest = (summary or "").splitlines() or [""]
+    say(catalog, f"{stage} finished in {duration(time.perf_counter() - began)}: {first}")
+    for line in rest:
+        if line.strip().startswith(("DAMAGED", "FAILED", "warning")):
+            say(catalog, f"{stage}: {line.strip()}")

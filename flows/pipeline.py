@@ -18,9 +18,19 @@ from typing import Any
 
 from prefect import flow, get_run_logger
 
+from flows import observe
 from flows.cluster import dask_cluster, dask_task_runner
 from flows.environment import QUIET_ENV
-from flows.registry import by_name, flow_parameters, load_catalog, load_flow, parse_stages, prepare, run_options
+from flows.registry import (
+    by_name,
+    describe,
+    flow_parameters,
+    load_catalog,
+    load_flow,
+    parse_stages,
+    prepare,
+    run_options,
+)
 from flows.runtime import catalog_slot, private_server
 from pipeline.errors import ConfigError, ShapeFlowError
 from pipeline.files import write_json
@@ -92,7 +102,9 @@ def pipeline_flow(
             # summaries so far, if it reads them)
             params = prepared[stage.name] | ({"run": summaries} if stage.run_summary else {})
             RUNNING["stage"] = stage.name  # what a failure the command reports happened in (flows.cli)
+            observe.stage_started(stage.name, catalog_name)  # lines on stderr and in the run log, as it goes
             result = run_flow(**flow_parameters(stage, catalog_name, catalog_file, show_progress, params))
+            observe.stage_finished(stage.name, catalog_name, t0, describe(stage, result))
             result["stage_seconds"] = time.perf_counter() - t0
             summaries[stage.name] = result
             if fail_on_error and result.get("failed"):

@@ -1,5 +1,6 @@
 """The one stage runner: list the work, compare cache keys, chunk it onto Dask, guard each item, record
-failures, report progress (a bar on the terminal, lines in the run log). Every item stage runs through
+failures, report progress (a bar on a terminal; otherwise lines on stderr every few minutes, with the rate
+and the time left: `observe.Progress`; lines in the run log). Every item stage runs through
 `run_stage`.
 
 The per-item work is `pipeline.stages.base.process_items` (plain Python, each item guarded and bounded by
@@ -13,7 +14,6 @@ store's writer lock is the command's (flows.cli) or the pipeline flow's.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -41,7 +41,7 @@ from pipeline.stages.base import (
 )
 from pipeline.stages.limits import DEFAULT_LIMITS, ItemLimits
 
-LOG_EVERY_S = 10.0  # progress lines in the run log, at most this often
+LOG_EVERY_S = observe.LOG_EVERY_S  # progress lines in the run log, at most this often
 
 
 def transient(task, task_run, state) -> bool:
@@ -89,8 +89,11 @@ def run_stage(
     futures = {submit(stage, chunk, context, limits): chunk for chunk in chunked(todo, chunk_size or stage.chunk_size)}
     by_id = {item.id: item for item in todo}
     outcomes: list[Outcome] = []
-    bar = tqdm(total=len(todo), desc=f"{stage.name} {catalog.name}", unit=stage.unit, disable=not show_progress)
-    log = _progress_log(stage.name, catalog.name, len(items), len(todo), space)
+    # a bar on a terminal; lines otherwise (--no-progress, stderr to a file): observe.Progress
+    bar = tqdm(
+        total=len(todo), desc=f"{stage.name} {catalog.name}", unit=stage.unit, disable=None if show_progress else True
+    )
+    log = _progress_log(stage, catalog.name, len(items), len(todo), space, observe.lines_wanted(show_progress))
     for future in as_completed(list(futures)):
         try:
             done = future.result()
@@ -125,19 +128,21 @@ def _stop_when_disk_full(stage: ItemStage, catalog: Catalog, outcomes: Sequence[
             raise DiskFullError(stage.name, where, diskspace.free_bytes(where), needed)
 
 
-def _progress_log(stage: str, catalog: str, total: int, todo: int, space: str = ""):
-    """A function of the outcomes so far that writes a progress line to the run log now and then."""
-    if not observe.in_run():
-        return lambda outcomes: None
-    from prefect import get_run_logger
-
-    logger, last = get_run_logger(), [time.monotonic()]
-    logger.info(f"{stage} {catalog}: {todo} of {total} {'item' if total == 1 else 'items'} to do; {space}")
+def _progress_log(stage: ItemStage, catalog: str, total: int, todo: int, space: str = "", lines: bool = True):
+    """A function of the outcomes so far that reports progress now and then (`observe.Progress`: lines on
+    stderr when `lines`, and the run log): what there is to do first, the counts, the rate and the time left
+    every few minutes, the counts and the time at the end."""
+    what = stage.name if stage.group in (None, stage.name) else f"{stage.name} ({stage.group})"
+    unit = stage.unit or "item"
+    plural = unit if total == 1 else f"{unit}s"
+    to_do = f"{what}: {todo} of {total} {plural} to do"
+    observe.say(catalog, to_do, stderr=lines, log=False)
+    observe.say(catalog, f"{to_do}; {space}" if space else to_do, stderr=False)  # the run log: and the disk
+    progress = observe.Progress(catalog, what, todo, unit, lines)
 
     def log(outcomes: list[Outcome]) -> None:
-        if time.monotonic() - last[0] >= LOG_EVERY_S or len(outcomes) == todo:
-            last[0] = time.monotonic()
-            logger.info(f"{stage} {catalog}: {len(outcomes)}/{todo} done, {sum(not o.ok for o in outcomes)} failed")
+        counts = f"{len(outcomes)}/{todo} done, {sum(not o.ok for o in outcomes)} failed"
+        (progress.end if len(outcomes) == todo else progress.update)(len(outcomes), counts)
 
     return log
 

@@ -19,7 +19,6 @@ from tqdm import tqdm
 from flows import observe
 from flows.cluster import placed
 from flows.registry import load_catalog
-from flows.runner import LOG_EVERY_S
 from pipeline.catalog import Catalog
 from pipeline.errors import StoreError
 from pipeline.files import content_key
@@ -39,11 +38,21 @@ def prepare(catalog: Catalog, options: dict[str, Any]) -> dict[str, Any]:
 
 @task(name="train-deformation-space", cache_policy=NO_CACHE)
 def train_task(
-    catalog: Catalog, train_cfg, flow_cfg, shape_ids: list[str], key: str, resume: bool, show: bool, world_size: int = 1
+    catalog: Catalog,
+    train_cfg,
+    flow_cfg,
+    shape_ids: list[str],
+    key: str,
+    resume: bool,
+    show: bool,
+    world_size: int = 1,
+    lines_on: bool = True,
 ):
-    bar = tqdm(total=train_cfg.steps, desc=f"train {catalog.name}", unit="step", disable=not show)
+    """Train the space (`show`: a bar; `lines_on`: progress lines on stderr, `observe.Progress`)."""
+    bar = tqdm(total=train_cfg.steps, desc=f"train {catalog.name}", unit="step", disable=None if show else True)
     last_val: list[float | None] = [None]
-    logger, last_log = get_run_logger(), [time.monotonic()]
+    logger = get_run_logger()
+    lines: list[observe.Progress] = []  # made at the first step: a resumed run's rate counts from its own start
 
     with observe.progress("training", catalog.name, train_cfg.steps) as artifact:
 
@@ -55,9 +64,9 @@ def train_task(
             bar.refresh()
             note = f"step {step}/{train_cfg.steps}, " + ", ".join(f"{k} {v}" for k, v in postfix.items())
             artifact(step, note)
-            if time.monotonic() - last_log[0] >= LOG_EVERY_S or step == train_cfg.steps:
-                last_log[0] = time.monotonic()
-                logger.info(f"train {catalog.name}: {note}")
+            if not lines:
+                lines.append(observe.Progress(catalog.name, "train", train_cfg.steps, "step", lines_on, step - 1))
+            (lines[0].end if step == train_cfg.steps else lines[0].update)(step, note)
 
         points, meshes = train.load_training_inputs(catalog.store_path, shape_ids, train_cfg.edge_loss_weight > 0)
         out = catalog.layout.model_run(key)
@@ -124,7 +133,8 @@ def train_flow(
         data_key = content_key(key, sorted((sid, pkeys[sid]) for sid in ready))
         run = placed(train_task, {"GPU": gpus} if gpus else None)  # on a GPU worker of the user's cluster
         show = show_progress and run is train_task  # no bar in a Dask worker's log
-        result = run(catalog, train_cfg, flow_cfg, ready, data_key, plan.resume, show, world_size)
+        lines_on = observe.lines_wanted(show)
+        result = run(catalog, train_cfg, flow_cfg, ready, data_key, plan.resume, show, world_size, lines_on)
         checkpoint = str(result.best_checkpoint)
         latents = dict(result.latents)
         origins = {sid: "train" if sid in result.train_ids else "validation" for sid in latents}

@@ -103,7 +103,10 @@ def _run_killed_in_smooth(argv: list[str], store_path: Path, log: Path) -> int:
     return process.wait(timeout=60)
 
 
-def test_a_declared_stage_runs_resumes_shows_and_is_repaired(smooth_declared, tmp_path, prefect_server, capsys):
+def test_a_declared_stage_runs_resumes_shows_and_is_repaired(
+    smooth_declared, tmp_path, prefect_server, capsys, monkeypatch
+):
+    monkeypatch.setenv("SHAPEFLOW_PROGRESS_EVERY_S", "0")  # a progress line at every chunk
     catalog_file = write_tiny_catalog(tmp_path, count=3, smooth={"iterations": 2, "pause_s": 1.0})
     catalog = load_catalog(catalog_file, "tiny")
     assert catalog.config("smooth") == SmoothConfig(2, 1.0)  # its section, validated on load
@@ -121,6 +124,25 @@ def test_a_declared_stage_runs_resumes_shows_and_is_repaired(smooth_declared, tm
     summary = json.loads(out.read_text())["summaries"]["smooth"]
     assert summary["skipped"] == len(done_before) and summary["processed"] == 3 - len(done_before)
     assert "smooth tiny: 3 items" in printed  # its report line (the generic one)
+    # stderr not a terminal (--no-progress): each stage's start, progress and end as lines, in order
+    lines = [line for line in err.splitlines() if line.startswith("shapeflow run tiny: ")]
+    todo = 3 - len(done_before)
+    expected = [
+        "preprocess started",
+        "preprocess (survey): 0 of 3 shapes to do",
+        "preprocess (shapes): 0 of 3 shapes to do",
+        "preprocess finished in ",
+        "smooth started",
+        f"smooth (smoothed): {todo} of 3 shapes to do",
+        *(f"smooth (smoothed): {k}/{todo} done, 0 failed, " for k in range(1, todo)),
+        f"smooth (smoothed): {todo}/{todo} done, 0 failed in ",
+        "smooth finished in ",
+    ]
+    found = [line.removeprefix("shapeflow run tiny: ") for line in lines]
+    assert len(found) == len(expected) and all(map(str.startswith, found, expected)), err
+    assert " s: preprocess tiny: 3 shapes listed, 0 processed, 3 unchanged, 0 failed" in found[3]  # its summary
+    assert f"s: smooth tiny: 3 items, {todo} computed, {3 - todo} up to date, 0 failed" in found[-1]
+    assert all(" shapes/s, about " in line and line.endswith(" left") for line in found[6:-2])  # rate, time left
     assert _records(catalog.store_path) == sorted(store.list_records(catalog.store_path, "shapes"))
     sid = done_before[0]
     shape, _ = store.read_record(catalog.store_path, "shapes", sid, ["vertices", "faces"])
@@ -133,6 +155,9 @@ def test_a_declared_stage_runs_resumes_shows_and_is_repaired(smooth_declared, tm
     rows = {row["stage"]: row for row in json.loads(printed)[0]["stages"]}
     assert list(rows) == ["preprocess", "smooth", "train", "canonicalize", "correspond", "assets", "report"]
     assert rows["smooth"]["state"] == "done" and rows["smooth"]["ready"] == 3
+    assert rows["preprocess"]["state"] == "done" and rows["preprocess"]["ready"] == 3
+    for stage in ("train", "canonicalize", "correspond", "assets", "report"):  # the run skipped them
+        assert rows[stage]["state"] == "not run" and rows[stage]["ready"] == 0, rows[stage]
 
     # `verify --repair`: a damaged record is removed and handed back to its stage, which recomputes it
     chunk = next(p for p in (catalog.store_path / "smoothed" / sid / "vertices").rglob("*") if p.is_file())
