@@ -216,7 +216,9 @@ class AssetsManifest(Manifest):
     index: tuple[str, ...] = ()
     mean_chamfer_l1: float | None = None
     self_intersecting: int = 0
-    clean: int = 0  # assets not self-intersecting and closed where their template is (the index's "clean")
+    # assets not self-intersecting and closed where their template is (the index's "clean"); None: the
+    # manifest predates the measure
+    clean: int | None = None
     full_assets: int = 0  # assets with a full-resolution mesh, and how many of those are clean ("full_clean")
     full_clean: int = 0
 

@@ -34,6 +34,9 @@ LIBRARY_COLUMNS = {
     "file_glb": str,
 }
 FILE_COLUMNS = ("file_ply", "file_glb", "file_full_ply", "file_full_glb")  # relative to the index's folder
+# Required columns an index written before them lacks: such an index reads back with None there (not
+# measured), so that `shapeflow report` on an older library still works until the assets are rebuilt.
+ADDED_COLUMNS = ("clean",)
 
 
 def _columns(rows: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -110,7 +113,8 @@ def _parse_cell(text: str, kind: type | None) -> Any:
 
 def read_library_index(path: str | os.PathLike, resolve: bool = False) -> list[dict[str, Any]]:
     """Read a library index written by ``write_library_index`` (CSV, or Parquet by suffix) -> one dict
-    per asset, values typed as LIBRARY_COLUMNS says (extra CSV columns as int, float, bool or str).
+    per asset, values typed as LIBRARY_COLUMNS says (extra CSV columns as int, float, bool or str; an
+    ADDED_COLUMNS column the index predates as None).
     ``resolve``: the file columns as paths joined to the index's folder (as stored: relative to it)."""
     path = Path(path)
     if path.suffix == ".parquet":
@@ -120,10 +124,13 @@ def read_library_index(path: str | os.PathLike, resolve: bool = False) -> list[d
     else:
         with open(path, newline="", encoding="utf-8") as fh:
             reader = csv.DictReader(fh)
-            missing = [c for c in LIBRARY_COLUMNS if c not in (reader.fieldnames or [])]
+            missing = [c for c in LIBRARY_COLUMNS if c not in (reader.fieldnames or []) and c not in ADDED_COLUMNS]
             if missing:
                 raise ValueError(f"{path}: not a library index, missing columns {missing}")
             rows = [{k: _parse_cell(v, LIBRARY_COLUMNS.get(k)) for k, v in row.items()} for row in reader]
+    for row in rows:
+        for c in ADDED_COLUMNS:
+            row.setdefault(c, None)
     if resolve:
         for row in rows:
             row.update({c: str(path.parent / row[c]) if row.get(c) else "" for c in FILE_COLUMNS})

@@ -293,7 +293,7 @@ def build_report_data(
     if isinstance(model, ModelManifest):
         info["model"] = _model_section(data, model)
     assets = manifests.get("assets")
-    if isinstance(assets, AssetsManifest) and assets.ready:
+    if isinstance(assets, AssetsManifest) and assets.ready and assets.clean is not None:  # None: not measured
         n = len(assets.ready)
         info["asset library"] = (
             f"{assets.clean} of {n} assets clean ({assets.clean / n:.0%}: not self-intersecting, closed where "

@@ -550,6 +550,17 @@ def test_library_index_round_trip(tmp_path):
                 assert got[key] == value or (np.isnan(value) and np.isnan(got[key])), key
 
 
+def test_an_index_written_before_the_clean_column_reads_back_unmeasured(tmp_path):
+    rows = [_row(k) for k in range(2)]
+    A.write_library_index(tmp_path / "library.csv", rows)
+    path = tmp_path / "library.csv"
+    lines = [line.split(",") for line in path.read_text().splitlines()]
+    drop = lines[0].index("clean")
+    path.write_text("\n".join(",".join(c for k, c in enumerate(line) if k != drop) for line in lines) + "\n")
+    back = A.read_library_index(path)
+    assert [r["clean"] for r in back] == [None, None] and [r["template"] for r in back] == ["t0", "t1"]
+
+
 def test_library_index_empty_and_missing_columns(tmp_path):
     written = A.write_library_index(tmp_path / "lib.csv", [])
     assert [A.read_library_index(p) for p in written] == [[], []]
