@@ -97,6 +97,10 @@ class AssetsConfig:
     (the target's own coordinates); either way each file names its frame and the transforms to both."""
     full_resolution: bool = True
     """Also the template's input mesh moved into the target (where preprocessing kept the input meshes)."""
+    full_quality: bool = True
+    """Also the full-resolution asset's QA columns (`full_*`: closed, self-intersecting, its template's own
+    state, clean): about 0.15 s per asset of 2,600 faces (bench/results/asset_quality.md), growing with
+    the faces; false leaves them empty (not measured)."""
 
     def __post_init__(self) -> None:
         bad = sorted(set(self.formats) - set(FORMATS))
@@ -286,6 +290,7 @@ def plan(catalog: Catalog, model: ModelManifest) -> tuple[list[Item], Context]:
         "quality_samples": cfg.quality_samples,
         "frame": cfg.frame,
         "full_resolution": cfg.full_resolution,
+        "full_quality": cfg.full_quality,
         "quality_row": QUALITY_ROW,
     }
     items = []
@@ -346,7 +351,7 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
             state["model"], state["latents"], template_id, shapes[template_id], target_id, shapes[target_id]
         )
     full_q = None
-    if full is not None:
+    if full is not None and ctx.cfg.full_quality:
         template = shapes[template_id]
         if (template_id, "full") not in own:
             own[(template_id, "full")] = template_state(

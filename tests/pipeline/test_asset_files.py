@@ -156,3 +156,21 @@ def test_a_library_with_long_label_names_opens_in_meshlab_and_trimesh(copy_space
     assert [r["clean"] for r in data.asset_table] == [
         run.records[r["asset_id"]]["row"]["clean"] for r in data.asset_table
     ]
+
+
+@pytest.mark.usefixtures("torch_one_thread")
+def test_full_quality_off_leaves_the_full_resolution_columns_unmeasured(copy_space):
+    from flows.assets import clean_line
+    from pipeline.records import ModelManifest
+    from pipeline.stages import assets
+    from pipeline.stages.base import run_items
+
+    cfg = dataclasses.replace(copy_space.config("assets"), top_k=1, full_quality=False)
+    catalog = dataclasses.replace(copy_space, settings={**copy_space.settings, "assets": cfg})
+    items, context = assets.plan(catalog, ModelManifest.current(catalog.store_path, "tiny"))
+    run = run_items(assets.PAIRS, catalog.store_path, items[:1], context)
+    row = run.records[run.ready[0]]["row"]
+    assert row["file_full_ply"] and all(row[f"full_{k}"] is None for k in assets.FULL_QUALITY)
+    assert isinstance(row["clean"], bool)  # the simplified asset is measured all the same
+    summary = assets.finish(catalog, run, 0.0)
+    assert summary["full_indexed"] == 0 and "at full resolution" not in clean_line(summary)
