@@ -114,8 +114,10 @@ def main() -> None:
         f"`python bench/bench_report.py --shapes {' '.join(map(str, args.shapes))} --subdivisions "
         f"{args.subdivisions}`, {dt.date.today()}; machine: {machine()}; headless Chromium (swiftshader WebGL, "
         f"no GPU) from tests/pipeline/browser.py. A synthetic library (`pipeline.report.synthetic`: meshes of "
-        f"{10 * 4**args.subdivisions + 2} vertices, {TOP_K} assets a shape, every shape beside a template), "
-        "not read from a store. report.html holds the summary, metrics and charts; the asset table's rows and the "
+        f"{10 * 4**args.subdivisions + 2} vertices, {TOP_K} assets a shape, every shape beside a template, a "
+        "latent code a shape), not read from a store. report.html holds the summary, metrics and charts (the "
+        "latent scatter, the one part that grows with the catalog, draws at most 5,000 shapes, "
+        "`ReportLimits.max_scatter_points`); the asset table's rows and the "
         "viewer's meshes and views are files in `report_data/` beside it, loaded when a page or a view is shown. "
         "Times in the browser are to the nearest 0.2 s (the poll of `wait_for`).",
         "",

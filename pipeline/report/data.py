@@ -18,8 +18,9 @@ from pipeline.files import atomic_write
 
 @dataclass(frozen=True)
 class ReportLimits:
-    """Caps that keep the report quick to open: report.html itself holds no mesh and no table row (its size
-    does not grow with the catalog); these bound the data files beside it and the charts in it."""
+    """Caps that keep the report quick to open: report.html itself holds no mesh and no table row (only its
+    latent scatter grows with the catalog, to `max_scatter_points`); these bound the charts and the data
+    files beside it."""
 
     max_assets: int = 2000
     """Meshes given by file (`assets`) shown in the 3D viewer; the rest are listed by name only."""

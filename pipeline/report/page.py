@@ -2,9 +2,10 @@
 
 `write_report(path, data)` turns a plain `ReportData` into `report.html` and, beside it, the folder
 `report_data/` (`data_folder`). The page inlines what it always shows (CSS, the three.js bundle from
-`report_assets/`, the summary, metrics, charts, images as base64), so its size does not grow with the
-catalog; the asset table (`rows_NNNN.js`, a page of rows each) and the 3D viewer's meshes and views
-(`meshes_NNNN.js`, `views_NNNN.js`) are data files the page loads when the user opens that page or view.
+`report_assets/`, the summary, metrics, charts, images as base64), and no mesh and no table row: of its
+parts only the latent scatter grows with the catalog, to `ReportLimits.max_scatter_points`. The asset
+table (`rows_NNNN.js`, a page of rows each) and the 3D viewer's meshes and views (`meshes_NNNN.js`,
+`views_NNNN.js`) are data files the page loads when the user opens that page or view.
 They are classic scripts calling `ShapeFlowData.put`, which a page opened from file:// may load (Chromium
 refuses file:// pages a fetch() or XHR of their siblings); the page's CSP allows scripts from file: and
 from its own origin only, and nothing is fetched from the network. Its only links are to the output files

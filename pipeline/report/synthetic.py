@@ -1,6 +1,7 @@
 """A synthetic asset library for the report's tests and benchmarks: what `ReportData` holds after the
 asset stage, made in milliseconds per shape without a store or a model (icospheres stretched per shape,
-each shape's assets deformed into its next `top_k` shapes, metrics made up but deterministic)."""
+each shape's assets deformed into its next `top_k` shapes, a latent code per shape, metrics made up but
+deterministic)."""
 
 from __future__ import annotations
 
@@ -59,6 +60,8 @@ def synthetic_library(n_shapes: int, top_k: int = 3, subdivisions: int = 1, seed
     return ReportData(
         title=f"synthetic library of {n_shapes} shapes",
         catalog="synthetic",
+        latents_2d=rng.normal(size=(n_shapes, 8)),  # projected by the page (the scatter: at most max_scatter_points)
+        latent_ids=ids,
         library={"shapes": shapes, "views": views, "label_names": list(LABEL_NAMES)},
         asset_table=table,
         loss_curves={"training loss": [(s, 1.0 / s) for s in range(1, 200)]},

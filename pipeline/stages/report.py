@@ -7,7 +7,7 @@ correspondence error against ground truth when `correspondence.json` exists, the
 files (relative to the page), the whole asset library as a table, and for the 3D viewer every asset (with
 its target, for the overlay) and every shape beside a reference template (the per-shape correspondence
 view); `pipeline.report.write_report` writes the page and, in `report_data/`, the table's rows and the
-viewer's meshes, which the page loads on demand (its size does not grow with the catalog). The page is keyed
+viewer's meshes, which the page loads on demand (it stays small at any catalog size). The page is keyed
 by the stage manifests, the failures and the embedded files: an unchanged catalog rewrites nothing.
 """
 

@@ -137,11 +137,13 @@ def _sizes(page):
 
 
 def test_the_page_keeps_its_size_and_a_rerun_leaves_no_old_data(tmp_path):
-    """40 and 400 assets: the same page, give or take the digits of the counts; the data beside it grows
-    with the library. Rewritten for a smaller library, the data files it no longer uses are gone."""
+    """40 and 400 assets: the same page, give or take the digits of the counts (the latent scatter, the one
+    chart that grows with the catalog, drawing at most `max_scatter_points`, here 10); the data beside it
+    grows with the library. Rewritten for a smaller library, the data files it no longer uses are gone."""
     small, large = tmp_path / "small" / "report.html", tmp_path / "large" / "report.html"
-    write_report(small, synthetic_library(20, top_k=2))
-    write_report(large, synthetic_library(200, top_k=2))
+    limits = ReportLimits(max_scatter_points=10)
+    write_report(small, synthetic_library(20, top_k=2), limits)
+    write_report(large, synthetic_library(200, top_k=2), limits)
     (page_40, data_40, n_40), (page_400, data_400, n_400) = _sizes(small), _sizes(large)
     assert abs(page_400 - page_40) < 100, (page_40, page_400)  # nothing per asset inside the page
     assert data_400 > 8 * data_40 and n_400 > n_40
@@ -149,7 +151,7 @@ def test_the_page_keeps_its_size_and_a_rerun_leaves_no_old_data(tmp_path):
     assert "shape_00150" in (data_folder(large) / "rows_0003.js").read_text()
     stray = data_folder(large) / "rows_9999.js"
     stray.write_text("an old page's data")
-    write_report(large, synthetic_library(20, top_k=2))
+    write_report(large, synthetic_library(20, top_k=2), limits)
     assert _sizes(large) == _sizes(small) and not stray.exists()  # only the new page's files are left
     assert sorted(p.name for p in data_folder(large).iterdir()) == sorted(p.name for p in data_folder(small).iterdir())
     write_report(large, ReportData())  # nothing to load: the data folder goes too
