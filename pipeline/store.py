@@ -3,7 +3,9 @@
 Layout (Zarr v3, local directory store; consolidated metadata at the root, so that
 ``zarr.open_consolidated(STORE)`` and ``xarray.open_datatree(STORE, engine="zarr")`` read the whole tree in one
 go, and every array carries ``dimension_names`` and ``units``/``frame`` attrs, so that
-``xarray.open_zarr(STORE, group="canonical/<id>")`` opens any record as a Dataset)::
+``xarray.open_zarr(STORE, group="canonical/<id>", consolidated=False)`` opens any record as a Dataset, reading
+that record's files alone: with the default, xarray parses the root's copy of the whole tree first, 30 s at
+4,000 shapes (bench/results/store.md))::
 
     STORE/                      root group; its attrs hold one manifest per stage (written by flows only)
       survey/<shape_id>/        what deciding the catalog's frames needs of each input mesh (preprocess)
@@ -20,6 +22,9 @@ place when complete. A killed task therefore leaves either the old record or the
 one, and the record's own attrs (its cache key) are the truth a restarted run reads. Root attrs are
 written by one flow at the end of a stage, never by tasks, and the flow consolidates the metadata then
 (records added later are on disk at once but in the consolidated view only after their stage's manifest).
+The copy is made from the nodes' zarr.json files as they are (`tree_metadata`, what zarr's own pass writes,
+at a tenth of its cost), and the root's attributes come first in its document, so that reading the
+manifests (`read_root_attrs`, `shapeflow status`) never parses the copy after them.
 
 Frames: a shape's arrays are in its *normalised* frame (the unit cube, after the catalog's rigid
 pre-alignment: original = R^T (normalised / scale + center); the record's attrs `frame.to_original` is that
@@ -38,9 +43,10 @@ is kept beside it (`MANIFEST_DIGESTS`): an edited manifest reads as none, and it
 from __future__ import annotations
 
 import json
+import os
+import re
 import time
 import uuid
-import warnings
 from collections.abc import Collection
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -213,13 +219,46 @@ def consolidate(store_path: Path) -> None:
     busy.touch()  # a command killed before the copy is whole leaves it known to lag
     _stale_marker(store_path).unlink(missing_ok=True)  # before: a record written meanwhile marks it again
     try:
-        with warnings.catch_warnings():
-            # zarr notes that consolidated metadata is not (yet) in the v3 spec; zarr and xarray read it.
-            warnings.filterwarnings("ignore", message="Consolidated metadata", category=UserWarning)
-            zarr.consolidate_metadata(str(store_path))
-    except Exception:  # noqa: BLE001 - zarr raises JSON, value and type errors for a damaged node's metadata
+        entries = tree_metadata(store_path)
+    except (OSError, ValueError):  # a node's metadata unreadable: the copy waits until the store is whole
         _stale_marker(store_path).touch()
+    else:
+        document = _root_document(store_path)
+        document["consolidated_metadata"] = {"kind": "inline", "must_understand": False, "metadata": entries}
+        atomic_write(Path(store_path) / "zarr.json", json.dumps({"attributes": {}} | document, indent=2))
     busy.unlink(missing_ok=True)
+
+
+_INLINE_EMPTY = {"kind": "inline", "must_understand": False, "metadata": {}}
+
+
+def tree_metadata(store_path: Path) -> dict[str, dict[str, Any]]:
+    """Every node's zarr.json below the root, by path: the root's consolidated copy, as
+    `zarr.consolidate_metadata` writes it (a flat listing, each group with an empty inline copy of its own),
+    read as the JSON files they are: zarr's own pass parses each node into its objects, 222 s at 4,000
+    shapes against 2 s here (bench/results/store.md). ValueError names a node that is not a Zarr v3 node's
+    metadata (zarr would refuse it too); temporaries (records being written) are left out."""
+    root = Path(store_path)
+    entries: dict[str, dict[str, Any]] = {}
+    for folder, children, files in os.walk(root):
+        children[:] = sorted(c for c in children if not c.startswith((TMP_PREFIX, ".")))
+        here = Path(folder)
+        if here == root:
+            continue
+        if "zarr.json" not in files:  # not a node (v3 has no implicit groups): nothing below it is either
+            children[:] = []
+            continue
+        path = here / "zarr.json"
+        document = json.loads(path.read_bytes())
+        kind = document.get("node_type") if isinstance(document, dict) else None
+        if kind not in ("array", "group") or document.get("zarr_format") != 3:
+            raise ValueError(f"{path}: not the metadata of a Zarr v3 array or group")
+        if kind == "array":
+            children[:] = []  # its chunks
+        else:
+            document = _node(document) | {"consolidated_metadata": _INLINE_EMPTY}
+        entries[here.relative_to(root).as_posix()] = document
+    return dict(sorted(entries.items(), key=lambda item: (item[0].count("/"), item[0])))
 
 
 PLAIN_GROUP = {"attributes": {}, "zarr_format": 3, "node_type": "group"}  # every stage group's zarr.json
@@ -402,7 +441,37 @@ def _root_document(store_path: Path) -> dict[str, Any]:
 
 
 def read_root_attrs(store_path: Path) -> dict[str, Any]:
-    return dict(_root_document(store_path).get("attributes", {}))
+    """The root's attributes (the manifests), parsed alone: they are the root document's first member
+    (`write_manifest` puts them there), and the whole tree's consolidated metadata after them (13 MB at 400
+    shapes, 0.6 s to parse: bench/results/store.md) is neither parsed nor, past the first MB, read."""
+    _require_store(store_path)
+    path = Path(store_path) / "zarr.json"
+    with open(path, "rb") as handle:
+        text, size = b"", ROOT_READ_BYTES
+        while chunk := handle.read(size):
+            text += chunk
+            size *= 2
+            if (found := _leading_attributes(text)) is not None:
+                return dict(found)
+    document = json.loads(text)  # not attributes first (a root zarr wrote): the whole document
+    return dict(document.get("attributes", {}))
+
+
+ROOT_READ_BYTES = 1 << 20
+_ATTRIBUTES_FIRST = re.compile(rb'\A\s*\{\s*"attributes"\s*:\s*')
+
+
+def _leading_attributes(text: bytes) -> dict[str, Any] | None:
+    """The value of a document's first member when it is "attributes" and `text` (the document's first
+    bytes) holds all of it; else None."""
+    start = _ATTRIBUTES_FIRST.match(text)
+    if start is None:
+        return None
+    try:
+        value, _ = json.JSONDecoder().raw_decode(text[start.end() :].decode(errors="ignore"))
+    except ValueError:
+        return None  # cut short: more of the file is needed
+    return value if isinstance(value, dict) else None
 
 
 def write_manifest(store_path: Path, stage: str, manifest: dict[str, Any]) -> None:
@@ -414,6 +483,7 @@ def write_manifest(store_path: Path, stage: str, manifest: dict[str, Any]) -> No
     attributes[stage] = json.loads(json.dumps(manifest))
     digests = attributes.get(MANIFEST_DIGESTS)
     attributes[MANIFEST_DIGESTS] = {**(digests if isinstance(digests, dict) else {}), stage: _digest(attributes[stage])}
+    document = {"attributes": attributes} | document  # first: `read_root_attrs` reads no further
     atomic_write(Path(store_path) / "zarr.json", json.dumps(document, indent=2))
     stale = _stale(store_path) or not document.get("consolidated_metadata")
     if stale or consolidated_problem(store_path, document):

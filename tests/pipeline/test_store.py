@@ -205,3 +205,25 @@ def test_a_consolidation_killed_half_way_leaves_the_copy_known_to_lag(store_path
     assert store.consolidated_problem(store_path) is None
     assert not store_path.with_name(store_path.name + ".consolidating").exists()
     assert store.read_record(store_path, "shapes", "a")[1]["key"] == "k2"
+
+
+def test_the_manifests_are_read_without_the_consolidated_tree_after_them(store_path, monkeypatch):
+    """Issue 23: the root's attributes come first and are parsed alone; the whole tree's consolidated copy
+    after them (100+ MB at 4,000 shapes) is not read. A root written otherwise is read whole."""
+    import json
+
+    for name in "ab":
+        store.write_record(store_path, "shapes", name, {"x": np.ones(3)}, {"key": name})
+    store.write_manifest(store_path, "preprocess", {"ready": ["a", "b"], "note": "é ✓"})
+    root = store_path / "zarr.json"
+    document = json.loads(root.read_text())
+    assert list(document)[0] == "attributes" and "shapes/a/x" in document["consolidated_metadata"]["metadata"]
+    monkeypatch.setattr(store, "ROOT_READ_BYTES", 64)  # the attributes span several reads
+    assert store.read_root_attrs(store_path) == document["attributes"]
+    # the consolidated copy after them made unparseable: never read, so the manifests still are
+    text = root.read_text()
+    cut = text.index('"consolidated_metadata"')
+    root.write_text(text[:cut] + '"consolidated_metadata": {not json')
+    assert store.read_manifest(store_path, "preprocess")["note"] == "é ✓"
+    root.write_text(json.dumps({"zarr_format": 3, "node_type": "group", **{"attributes": document["attributes"]}}))
+    assert store.read_root_attrs(store_path) == document["attributes"]  # not first: the whole document

@@ -30,6 +30,8 @@ def test_a_record_opens_in_xarray_with_named_axes_units_and_frame(tiny_space):
     for name, values in arrays.items():
         np.testing.assert_array_equal(ds[name].values, values)
     assert ds["vertices"].attrs == {"units": "unit-cube length", "frame": "normalised"}
+    alone = xr.open_zarr(catalog.store_path, group="shapes/chair_0001", consolidated=False)  # the README's way
+    assert alone.identical(ds)  # the same Dataset, its record's files read instead of the whole tree's copy
     # the transform back to the source mesh: original = normalised / scale + center
     to_original = np.asarray(ds.attrs["frame"]["to_original"])
     back = arrays["vertices"] @ to_original[:3, :3].T + to_original[:3, 3]
