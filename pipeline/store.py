@@ -245,7 +245,7 @@ def tree_metadata(store_path: Path) -> dict[str, dict[str, Any]]:
         here = Path(folder)
         if here == root:
             continue
-        if "zarr.json" not in files:  # not a node (v3 has no implicit groups): nothing below it is either
+        if "zarr.json" not in files:  # not a node: zarr's pass does not look below it either
             children[:] = []
             continue
         path = here / "zarr.json"

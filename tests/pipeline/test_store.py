@@ -227,3 +227,27 @@ def test_the_manifests_are_read_without_the_consolidated_tree_after_them(store_p
     assert store.read_manifest(store_path, "preprocess")["note"] == "é ✓"
     root.write_text(json.dumps({"zarr_format": 3, "node_type": "group", **{"attributes": document["attributes"]}}))
     assert store.read_root_attrs(store_path) == document["attributes"]  # not first: the whole document
+
+
+def test_the_consolidated_copy_is_what_zarr_writes(store_path):
+    """`tree_metadata` reads the nodes' files instead of zarr's pass (a tenth of its cost at 4,000 shapes):
+    the same listing, entry for entry, temporaries left out."""
+    import json
+    import warnings
+
+    import zarr
+
+    for name in "ab":
+        arrays = {"vertices": np.ones((4, 3), np.float32), "faces": np.zeros((2, 3), np.int32)}
+        store.write_record(store_path, "shapes", name, arrays, {"key": name})
+    store.write_record(store_path, "canonical", "a", {"surface_canonical": np.ones((5, 3))}, {"key": "c"})
+    (store_path / "shapes" / f"{TMP_PREFIX}c-1").mkdir()
+    (store_path / "shapes" / f"{TMP_PREFIX}c-1" / "zarr.json").write_text("{half")
+    store.restore_groups(store_path)  # as `consolidate` does first: the groups' own zarr.json
+    ours = store.tree_metadata(store_path)
+    (store_path / "shapes" / f"{TMP_PREFIX}c-1" / "zarr.json").unlink()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        zarr.consolidate_metadata(str(store_path))
+    theirs = json.loads((store_path / "zarr.json").read_text())["consolidated_metadata"]["metadata"]
+    assert ours == theirs and "shapes/b/faces" in ours and "canonical/a/surface_canonical" in ours
