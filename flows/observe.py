@@ -43,6 +43,7 @@ from flows.interrupts import suppressed
 MAX_TABLE_ROWS = 500  # an artifact is for reading in the UI; the full table lives in the files
 PROGRESS_EVERY_S = 180.0  # a progress line at most this often (SHAPEFLOW_PROGRESS_EVERY_S overrides it)
 LOG_EVERY_S = 10.0  # the run log's progress lines, at most this often
+MAX_WRONG_LINES = 20  # a stage's FAILED / DAMAGED lines after its `finished` line, at most
 COMMAND = ["shapeflow"]  # what the lines start with: the CLI sets `shapeflow <command>` (`announce_as`)
 
 
@@ -215,10 +216,12 @@ def stage_started(stage: str, catalog: str, detail: str = "") -> float:
 
 
 def stage_finished(stage: str, catalog: str, began: float, summary: str) -> None:
-    """`<stage> finished in 15 s: <the first line of its summary>`; the summary's own lines follow it,
-    indented, when they say something went wrong (DAMAGED, FAILED, warning)."""
+    """`<stage> finished in 15 s: <the first line of its summary>`, then its lines that say something went
+    wrong (`<stage>: FAILED ...`, DAMAGED, warning), the first MAX_WRONG_LINES of them."""
     first, *rest = (summary or "").splitlines() or [""]
     say(catalog, f"{stage} finished in {duration(time.perf_counter() - began)}: {first}")
-    for line in rest:
-        if line.strip().startswith(("DAMAGED", "FAILED", "warning")):
-            say(catalog, f"{stage}: {line.strip()}")
+    wrong = [line.strip() for line in rest if line.strip().startswith(("DAMAGED", "FAILED", "warning"))]
+    for line in wrong[:MAX_WRONG_LINES]:
+        say(catalog, f"{stage}: {line}")
+    if len(wrong) > MAX_WRONG_LINES:
+        say(catalog, f"{stage}: ... and {len(wrong) - MAX_WRONG_LINES} more (`shapeflow status` lists them)")

@@ -68,3 +68,9 @@ def test_progress_lines_carry_counts_rate_and_time_left(capsys, monkeypatch):
     quiet.update(5, "5/10 done, 0 failed")
     assert capsys.readouterr().err == ""
     assert [observe.duration(s) for s in (8, 1200, 9000)] == ["8 s", "20 min", "2.5 h"]
+
+    summary = "\n".join(["assets chairs: 30 items", *(f"  FAILED a{k}: bad" for k in range(25))])
+    observe.stage_finished("assets", "chairs", began, summary)
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 + observe.MAX_WRONG_LINES + 1 and lines[-2].endswith("assets: FAILED a19: bad")
+    assert lines[-1] == "shapeflow run chairs: assets: ... and 5 more (`shapeflow status` lists them)"
