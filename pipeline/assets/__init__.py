@@ -1,5 +1,6 @@
 """The deformed asset library, by concern: the annotated files (PLY, GLB and their colours), the quality
-checks of a deformed mesh, and the library index (CSV + Parquet)."""
+checks of a deformed mesh, the library index (CSV + Parquet), and the template's mesh prepared for
+deformation (remeshed)."""
 
 from pipeline.assets.files import (
     COLOR_HI,
@@ -24,8 +25,20 @@ from pipeline.assets.quality import (
     verdict,
     weld_ids,
 )
+from pipeline.assets.template import (
+    TEMPLATE_MESHES,
+    PreparedTemplate,
+    SourceMesh,
+    prepare_template,
+    template_key,
+)
 
 __all__ = [
+    "TEMPLATE_MESHES",
+    "PreparedTemplate",
+    "SourceMesh",
+    "prepare_template",
+    "template_key",
     "COLOR_HI",
     "COLOR_LO",
     "LIBRARY_COLUMNS",

@@ -8,6 +8,7 @@ about stores, Prefect or Dask. By concern:
                transfer between meshes, normalisation to the unit cube
     repair     validation and cleaning, the watertight ladder (keep, pymeshlab, winding-number remesh)
     simplify   quadric decimation that keeps the mesh closed
+    remesh     isotropic remeshing to even faces (pymeshlab), refused when it opens or shrinks the mesh
     sampling   area-uniform surface samples, occupancy samples
 """
 
@@ -25,6 +26,7 @@ from pipeline.geometry.measures import (
     transfer_face_labels,
     winding_number,
 )
+from pipeline.geometry.remesh import RemeshResult, remesh_isotropic, remesh_library
 from pipeline.geometry.repair import (
     MERGE_TOLERANCE,
     WATERTIGHT_METHODS,
@@ -42,6 +44,7 @@ __all__ = [
     "WATERTIGHT_METHODS",
     "MeshTopology",
     "OccupancySamples",
+    "RemeshResult",
     "SimplifyResult",
     "SurfaceSamples",
     "WatertightResult",
@@ -56,6 +59,8 @@ __all__ = [
     "mesh_volume",
     "normalise_to_unit_cube",
     "orient_outward",
+    "remesh_isotropic",
+    "remesh_library",
     "sample_occupancy",
     "sample_surface",
     "simplify_mesh",

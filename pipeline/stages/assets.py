@@ -22,6 +22,16 @@ own (`full_quality`: the same figures but the Chamfer and the squeeze, against t
 as `full_*` columns. The index's `clean` and `full_clean` columns and the summary's share of clean assets
 flag an unclean asset; none is shipped as if clean.
 
+The template's mesh (`template_mesh`, `pipeline.assets.template`): by default its own mesh at full
+resolution (the input mesh where preprocessing kept it), remeshed to even, well-shaped faces of
+`remesh_edge` x its diagonal (pymeshlab), once per template: a record `templates/<template>` keyed by the
+source mesh's checksum, the options and the library's version (`template_key`), reused by every asset of
+that template and by the next run, recomputed when one of them changes; its own state (closed,
+self-intersecting) is kept with it. A remesh that fails or opens a closed mesh keeps the template's own mesh,
+and the asset's row says so (`template_note`). "simplified" deforms the simplified mesh the space was trained
+on (before issue 22: most assets self-intersect, bench/results/template_mesh.md), "full" the input mesh.
+The asset's own mesh (`<asset_id>.ply`, the record's `faces`) is the prepared template's.
+
 The library is portable: the index names each file relative to the index's own folder, and each file
 carries what it needs to be read alone (template, target, label names, its frame and the 4x4 transforms
 to the target's original and normalised frames). Files are written in the target's normalised frame (the
@@ -41,7 +51,10 @@ import numpy as np
 
 from pipeline import outputs, store
 from pipeline.assets import (
+    TEMPLATE_MESHES,
     AnnotatedMesh,
+    PreparedTemplate,
+    SourceMesh,
     asset_quality,
     smallest_local_squeeze,
     surface_quality,
@@ -50,6 +63,7 @@ from pipeline.assets import (
     write_asset_ply,
     write_library_index,
 )
+from pipeline.assets.template import prepare_template, template_key
 from pipeline.catalog import Catalog
 from pipeline.correspondence import nearest_correspondence, transfer_labels
 from pipeline.errors import ConfigError, StoreError
@@ -57,14 +71,16 @@ from pipeline.files import content_key
 from pipeline.layout import CatalogLayout
 from pipeline.records import AssetsManifest, CanonicalManifest, ModelManifest, load_latent_table
 from pipeline.stages.base import Item, ItemStage, StageRun, now
-from pipeline.stages.correspond import CanonicalShape, load_canonical_shape
+from pipeline.stages.correspond import CanonicalShape, load_canonical_shape, vertex_labels_from_faces
 
 STAGE = "assets"
+TEMPLATES = "templates"  # the store group of the prepared templates (one record per template)
 FORMATS = ("ply", "glb")
 FRAMES = ("normalised", "original")
 # What an asset's QA row holds, in its key: raised when the row gains columns, so that a library built
-# before is measured again (2: closed, the template's own state, the smallest local squeeze, clean).
-QUALITY_ROW = 2
+# before is measured again (2: closed, the template's own state, the smallest local squeeze, clean; 3: the
+# template's mesh and its note).
+QUALITY_ROW = 3
 ROW_QUALITY = (
     "chamfer_l1",
     "volume_ratio",
@@ -77,6 +93,8 @@ ROW_QUALITY = (
     "template_self_intersects",
     "smallest_local_squeeze",
     "flaws",
+    "template_mesh",
+    "template_note",
 )
 # The full-resolution asset's own figures (`surface_quality`), as "full_<name>" columns (empty without one).
 FULL_QUALITY = ("clean", "closed", "self_intersects", "template_closed", "template_self_intersects", "flaws")
@@ -101,6 +119,12 @@ class AssetsConfig:
     """Also the full-resolution asset's QA columns (`full_*`: closed, self-intersecting, its template's own
     state, clean): about 0.15 s per asset of 2,600 faces (bench/results/asset_quality.md), growing with
     the faces; false leaves them empty (not measured)."""
+    template_mesh: str = "remeshed"
+    """The template mesh each asset deforms (`pipeline.assets.template`): "remeshed" (its input mesh, or
+    its simplified mesh where none was kept, remeshed to even faces of `remesh_edge`), "full" (its input
+    mesh as it is) or "simplified" (the simplified mesh, as before issue 22)."""
+    remesh_edge: float = 0.02
+    """Edge length of the remeshed template, as a fraction of its bounding-box diagonal."""
 
     def __post_init__(self) -> None:
         bad = sorted(set(self.formats) - set(FORMATS))
@@ -110,6 +134,10 @@ class AssetsConfig:
             raise ConfigError(f"frame: {self.frame!r} is not one of {list(FRAMES)}")
         if self.top_k < 1:
             raise ConfigError("top_k must be >= 1")
+        if self.template_mesh not in TEMPLATE_MESHES:
+            raise ConfigError(f"template_mesh: {self.template_mesh!r} is not one of {list(TEMPLATE_MESHES)}")
+        if not 0.002 <= self.remesh_edge <= 0.2:
+            raise ConfigError(f"remesh_edge: {self.remesh_edge} is not in [0.002, 0.2] (of the diagonal)")
 
 
 def asset_id(template: str, target: str) -> str:
@@ -249,6 +277,59 @@ def transformed(mesh: AnnotatedMesh, matrix: np.ndarray | None) -> AnnotatedMesh
     return dataclasses.replace(mesh, vertices=mesh.vertices @ matrix[:3, :3].T + matrix[:3, 3])
 
 
+def source_meshes(store_path: Path, template_id: str, shape: CanonicalShape) -> tuple[SourceMesh, SourceMesh | None]:
+    """The template's simplified mesh and its input mesh (None where preprocessing did not keep it)."""
+    full = shape.original_vertices is not None
+    names = ["face_labels"] + (["original_face_labels"] if full else [])
+    labels, _ = store.read_record(store_path, "shapes", template_id, names)
+    simplified = SourceMesh(shape.vertices, shape.faces, labels["face_labels"])
+    if not full:
+        return simplified, None
+    return simplified, SourceMesh(shape.original_vertices, shape.original_faces, labels["original_face_labels"])
+
+
+def prepared_template(
+    store_path: Path, template_id: str, shape: CanonicalShape, cfg: AssetsConfig
+) -> tuple[PreparedTemplate, dict[str, bool]]:
+    """The template's mesh for `cfg.template_mesh` and its own state (`template_state`): its record
+    `templates/<template_id>` when that carries the current key (`template_key`) and is whole, else prepared
+    (`prepare_template`) and recorded."""
+    simplified, full = source_meshes(store_path, template_id, shape)
+    key = template_key(cfg.template_mesh, cfg.remesh_edge, simplified, full)
+    if store.list_records(store_path, TEMPLATES).get(template_id, {}).get("key") == key:
+        try:
+            arrays, attrs = store.read_record(store_path, TEMPLATES, template_id)
+            mesh = PreparedTemplate(
+                arrays["vertices"], arrays["faces"], arrays["face_labels"], attrs["mesh"], attrs["note"]
+            )
+            return dataclasses.replace(mesh, faces_before=attrs["faces_before"]), attrs["state"]
+        except (StoreError, KeyError):  # damaged, or gone since it was listed: prepared anew
+            pass
+    mesh = prepare_template(cfg.template_mesh, simplified, full, cfg.remesh_edge, name=template_id)
+    own = template_state(mesh.vertices, mesh.faces, name=f"{template_id} ({mesh.mesh} mesh)")
+    arrays = {"vertices": mesh.vertices, "faces": mesh.faces, "face_labels": mesh.face_labels}
+    attrs = {"key": key, "mesh": mesh.mesh, "note": mesh.note, "faces_before": mesh.faces_before, "state": own}
+    store.write_record(store_path, TEMPLATES, template_id, arrays, attrs)
+    return mesh, own
+
+
+def as_template(model: Any, latents: dict, template_id: str, shape: CanonicalShape, mesh: PreparedTemplate):
+    """The template shape with the prepared mesh in place of its simplified one: its vertex labels from the
+    mesh's face labels, its canonical coordinates those of the shape's mesh it is (else one solve to the hub)."""
+    from shapeflow_model import deform_points
+
+    if mesh.mesh == "simplified":
+        canonical = shape.vertices_canonical
+    elif mesh.mesh == "full":
+        canonical = shape.original_canonical
+    else:
+        canonical = deform_points(model, latents, mesh.vertices.astype(np.float32), template_id, None)
+    labels = vertex_labels_from_faces(mesh.faces, mesh.face_labels, len(mesh.vertices))
+    return dataclasses.replace(
+        shape, vertices=mesh.vertices, faces=mesh.faces, vertex_labels=labels, vertices_canonical=canonical
+    )
+
+
 def _write_files(ctx: Context, aid: str, target: str, mesh: AnnotatedMesh, meta: dict, prefix: str = "") -> dict:
     """The asset's files in the configured formats ({"<prefix>ply": path relative to the index, ...})."""
     files = {}
@@ -292,7 +373,12 @@ def plan(catalog: Catalog, model: ModelManifest) -> tuple[list[Item], Context]:
         "full_resolution": cfg.full_resolution,
         "full_quality": cfg.full_quality,
         "quality_row": QUALITY_ROW,
+        "template_mesh": cfg.template_mesh,
     }
+    if cfg.template_mesh == "remeshed":
+        from pipeline.geometry.remesh import remesh_library
+
+        files_key |= {"remesh_edge": cfg.remesh_edge, "remesh_library": remesh_library()}
     items = []
     for target in shape_ids:
         for template in nearest_in_latent(active, target, cfg.top_k):
@@ -329,17 +415,25 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
     own = state["templates"]
     if template_id not in own:
         template = shapes[template_id]
-        own[template_id] = template_state(template.vertices, template.faces, name=template_id)
+        if ctx.cfg.template_mesh == "simplified":  # as before issue 22: the mesh the space was trained on
+            mesh = PreparedTemplate(template.vertices, template.faces, np.zeros(0, np.int32), "simplified")
+            own[template_id] = template, template_state(template.vertices, template.faces, name=template_id), mesh
+        else:
+            mesh, mesh_state = prepared_template(ctx.layout.store, template_id, template, ctx.cfg)
+            prepared = as_template(state["model"], state["latents"], template_id, template, mesh)
+            own[template_id] = prepared, mesh_state, mesh
+    template, template_own, mesh = own[template_id]
     asset = build_asset(
         state["model"],
         state["latents"],
         template_id,
-        shapes[template_id],
+        template,
         target_id,
         shapes[target_id],
         ctx.cfg.quality_samples,
-        own[template_id],
+        template_own,
     )
+    asset.quality.update(template_mesh=mesh.mesh, template_note=mesh.note)
     if target_id not in state["frames"]:
         state["frames"][target_id] = store.read_record(ctx.layout.store, "shapes", target_id, [])[1]
     meta, to_file = file_metadata(
@@ -369,6 +463,7 @@ def _run(item: Item, state: dict[str, Any]) -> dict[str, Any]:
     m = asset.mesh
     arrays = {
         "vertices": m.vertices,
+        "faces": m.faces,
         "canonical": m.canonical,
         "labels": m.labels,
         "target_vertex": m.target_vertex,
@@ -399,13 +494,17 @@ def _files_whole(layout: CatalogLayout, aid: str, attrs: dict[str, Any]) -> bool
 
 def remove_unwanted(catalog: Catalog, run: StageRun) -> list[str]:
     """Remove the records of assets the library no longer wants (a template or target changed or gone, a
-    lower top_k), then every file under the assets folder that no remaining record owns (their files, a
-    format no longer written) but the index; returns the removed asset ids. Holding the store's lock."""
+    lower top_k) and of the prepared templates no wanted asset deforms, then every file under the assets
+    folder that no remaining record owns (their files, a format no longer written) but the index; returns
+    the removed asset ids. Holding the store's lock."""
     layout, wanted = catalog.layout, {item.id for item in run.items}
     gone = sorted(set(run.records) - wanted)
     for aid in gone:
         store.remove_record(layout.store, "assets", aid)
         run.records.pop(aid)
+    templates = {item.data[0] for item in run.items} if catalog.config(STAGE).template_mesh != "simplified" else set()
+    for template in sorted(set(store.list_records(layout.store, TEMPLATES)) - templates):
+        store.remove_record(layout.store, TEMPLATES, template)  # a template no asset deforms (as prepared) now
     keep = {layout.library_index, layout.library_index.with_suffix(".parquet")}
     for aid, attrs in run.records.items():
         keep |= outputs.owned(layout.store / "assets" / aid, attrs.get(outputs.FILES_ATTR))

@@ -158,6 +158,7 @@ def _built_in() -> None:
             "deform templates into every target: the annotated asset library",
             assets.AssetsConfig,
             items=assets.PAIRS,
+            groups=(assets.TEMPLATES,),
             plan=assets.plan_catalog,
             finish=assets.finish_stage,
             hooks="flows.assets",

@@ -235,17 +235,24 @@ def _library_section(catalog: Catalog, data: ReportData, assets: Manifest | None
 
     for r in rows:
         with contextlib.suppress(StoreError):
-            arrays, _ = store.read_record(store_path, "assets", r["asset_id"], ["vertices", "labels"])
+            # an asset of a prepared (remeshed) template has its own faces: that mesh stands for its template
+            own = r.get("template_mesh") not in (None, "simplified")
+            names = ["vertices", "labels"] + (["faces", "canonical"] if own else [])
+            arrays, _ = store.read_record(store_path, "assets", r["asset_id"], names)
+            template = f"{r['template']} ({r['template_mesh']} mesh)" if own else r["template"]
+            if own and template not in shapes:
+                colors = canonical_colors(arrays["canonical"])
+                shapes[template] = {**{k: arrays[k] for k in ("vertices", "faces", "labels")}, "colors": colors}
             add(
                 {
                     "kind": "asset",
                     "name": r["asset_id"],
-                    "template": r["template"],
+                    "template": template,
                     "target": r["target"],
                     "vertices": arrays["vertices"],
                     "labels": arrays["labels"],
                 },
-                r["template"],
+                *([] if own else [template]),
                 r["target"],
             )
     if isinstance(correspond, CorrespondManifest):

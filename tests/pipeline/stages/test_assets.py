@@ -57,7 +57,9 @@ def test_raising_top_k_builds_only_the_new_assets(copy_space):
 
 
 def test_one_corrupt_shape_fails_its_assets_alone(copy_space):
-    catalog = copy_space
+    # the simplified template mesh, whose canonical coordinates are the record's (a remeshed one's are solved)
+    cfg = dataclasses.replace(copy_space.config("assets"), template_mesh="simplified")
+    catalog = dataclasses.replace(copy_space, settings={**copy_space.settings, "assets": cfg})
     model = ModelManifest.current(catalog.store_path, "tiny")
     items, context = assets.plan(catalog, model)
     bad = "chair_0003"
@@ -166,12 +168,12 @@ def test_a_deleted_or_altered_asset_file_is_damage_named_by_verify_and_rebuilt_b
 def test_the_index_never_lists_a_file_that_is_not_there(copy_space):
     catalog, items, run, _ = _library(copy_space)
     assert len(read_library_index(catalog.layout.library_index)) == len(items)
-    # The asset's file goes, and its rebuild fails (its template's canonical record now holds inf, same key).
+    # The asset's file goes, and its rebuild fails (its target's canonical record now holds inf, same key).
     bad = items[0]
     catalog.layout.asset_file(bad.data[1], bad.id, "ply").unlink()
-    arrays, attrs = store.read_record(catalog.store_path, "canonical", bad.data[0])
+    arrays, attrs = store.read_record(catalog.store_path, "canonical", bad.data[1])
     arrays["vertices_canonical"][:] = np.inf
-    store.write_record(catalog.store_path, "canonical", bad.data[0], arrays, attrs)
+    store.write_record(catalog.store_path, "canonical", bad.data[1], arrays, attrs)
     _, _, run, summary = _library(catalog)
     assert [(o.id, o.ok) for o in run.outcomes] == [(bad.id, False)]
     rows = read_library_index(catalog.layout.library_index, resolve=True)
