@@ -31,6 +31,8 @@ COLUMNS = (
     "flaws",
     "full_clean",
     "full_flaws",
+    "template_mesh",
+    "template_note",
 )
 
 
@@ -66,4 +68,5 @@ def published(catalog: Catalog, run: StageRun, summary: dict[str, Any]) -> None:
 def describe(summary: dict[str, Any]) -> str:
     lines = describe_counts("assets", summary, summary["assets"])
     library = f"  library: {summary['folder']} (index {', '.join(summary['index'])}); {clean_line(summary)}"
-    return "\n".join([*lines, library])
+    notes = [f"  template mesh: {note}" for note in summary.get("template_notes", [])]
+    return "\n".join([*lines, library, *notes])

@@ -536,6 +536,8 @@ def finish(catalog: Catalog, run: StageRun, seconds: float) -> dict[str, Any]:
         "full_indexed": sum(r.get("full_clean") is not None for r in rows),
         "full_clean": sum(bool(r.get("full_clean")) for r in rows),
         "mean_chamfer_l1": float(np.mean([r["chamfer_l1"] for r in rows])) if rows else None,
+        # templates whose prepared mesh is not what template_mesh asked for, and why (the rows' template_note)
+        "template_notes": sorted({f"{r['template']}: {r['template_note']}" for r in rows if r.get("template_note")}),
         "seconds": seconds,
     }
     AssetsManifest(

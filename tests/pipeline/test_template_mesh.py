@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from flows.assets import describe
 from pipeline import geometry as geo
 from pipeline import store
 from pipeline.assets import SourceMesh, prepare_template, template_key
@@ -119,3 +120,11 @@ def test_the_prepared_template_is_recorded_once_reused_and_remade_when_an_option
     assert "input mesh kept" in row["template_note"]
     kept, _ = store.read_record(catalog.store_path, "assets", item.id, ["faces"])
     assert np.array_equal(kept["faces"], shape["original_faces"])
+    other = next(it for it in items if it.data[0] != template)
+    run_items(assets.PAIRS, catalog.store_path, [other], context)
+    assert set(store.list_records(catalog.store_path, assets.TEMPLATES)) == {template, other.data[0]}
+    run = run_items(assets.PAIRS, catalog.store_path, [item], context)  # current: nothing redone
+    summary = assets.finish(catalog, run, 0.0)  # a library of that one asset: the other template's record goes
+    assert summary["template_notes"] == [f"{template}: {row['template_note']}"]
+    assert "pymeshlab is out" in describe(summary)
+    assert set(store.list_records(catalog.store_path, assets.TEMPLATES)) == {template}
