@@ -32,8 +32,7 @@ import numpy as np
 import zarr
 from benchlib import RESULTS, ROOT, catalog_file, write_table
 
-sys.path.insert(0, str(ROOT))
-from pipeline import store  # noqa: E402 - after the repository is on the path
+from pipeline import store
 
 NAME = "scale"
 POINTS = 8  # rows per array: the metadata, not the data, is what grows with the catalog
@@ -48,6 +47,17 @@ GROUPS = {
     "correspondence": [f"t{k}__{m}" for k in range(2) for m in ("vertex_index", "sample_labels", "original_index")],
 }
 STAGES = ("preprocess", "canonicalize", "correspond")
+NOTES = [
+    "",
+    "The `shapeflow status` command is mostly its start, the same at every size: Python, the stage registry's "
+    "modules (about 1.3 s) and torch (about 1.8 s, imported by loading the catalog's `reconstruct:` section); "
+    "the store's own part is the row `again in that process`. Until issue 23 status parsed the root's whole "
+    "document, the tree's consolidated copy with it, once per manifest (the `before` row). xarray's default "
+    "`open_zarr(STORE, group=...)` opens the root's consolidated copy first and then the group, so it parses "
+    "the copy of every record; `consolidated=False` reads the record's files alone (what remains is importing "
+    "Dask). The consolidation at a stage's end reads every node's zarr.json once; zarr's own pass (`before`) "
+    "does the same through its node objects.",
+]
 
 
 def record_arrays(group: str) -> dict[str, np.ndarray]:
@@ -62,7 +72,6 @@ def record_arrays(group: str) -> dict[str, np.ndarray]:
 def build(folder: Path, n: int) -> tuple[Path, Path, dict[str, float]]:
     """A catalog file and its store of `n` shapes; the seconds the building steps took."""
     file = catalog_file(folder, NAME, {"source": {"kind": "procedural", "family": "chair", "count": n}})
-    sys.path.insert(0, str(ROOT))
     from flows.registry import load_catalog
 
     store_path = load_catalog(file, NAME).store_path
@@ -128,7 +137,7 @@ def measure(n: int) -> dict[str, float]:
         )
         figures["before: status again, the root's JSON parsed whole (s)"] = timed(
             "import json, time; from pipeline import store; from flows.status import catalog_status as s; "
-            "store.read_root_attrs = lambda p: json.loads((p / 'zarr.json').read_text())['attributes']; "
+            "store.read_root_attrs = lambda p: json.loads(open(f'{p}/zarr.json').read())['attributes']; "
             f"s({str(file)!r}, {NAME!r}); t = time.perf_counter(); s({str(file)!r}, {NAME!r}); "
             "print(time.perf_counter() - t)"
         )
@@ -157,7 +166,7 @@ def main() -> int:
         "|---|" + "---|" * len(sizes),
     ]
     lines += [f"| {row} | " + " | ".join(f"{results[n][row]:.2f}" for n in sizes) + " |" for row in rows]
-    write_table(RESULTS / "store.md", lines)
+    write_table(RESULTS / "store.md", lines + NOTES)
     return 0
 
 
