@@ -6,6 +6,7 @@ import pytest
 from pipeline import store
 from pipeline.errors import StoreError
 from pipeline.files import TMP_PREFIX
+from pipeline.stages import registry  # noqa: F401 - declares the stages' record groups (shapes, ...)
 
 
 @pytest.fixture
