@@ -68,7 +68,8 @@ TINY_SECTIONS = {
         }
     },
     "correspond": {"n_templates": 2, "sms_pairs": 4, "sms_points": 256},
-    "assets": {"top_k": 2, "formats": ["ply"], "quality_samples": 500},
+    # templates remeshed at 5% of their diagonal (the default 2% is four times the faces: the suite's time)
+    "assets": {"top_k": 2, "formats": ["ply"], "quality_samples": 500, "remesh_edge": 0.05},
 }
 
 

@@ -61,7 +61,7 @@ def test_a_full_disk_names_the_stage_and_a_rerun_after_freeing_space_completes(s
         3,
         train=TRAIN,
         correspond={"n_templates": 1, "sms_pairs": 4, "sms_points": 256},
-        assets={"top_k": 1, "formats": ["ply"], "quality_samples": 500},
+        assets={"top_k": 1, "formats": ["ply"], "quality_samples": 500, "remesh_edge": 0.05},
     )
     catalog = load_catalog(catalog_file, "chairs")
     run = ["run", "chairs", "--catalog-file", str(catalog_file), "--workers", "1", "--no-progress"]

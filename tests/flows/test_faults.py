@@ -155,7 +155,7 @@ def test_kill_9_at_random_points_in_each_stage_then_rerun(tmp_path):
         3,
         train=TRAIN,
         correspond={"n_templates": 1, "sms_pairs": 4, "sms_points": 256},
-        assets={"top_k": 1, "formats": ["ply"], "quality_samples": 500},
+        assets={"top_k": 1, "formats": ["ply"], "quality_samples": 500, "remesh_edge": 0.05},
     )
     (folder / "corrupt.obj").write_bytes(b"\x00\xff not a mesh \x13" * 40)
     catalog = load_catalog(catalog_file, "chairs")

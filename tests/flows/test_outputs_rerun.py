@@ -25,7 +25,7 @@ def test_deleted_altered_and_outdated_output_files(tmp_path, dask_cluster):
         4,
         train=TRAIN,
         correspond={"n_templates": 1, "sms_pairs": 4, "sms_points": 256},
-        assets={"top_k": 2, "formats": ["ply"], "quality_samples": 500, "full_resolution": False},
+        assets={"top_k": 2, "formats": ["ply"], "quality_samples": 500, "full_resolution": False, "remesh_edge": 0.05},
     )
     catalog = load_catalog(catalog_file, "chairs")
 

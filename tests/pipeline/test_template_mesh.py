@@ -97,7 +97,7 @@ def test_the_prepared_template_is_recorded_once_reused_and_remade_when_an_option
     faces, _ = store.read_record(catalog.store_path, "assets", mine[1].id, ["faces"])
     assert np.array_equal(faces["faces"], prepared["faces"])
 
-    coarser = dataclasses.replace(catalog.config("assets"), remesh_edge=0.04)
+    coarser = dataclasses.replace(catalog.config("assets"), remesh_edge=0.08)
     catalog = dataclasses.replace(catalog, settings={**catalog.settings, "assets": coarser})
     items, context = assets.plan(catalog, model)
     again = next(item for item in items if item.id == mine[0].id)
@@ -110,7 +110,7 @@ def test_the_prepared_template_is_recorded_once_reused_and_remade_when_an_option
         raise RuntimeError("pymeshlab is out")
 
     monkeypatch.setattr(remesh, "_pymeshlab_remesh", boom)
-    failing = dataclasses.replace(coarser, remesh_edge=0.05)
+    failing = dataclasses.replace(coarser, remesh_edge=0.1)
     catalog = dataclasses.replace(catalog, settings={**catalog.settings, "assets": failing})
     items, context = assets.plan(catalog, model)
     item = next(item for item in items if item.id == mine[0].id)
