@@ -309,7 +309,11 @@ def prepared_template(
     own = template_state(mesh.vertices, mesh.faces, name=f"{template_id} ({mesh.mesh} mesh)")
     arrays = {"vertices": mesh.vertices, "faces": mesh.faces, "face_labels": mesh.face_labels}
     attrs = {"key": key, "mesh": mesh.mesh, "note": mesh.note, "faces_before": mesh.faces_before, "state": own}
-    store.write_record(store_path, TEMPLATES, template_id, arrays, attrs)
+    try:
+        store.write_record(store_path, TEMPLATES, template_id, arrays, attrs)
+    except OSError:  # two workers preparing one template at once: the other's record (the same mesh) stands
+        if store.list_records(store_path, TEMPLATES).get(template_id, {}).get("key") != key:
+            raise
     return mesh, own
 
 

@@ -128,3 +128,27 @@ def test_the_prepared_template_is_recorded_once_reused_and_remade_when_an_option
     assert summary["template_notes"] == [f"{template}: {row['template_note']}"]
     assert "pymeshlab is out" in describe(summary)
     assert set(store.list_records(catalog.store_path, assets.TEMPLATES)) == {template}
+
+
+def test_two_workers_preparing_one_template_at_once_both_go_on(copy_space, monkeypatch):
+    from pipeline.stages.correspond import load_canonical_shape
+
+    catalog, sid = copy_space, "chair_0000"
+    shape = load_canonical_shape(catalog.store_path, sid)
+    cfg = catalog.config("assets")
+    write = store.write_record
+
+    def raced(store_path, group, name, arrays, attrs):
+        write(store_path, group, name, arrays, attrs)  # the other worker's rename landed first
+        raise OSError(39, "Directory not empty")
+
+    monkeypatch.setattr(store, "write_record", raced)
+    mesh, own = assets.prepared_template(catalog.store_path, sid, shape, cfg)
+    assert mesh.mesh == "remeshed" and set(own) == {"template_closed", "template_self_intersects"}
+
+    def full(*_):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(store, "write_record", full)
+    with pytest.raises(OSError, match="No space"):  # no record of that key: a failure of its own
+        assets.prepared_template(catalog.store_path, sid, shape, dataclasses.replace(cfg, remesh_edge=0.06))
