@@ -20,7 +20,7 @@ from pipeline.files import content_key
 from pipeline.geometry.remesh import remesh_isotropic, remesh_library
 
 TEMPLATE_MESHES = ("remeshed", "full", "simplified")
-TEMPLATE_VERSION = "1"  # raised when the preparation changes
+TEMPLATE_VERSION = "2"  # raised when the preparation changes (2: the volume guard at 5%, was 2%)
 REMESH_ITERATIONS = 6
 
 

@@ -53,7 +53,7 @@ def remesh_isotropic(
     face_labels: np.ndarray | None = None,
     edge: float = 0.02,
     iterations: int = 6,
-    max_volume_change: float = 0.02,
+    max_volume_change: float = 0.05,
     source: str = "mesh",
 ) -> RemeshResult:
     """Remesh (V, 3) / (F, 3) to edges of about `edge` x its bounding-box diagonal (pymeshlab's isotropic

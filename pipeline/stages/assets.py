@@ -63,7 +63,7 @@ from pipeline.assets import (
     write_asset_ply,
     write_library_index,
 )
-from pipeline.assets.template import prepare_template, template_key
+from pipeline.assets.template import TEMPLATE_VERSION, prepare_template, template_key
 from pipeline.catalog import Catalog
 from pipeline.correspondence import nearest_correspondence, transfer_labels
 from pipeline.errors import ConfigError, StoreError
@@ -378,6 +378,7 @@ def plan(catalog: Catalog, model: ModelManifest) -> tuple[list[Item], Context]:
         "full_quality": cfg.full_quality,
         "quality_row": QUALITY_ROW,
         "template_mesh": cfg.template_mesh,
+        "template_version": TEMPLATE_VERSION,
     }
     if cfg.template_mesh == "remeshed":
         from pipeline.geometry.remesh import remesh_library

@@ -108,8 +108,10 @@ def test_asset_files_reopen_and_the_index_lists_every_asset(first_run):
     rows = read_library_index(catalog.layout.library_index, resolve=True)
     assert len(rows) == N_CHAIRS * TOP_K
     assert {r["target"] for r in rows} == {f"chair{i}" for i in range(N_CHAIRS)}
-    row = rows[0]
-    template, _ = store.read_record(catalog.store_path, "shapes", row["template"], ["vertices", "faces"])
+    # an asset deforms its template's mesh as prepared (remeshed, the default; else kept, saying why): its record
+    assert all(r["template_mesh"] == "remeshed" or "remesh refused" in r["template_note"] for r in rows)
+    row = next(r for r in rows if r["template_mesh"] == "remeshed")
+    template, _ = store.read_record(catalog.store_path, "templates", row["template"], ["vertices", "faces"])
     ply = read_asset_ply(row["file_ply"])
     glb = read_asset_glb(row["file_glb"])
     n = len(template["vertices"])
