@@ -133,6 +133,9 @@ def test_a_full_disk_in_the_flow_is_one_line_naming_the_stage(copy_space, prefec
     monkeypatch.setattr("pipeline.stages.report.write_report", full)
     catalog_file = str(copy_space.store_path.parents[2] / "data_catalog.yaml")
     code, _, err = main(["report", "tiny", "--catalog-file", catalog_file, "--no-progress"], capsys)
-    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
-    assert err.startswith(f"shapeflow report: error: disk full: report cannot write {page}: ")
+    # the stage's own line when it starts ("shapeflow report tiny: report started"), then the error in one line
+    *stage_lines, error = err.splitlines()
+    assert code == 2 and "Traceback" not in err, err
+    assert all(line.startswith("shapeflow report tiny: report ") for line in stage_lines), err
+    assert error.startswith(f"shapeflow report: error: disk full: report cannot write {page}: ")
     assert cli.INTERRUPTED == []
