@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import random
 import tempfile
 import time
 from pathlib import Path
@@ -400,10 +401,14 @@ def run_compare(args) -> str:
         f()  # warm-up: allocations, lazy imports, the timing guard's one measurement
     times: dict[str, list[float]] = {k: [] for k in steps}
     G = []
+    order = random.Random(0)
     for r in range(args.rounds):
         G.append(matmul_ceiling(torch.device("cpu")))
-        for k, f in steps.items():
-            times[k] += timed(f, 3)
+        # each round in a new order, and one untimed step after each switch: what a step costs in a run of
+        # its own (thousands of the same step), not what the step before it left in the caches and the heap
+        for k in order.sample(list(steps), len(steps)):
+            steps[k]()
+            times[k] += timed(steps[k], 3)
         line = "  ".join(f"{k} {np.median(v):.3f}" for k, v in times.items())
         print(f"round {r + 1}/{args.rounds} (s/step): {line}", flush=True)
     med = {k: float(np.median(v)) for k, v in times.items()}
@@ -451,8 +456,9 @@ def run_compare(args) -> str:
         f"({', '.join(targets)}; {native} is the one chosen by the CPU's flags; the others as "
         "`SHAPEFLOW_CPU_CAPABILITY` would lower it), the engine forced",
         f"- the timing guard: {chose}",
-        f"- medians of {3 * args.rounds} steps each, interleaved round by round in one process; ceiling: best "
-        f"2048^3 float32 matmul of the rounds, **{ceil:.0f} GFLOP/s**",
+        f"- medians of {3 * args.rounds} steps each, interleaved round by round in one process (each round in a "
+        "shuffled order, one untimed step after each switch); ceiling: best 2048^3 float32 matmul of the rounds, "
+        f"**{ceil:.0f} GFLOP/s** (the rounds' own ranged {min(G):.0f}-{max(G):.0f}: the host's speed over the run)",
         "- GFLOP/s counts the network's useful products (x part of the first layer, hidden and output layers; "
         "backward = 2 x forward)",
         f"- engine build on first use ({native}, C compiler, cached afterwards): {build_s:.1f} s",
