@@ -12,6 +12,10 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PYTHON" -m venv "$VENV"
 fi
 if [ ! -f "$STAMP" ]; then
+  if ! "$VENV/bin/python" -m pip --version > /dev/null 2>&1; then
+    echo "recreating $VENV (its creation was interrupted: no pip in it)" >&2
+    "$PYTHON" -m venv --clear "$VENV"
+  fi
   echo "installing the project into $VENV (first run only; a few minutes)" >&2
   "$VENV/bin/python" -m pip install -q --upgrade pip
   "$VENV/bin/python" -m pip install -q "torch==2.13.0"
