@@ -12,28 +12,12 @@ from typing import Any
 
 from flows import observe
 from flows.runner import describe_counts
+from pipeline.assets.quality import QA_COLUMNS
 from pipeline.catalog import Catalog
 from pipeline.records import ModelManifest
 from pipeline.stages.base import StageRun
 
-COLUMNS = (
-    "asset_id",
-    "template",
-    "target",
-    "chamfer_l1",
-    "volume_ratio",
-    "degenerate_faces",
-    "self_intersects",
-    "clean",
-    "closed",
-    "template_self_intersects",
-    "smallest_local_squeeze",
-    "flaws",
-    "full_clean",
-    "full_flaws",
-    "template_mesh",
-    "template_note",
-)
+COLUMNS = (*QA_COLUMNS, "full_flaws", "template_mesh", "template_note")
 
 
 def clean_line(summary: dict[str, Any]) -> str:

@@ -16,6 +16,23 @@ from pipeline.geometry import sample_surface
 from pipeline.metrics import chamfer_l1, normal_consistency
 from shapeflow_model import enclosed_volume
 
+# An asset's QA row as the library's readers show it (the Prefect artifact, the report's table), in this order.
+QA_COLUMNS = (
+    "asset_id",
+    "template",
+    "target",
+    "chamfer_l1",
+    "volume_ratio",
+    "degenerate_faces",
+    "self_intersects",
+    "clean",
+    "closed",
+    "template_self_intersects",
+    "smallest_local_squeeze",
+    "flaws",
+    "full_clean",
+)
+
 
 def _orient2d(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     return (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])

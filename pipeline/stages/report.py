@@ -24,6 +24,7 @@ import numpy as np
 
 from pipeline import outputs, store
 from pipeline.assets import canonical_colors, read_library_index
+from pipeline.assets.quality import QA_COLUMNS
 from pipeline.catalog import Catalog
 from pipeline.errors import StoreError
 from pipeline.files import content_key, read_json
@@ -49,23 +50,7 @@ from pipeline.stages.correspond import vertex_labels_from_faces
 
 STAGE = "report"
 RENDERED_SHAPES = 4
-ASSET_COLUMNS = (
-    "asset_id",
-    "template",
-    "target",
-    "chamfer_l1",
-    "volume_ratio",
-    "degenerate_faces",
-    "self_intersects",
-    "clean",
-    "closed",
-    "template_self_intersects",
-    "smallest_local_squeeze",
-    "flaws",
-    "full_clean",
-    "n_vertices",
-    "label_agreement_with_template",
-)
+ASSET_COLUMNS = (*QA_COLUMNS, "n_vertices", "label_agreement_with_template")
 
 
 def embedded_tables(catalog: Catalog) -> list[tuple[str, Path]]:
