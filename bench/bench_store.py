@@ -117,24 +117,26 @@ def measure(n: int) -> dict[str, float]:
             f"import time; from flows.status import catalog_status as s; s({str(file)!r}, {NAME!r}); "
             f"t = time.perf_counter(); s({str(file)!r}, {NAME!r}); print(time.perf_counter() - t)"
         )
-        figures["xarray.open_zarr(group=canonical/<id>) (s)"] = timed(
-            opening.format(m="xarray", call=f"xarray.open_zarr({str(store_path)!r}, group='canonical/{sid}').load()")
-        )
-        figures["xarray.open_zarr(group=..., consolidated=False) (s)"] = timed(
-            opening.format(
-                m="xarray",
-                call=f"xarray.open_zarr({str(store_path)!r}, group='canonical/{sid}', consolidated=False).load()",
-            )
-        )
-        figures["zarr.open_group(record) (s)"] = timed(
-            opening.format(m="zarr", call=f"zarr.open_group({str(store_path / 'canonical' / sid)!r}, mode='r')")
-        )
-        figures["store.read_record(shapes/<id>) (s)"] = timed(
-            opening.format(
-                m="pipeline.store",
-                call=f"pipeline.store.read_record(__import__('pathlib').Path({str(store_path)!r}), 'shapes', {sid!r})",
-            )
-        )
+        record = str(store_path / "canonical" / sid)
+        for label, module, call in (
+            (
+                "xarray.open_zarr(group=canonical/<id>) (s)",
+                "xarray",
+                f"xarray.open_zarr({str(store_path)!r}, group='canonical/{sid}').load()",
+            ),
+            (
+                "xarray.open_zarr(group=..., consolidated=False) (s)",
+                "xarray",
+                f"xarray.open_zarr({str(store_path)!r}, group='canonical/{sid}', consolidated=False).load()",
+            ),
+            ("zarr.open_group(record) (s)", "zarr", f"zarr.open_group({record!r}, mode='r')"),
+            (
+                "store.read_record(shapes/<id>) (s)",
+                "pipeline.store",
+                f"pipeline.store.read_record(__import__('pathlib').Path({str(store_path)!r}), 'shapes', {sid!r})",
+            ),
+        ):
+            figures[label] = timed(opening.format(m=module, call=call))
         figures["before: status again, the root's JSON parsed whole (s)"] = timed(
             "import json, time; from pipeline import store; from flows.status import catalog_status as s; "
             "store.read_root_attrs = lambda p: json.loads(open(f'{p}/zarr.json').read())['attributes']; "
